@@ -11,14 +11,16 @@ tracked with the exact rig that rendered it:
   mapped onto the rig's shape names;
 - variants: ``full`` (geometry + texture + prior, the default config), ``no-prior``,
   ``no-texture``, ``neither``, ``noise-free``, ``joint`` / ``sequential`` (whichever of pose and
-  expression refinement is not the default), ``tex-first`` (texture captured at the first frame);
+  expression refinement is not the default), ``tex-previous`` / ``tex-first`` (the texture
+  term aiming at the previous / the first tracked frame instead of the rig's shaded texture; a
+  rig without a texture, the ICT face, uses ``previous`` in ``full`` already);
 - figures per row: face vertex error (head frame, mm) median / p95, the same around the eyes and
   the mouth, ARKit MAE, correlation with the truth of the key shapes, jitter (mean vertex
   acceleration, mm/frame^2) vs the truth's, and speed on one thread: fps from the median and
   p95 of the whole per-frame time, and the per-stage medians (ms);
 - batch throughput on both cores: two recordings tracked by a pool of two processes vs one
-  after another in one process (frames per second over both); the batched-per-time-step
-  variant was not built (see ``track.many``).
+  after another in one process (frames per second over both); solving recordings as one
+  batch per time step instead is measured by ``bench/batching.py`` (slower: see there).
 
 Sequences, priors and results are cached under ``--work`` (not the repo).
 
@@ -247,6 +249,7 @@ def main() -> None:
         ("neither", "kinect", False, ["expression.solver.use_texture=false"]),
         ("noise-free", "none", True, []),
         (other[0], "kinect", True, other[1]),
+        ("tex-previous", "kinect", True, ["expression.texture_reference=previous"]),
         ("tex-first", "kinect", True, ["expression.texture_reference=first"]),
     ]
     if args.quick:

@@ -56,7 +56,8 @@ loss:                       # when a frame counts as lost (then the tracker re-d
 expression:                 # the non-rigid stage: blendshape weights by a MAP fit, pose fixed
   fit: true                 # false: keep `weights` fixed (rigid tracking only)
   weights: {}               # shape name -> weight in [0, 1]: the fixed expression, or the first start
-  texture_reference: previous  # previous (frame-to-frame model-based optical flow) | first
+  texture_reference: rig    # rig (the rig's texture, shaded per frame; a rig without one: previous)
+                            # | previous (frame-to-frame model-based optical flow) | first
   joint: true               # refine the head pose jointly with the weights (measured better) or keep it fixed
   solver:
     sigma_geo_m: 0.001      # depth noise scale of the point-to-plane residuals
@@ -72,7 +73,9 @@ expression:                 # the non-rigid stage: blendshape weights by a MAP f
     max_normal_angle_deg: 60.0
     edge_rel: 0.02          # depth discontinuity: a neighbour differs by more than this x depth
     texture_huber: 0.02     # Huber threshold of the photometric residuals
-    texture_regions: [mouth, eye_left, eye_right]  # rig regions; missing ones skipped (brows measured worse)
+    texture_regions: [mouth, eye_left, eye_right, brow_left, brow_right]  # rig regions; missing ones skipped
     texture_region_gain: 3.0  # texture weight in texture_regions vs elsewhere
     texture_regions_only: true  # texture rows only there (measured: same accuracy, ~2.5 ms less)
+    texture_free_space: true  # rows also where the depth sees through a vertex (an eyelid closed too far)
+    texture_footprint_px: 0.65  # the rig's texture is low-passed to a camera pixel (Gaussian std, px)
     max_vertices: 4000      # vertices used by the fit (evenly strided)

@@ -142,6 +142,10 @@ class Tracker:
         ex = self.config.expression
         self._model = ExpressionModel.from_rig(self.rig, ex.solver) if ex.fit else None
         self._texture: tuple[Tensor, Tensor] | None = None  # target intensities, valid (1, N)
+        self._reference = ex.texture_reference
+        if self._reference == "rig" and self._model is not None and self._model.albedo is None:
+            log.info("the rig has no texture: the texture term aims at the previous frame's instead")
+            self._reference = "previous"
         self._history: list[Tensor] = []  # previous solutions (m,), oldest first
         self._last_fit: ExpressionResult | None = None
         self._fresh = True  # the next fit has no previous solution near it (start, recovery)
@@ -166,7 +170,7 @@ class Tracker:
         self._fresh = True
         # the lost track's expression (a wide-open jaw, say) must not steer re-detection
         self.set_expression(self._initial_weights)
-        if self.config.expression.texture_reference == "previous":
+        if self._reference == "previous":
             self._texture = None
 
     def _model_points(self, weights: Tensor) -> tuple[Tensor, Tensor]:
@@ -312,7 +316,7 @@ class Tracker:
             pose,
             x0,
             opt,
-            texture=self._texture,
+            texture="rig" if self._reference == "rig" else self._texture,
             prior=prior,
             history=history,
             initial=self._fresh,
@@ -325,7 +329,7 @@ class Tracker:
         self._fresh = False
         x = res.weights[0]
         if opt.use_texture and (
-            self._texture is None or self.config.expression.texture_reference == "previous"
+            self._reference == "previous" or (self._reference == "first" and self._texture is None)
         ):
             self._texture = capture_texture(self._model, pose, res.weights, images, opt)
         self._history.append(x.detach().clone())

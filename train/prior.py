@@ -28,20 +28,17 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from torchface.config import ConfigError, load
 from torchface.errors import TorchfaceError
 from torchface.io.atomic import atomic_path, atomic_write_text
 from torchface.models.names import ARKIT52
 from torchface.priors.mppca import Floors, MPPCAParams, fit_em, log_density, responsibilities, split_chunks
 from torchface.priors.prior_file import Prior, save_prior
-from train.corpus import MISSING_POLICIES, Corpus, load_corpus, split_by_take
+from train.corpus import Corpus, load_corpus, split_by_take
 
 log = logging.getLogger(__name__)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "prior.yaml"
-
-
-class ConfigError(TorchfaceError):
-    """A config key is unknown or its value is not allowed; the message names both."""
 
 
 @dataclass
@@ -52,6 +49,12 @@ class SearchConfig:
     K: list[int] = field(default_factory=lambda: [1, 2, 4])
     q: list[int] = field(default_factory=lambda: [32, 64, 96])
     n: list[int] = field(default_factory=lambda: [1, 2, 3])
+
+    def __post_init__(self) -> None:
+        for name, low in (("K", 1), ("q", 1), ("n", 0)):
+            v = getattr(self, name)
+            if not (v and all(isinstance(x, int) and x >= low for x in v)):
+                raise ConfigError(f"{name}: expected a non-empty list of integers >= {low}, got {v!r}")
 
 
 @dataclass
@@ -80,98 +83,15 @@ class PriorConfig:
     search: SearchConfig = field(default_factory=SearchConfig)
 
 
-_CHOICES: dict[str, tuple[str, ...]] = {"missing": MISSING_POLICIES}
-
-
-def _check_value(key: str, value: Any, kind: Any) -> Any:
-    """Coerce/validate one config value against its dataclass annotation (as a string)."""
-    t = str(kind)
-
-    def bad(want: str) -> ConfigError:
-        return ConfigError(f"config key {key!r}: expected {want}, got {value!r}")
-
-    if key in _CHOICES:
-        if value not in _CHOICES[key]:
-            raise bad(f"one of {list(_CHOICES[key])}")
-        return value
-    if t == "bool":
-        if not isinstance(value, bool):
-            raise bad("true or false")
-        return value
-    if t == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad("an integer")
-        return value
-    if t == "float":
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise bad("a number")
-        return float(value)
-    if t == "str | None":
-        if value is not None and not isinstance(value, str):
-            raise bad("a string or null")
-        return value
-    if t == "list[int]":
-        if not isinstance(value, list) or not value or not all(isinstance(v, int) and v > 0 for v in value):
-            raise bad("a non-empty list of positive integers")
-        return value
-    if t == "list[str]":
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise bad("a list of strings")
-        return value
-    if t == "str | list[str]":
-        if isinstance(value, str) or (isinstance(value, list) and all(isinstance(v, str) for v in value)):
-            return value
-        raise bad("'auto' or a list of take names")
-    raise bad(t)  # pragma: no cover - every field type is handled above
-
-
-def _fill(cls: Any, data: Mapping[str, Any], where: str) -> Any:
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{where}: expected a mapping of keys, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = [k for k in data if k not in fields]
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; allowed keys: {list(fields)}")
-    kw = {}
-    for k, v in data.items():
-        if dataclasses.is_dataclass(fields[k].type) or fields[k].type == "SearchConfig":
-            kw[k] = _fill(SearchConfig, v, f"{where}.{k}")
-        else:
-            kw[k] = _check_value(k, v, fields[k].type)
-    return cls(**kw)
-
-
 def load_config(
     path: str | os.PathLike[str] | None = None, overrides: Mapping[str, Any] | None = None
 ) -> PriorConfig:
     """A ``PriorConfig`` from YAML (``path``; None = the repository's ``configs/prior.yaml`` if
-    present, else the defaults) with ``overrides`` (None values ignored) applied on top."""
-    import yaml
-
-    data: dict[str, Any] = {}
+    present, else the defaults) with ``overrides`` (dotted keys such as ``search.K``; None values
+    ignored) applied on top."""
     if path is None and DEFAULT_CONFIG.exists():
         path = DEFAULT_CONFIG
-    if path is not None:
-        try:
-            loaded = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such config file") from None
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{path}: not valid YAML: {e}") from None
-        data = dict(loaded or {})
-        where = str(path)
-    else:
-        where = "config"
-    for k, v in (overrides or {}).items():
-        if v is None:
-            continue
-        if k.startswith("search."):
-            data.setdefault("search", {})
-            data["search"] = {**dict(data["search"] or {}), k.split(".", 1)[1]: v}
-        else:
-            data[k] = v
-    cfg: PriorConfig = _fill(PriorConfig, data, where)
-    return cfg
+    return load(PriorConfig, path, {k: v for k, v in (overrides or {}).items() if v is not None})
 
 
 # ----------------------------------------------------------------------------------------- evaluation

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchface.config import ConfigError, load
 from torchface.errors import TorchfaceError
 from torchface.io.atomic import atomic_path, atomic_write_text
 from torchface.models.rig import Rig, save_rig
@@ -54,7 +55,7 @@ DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "rig.yaml"
 Progress = Callable[[int, int], None]
 
 
-class RigConfigError(TorchfaceError):
+class RigConfigError(ConfigError):
     """A rig-config key is unknown or its value is not allowed; the message names both."""
 
 
@@ -76,58 +77,12 @@ class RigConfig:
     nonrigid: NonrigidConfig = field(default_factory=NonrigidConfig)
     ebfr: EBFRConfig = field(default_factory=EBFRConfig)
 
-
-_SECTIONS = {"identity": IdentityConfig, "nonrigid": NonrigidConfig, "ebfr": EBFRConfig}
-
-
-def _coerce(where: str, value: Any, default: Any) -> Any:
-    def bad(want: str) -> RigConfigError:
-        return RigConfigError(f"config key {where!r}: expected {want}, got {value!r}")
-
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise bad("true or false")
-        return value
-    if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad("an integer")
-        return value
-    if isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise bad("a number")
-        return float(value)
-    if isinstance(default, list):
-        if not isinstance(value, list) or not value:
-            raise bad("a non-empty list")
-        if default and isinstance(default[0], str):
-            if not all(isinstance(v, str) for v in value):
-                raise bad("a list of strings")
-            return value
-        if not all(isinstance(v, int | float) and not isinstance(v, bool) and v > 0 for v in value):
-            raise bad("a list of positive numbers")
-        return [float(v) for v in value]
-    if value is not None and not isinstance(value, str):
-        raise bad("a string or null")
-    return value
-
-
-def _fill(cls: Any, data: Any, where: str) -> Any:
-    if not isinstance(data, Mapping):
-        raise RigConfigError(f"{where}: expected a mapping of keys, got {type(data).__name__}")
-    defaults = cls()
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = [k for k in data if k not in names]
-    if unknown:
-        raise RigConfigError(f"{where}: unknown key(s) {unknown}; allowed keys: {names}")
-    kw: dict[str, Any] = {}
-    for k, v in data.items():
-        if cls is RigConfig and k in _SECTIONS:
-            kw[k] = _fill(_SECTIONS[k], v or {}, f"{where}.{k}")
-        else:
-            kw[k] = _coerce(
-                f"{k}" if cls is RigConfig else f"{where.split(':')[-1]}.{k}", v, getattr(defaults, k)
+    def __post_init__(self) -> None:
+        s = self.nonrigid.stiffness
+        if not (s and all(v > 0 for v in s)):
+            raise RigConfigError(
+                f"nonrigid.stiffness: expected a non-empty list of positive numbers, got {s!r}"
             )
-    return cls(**kw)
 
 
 def load_config(
@@ -135,30 +90,10 @@ def load_config(
 ) -> RigConfig:
     """A ``RigConfig`` from YAML (None: ``configs/rig.yaml`` if present) with ``overrides`` (None
     values ignored; ``section.key`` names a solver setting) on top."""
-    import yaml
-
-    data: dict[str, Any] = {}
     if path is None and DEFAULT_CONFIG.exists():
         path = DEFAULT_CONFIG
-    where = "config"
-    if path is not None:
-        try:
-            data = dict(yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {})
-        except FileNotFoundError:
-            raise RigConfigError(f"{path}: no such config file") from None
-        except yaml.YAMLError as e:
-            raise RigConfigError(f"{path}: not valid YAML: {e}") from None
-        where = str(path)
-    for k, v in (overrides or {}).items():
-        if v is None:
-            continue
-        if "." in k:
-            sec, key = k.split(".", 1)
-            data[sec] = {**dict(data.get(sec) or {}), key: v}
-        else:
-            data[k] = v
-    cfg: RigConfig = _fill(RigConfig, data, where)
-    return cfg
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    return load(RigConfig, path, overrides, error=RigConfigError)
 
 
 @dataclass(frozen=True)

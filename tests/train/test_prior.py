@@ -126,12 +126,12 @@ def test_fit_for_a_rig_uses_its_names(takes, tmp_path, capsys) -> None:
 @pytest.mark.parametrize(
     ("overrides", "expect"),
     [
-        ({"Kay": 3}, r"unknown key\(s\) \['Kay'\]; allowed keys: \['corpus'"),
-        ({"K": "eight"}, "config key 'K': expected an integer"),
-        ({"missing": "skip"}, r"config key 'missing': expected one of \['error', 'zero'\]"),
-        ({"search.K": [0]}, "config key 'K': expected a non-empty list of positive integers"),
-        ({"search.depth": 2}, r"unknown key\(s\) \['depth'\]"),
-        ({"tol": True}, "config key 'tol': expected a number"),
+        ({"Kay": 3}, r"Kay: unknown key; allowed here: \['corpus'"),
+        ({"K": "eight"}, "K: expected an integer"),
+        ({"missing": "skip"}, r"missing: expected one of \['error', 'zero'\]"),
+        ({"search.K": [0]}, r"search.K: expected a non-empty list of integers >= 1"),
+        ({"search.depth": 2}, r"search.depth: unknown key; allowed here: \['enabled'"),
+        ({"tol": True}, "tol: expected a number"),
     ],
     ids=["unknown", "type", "choice", "grid", "nested-unknown", "bool"],
 )
@@ -152,4 +152,4 @@ def test_bad_config_file_via_cli(takes, tmp_path, capsys) -> None:
         main(["prior", "--corpus", str(takes[0]), "--out", str(tmp_path / "x.npz"), "--config", str(bad)])
         == 2
     )
-    assert "unknown key(s) ['latent']" in capsys.readouterr().err
+    assert f"{bad}: latent: unknown key" in capsys.readouterr().err

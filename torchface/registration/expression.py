@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import kornia.filters as kf
 import torch
@@ -65,9 +65,15 @@ class ExpressionOptions:
     texture_huber: float = 0.02  # intensity residual beyond which texture weights fall off (Huber)
     # the rig regions where texture matters most (depth sees little of lids and brows sliding
     # along the surface); regions a rig lacks are skipped
-    texture_regions: tuple[str, ...] = ("mouth", "eye_left", "eye_right")
+    texture_regions: tuple[str, ...] = ("mouth", "eye_left", "eye_right", "brow_left", "brow_right")
     texture_region_gain: float = 3.0  # texture weight in ``texture_regions`` vs elsewhere
     texture_regions_only: bool = True  # texture rows only in ``texture_regions`` (faster)
+    # texture rows also where the depth sees through the vertex (an eyelid the model closes too
+    # far over an eye the data shows open): only a nearer surface hides a vertex
+    texture_free_space: bool = True
+    # the rig's texture is filtered to what one camera pixel sees: a Gaussian of this std in
+    # pixels (pixel footprint and lens blur; measured on our renders: 0.65)
+    texture_footprint_px: float = 0.65
     max_vertices: int = 4000  # subsample the face for speed (every k-th vertex)
     # a first frame (no previous solution near it): more rounds, the gate shrinking from wide
     init_outer_iterations: int = 8
@@ -187,6 +193,9 @@ class ExpressionModel:
     texture_gain: (N,) texture-term weight per vertex (higher around mouth and eyes)
     texture_rows: (Nt,) positions in the subsample that carry texture rows, or None for all;
         texture_deltas_cnk (3, Nt, m) their deltas
+    albedo: (L, N) grey albedo of the subsample from the rig's texture, low-passed at each of
+        ``albedo_sigma`` (L,) texels (std); None when the rig has no texture. ``texels_per_m``
+        (N,): the texture's resolution around each vertex (texels per metre of surface)
     """
 
     index: Tensor
@@ -197,6 +206,9 @@ class ExpressionModel:
     texture_gain: Tensor
     texture_rows: Tensor | None = None
     texture_deltas_cnk: Tensor | None = None
+    albedo: Tensor | None = None
+    albedo_sigma: Tensor | None = None
+    texels_per_m: Tensor | None = None
 
     @classmethod
     def from_rig(cls, rig: Rig, options: ExpressionOptions | None = None) -> ExpressionModel:
@@ -223,13 +235,14 @@ class ExpressionModel:
             texture_gain=gain,
             texture_rows=rows,
             texture_deltas_cnk=None if rows is None else deltas.permute(2, 1, 0)[:, rows].contiguous(),
+            **_albedo_fields(rig, idx),
         )
 
     def to(self, dtype: torch.dtype) -> ExpressionModel:
         """A copy with the floating-point arrays in ``dtype`` (e.g. float64 for checks)."""
 
-        def cast(t: Tensor | None) -> Tensor | None:
-            return t.to(dtype) if t is not None and t.is_floating_point() else t
+        def cast(t: Any) -> Any:
+            return t.to(dtype) if isinstance(t, Tensor) and t.is_floating_point() else t
 
         return ExpressionModel(**{f.name: cast(getattr(self, f.name)) for f in fields(self)})  # type: ignore[arg-type]
 
@@ -246,6 +259,51 @@ class ExpressionModel:
         # three fused multiply-adds over (B, N, m): several times faster than the einsum here
         D = self.deltas_cnk if not texture or self.texture_deltas_cnk is None else self.texture_deltas_cnk
         return directions[..., 0:1] * D[0] + directions[..., 1:2] * D[1] + directions[..., 2:3] * D[2]
+
+
+# texel stds of the albedo's low-pass levels: camera pixels from 0.3 mm (a close-up of a
+# detailed texture) to several mm on the face are covered by interpolating between them
+_ALBEDO_SIGMAS = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
+
+
+def _albedo_fields(rig: Rig, index: Tensor) -> dict[str, Any]:
+    """``albedo``, ``albedo_sigma``, ``texels_per_m`` of ``ExpressionModel`` for the rig's
+    vertices ``index``: {} when the rig has no texture."""
+    if rig.texture is None or rig.uvs is None:
+        return {}
+    tex = (rig.texture.float() @ torch.tensor(_LUMA) / 255.0)[None, None]  # (1, 1, Ht, Wt)
+    Ht, Wt = tex.shape[-2:]
+    uv = rig.uvs[index].float()
+    # UV origin bottom-left: row 0 of the image is v = 1
+    u, v = (uv[:, 0] * (Wt - 1))[None], ((1 - uv[:, 1]) * (Ht - 1))[None]
+    # successive blurs (each adds the missing variance) on an image halved whenever the blur
+    # allows it: the coarse levels cost little; ``scale`` texels per pixel of ``img``
+    levels, img, scale, done = [], tex, 1.0, 0.0
+    for sigma in _ALBEDO_SIGMAS:
+        add = math.sqrt(max(sigma**2 - done**2, 0.0)) / scale
+        if add > 0:
+            k = 2 * math.ceil(3 * add) + 1
+            img = kf.gaussian_blur2d(img, (k, k), (add, add), border_type="replicate")
+        done = sigma
+        levels.append(_sample(img, (u + 0.5) / scale - 0.5, (v + 0.5) / scale - 0.5)[0, 0])
+        if sigma / scale >= 4 and min(img.shape[-2:]) >= 8:  # 2x2 means: + 0.5 px std, negligible
+            img, scale = F.avg_pool2d(img, 2), scale * 2
+    # resolution per vertex: sqrt(texture area / surface area) of the triangles around it (an
+    # eye's iris may be drawn at several times the texels per mm of the cheek)
+    t = rig.triangles
+    P = rig.neutral.double()[t]
+    Q = rig.uvs.double()[t] * torch.tensor([Wt, Ht], dtype=torch.float64)
+    area3 = 0.5 * torch.linalg.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]).norm(dim=-1)
+    e1, e2 = Q[:, 1] - Q[:, 0], Q[:, 2] - Q[:, 0]
+    area_uv = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).abs()
+    V = rig.num_vertices
+    sum3 = torch.zeros(V, dtype=torch.float64).index_add_(0, t.reshape(-1), area3.repeat_interleave(3))
+    sum_uv = torch.zeros(V, dtype=torch.float64).index_add_(0, t.reshape(-1), area_uv.repeat_interleave(3))
+    return {
+        "albedo": torch.stack(levels),
+        "albedo_sigma": torch.tensor(_ALBEDO_SIGMAS),
+        "texels_per_m": (sum_uv / sum3.clamp_min(1e-12)).sqrt()[index].float(),
+    }
 
 
 def _sample(img: Tensor, u: Tensor, v: Tensor) -> Tensor:
@@ -451,6 +509,66 @@ def capture_texture(
     return _sample(images.grey.unsqueeze(1), view.u, view.v)[:, 0], visible
 
 
+def shaded_albedo(
+    model: ExpressionModel,
+    pose: Rigid,
+    x: Tensor,
+    images: FrameImages,
+    options: ExpressionOptions | None = None,
+) -> tuple[Tensor, Tensor]:
+    """The rig's own texture as this frame should show it: the texture term's target.
+
+    The albedo ``a_v`` times a shading fitted to the frame: ``I_v ~= a_v s(n_v)`` with
+    ``s(n) = c0 + c . n`` (first-order spherical harmonics in the camera frame, n the vertex's
+    neutral normal), least squares over the visible vertices at (pose, x), then once reweighted
+    (Huber) so that vertices the model misplaces do not bend the fit. The albedo is the rig's
+    texture low-passed to what a camera pixel sees at the face's distance
+    (``texture_footprint_px``), so that sharp texture detail (lashes, brow hairs, the lip line)
+    is compared with the image as the camera blurs it.
+
+    returns (T (B, N), valid (B, N)) like ``capture_texture``.
+    """
+    opt = options or ExpressionOptions()
+    view = View.of(model, pose, x, images.K)
+    visible = _visible(model, pose, x, images, opt, view)
+    return _shade(model, view, visible, images, opt), visible
+
+
+def _shade(
+    model: ExpressionModel, view: View, visible: Tensor, images: FrameImages, opt: ExpressionOptions
+) -> Tensor:
+    """``shaded_albedo``'s target T (B, N) for a view and its visible vertices."""
+    if model.albedo is None or model.albedo_sigma is None or model.texels_per_m is None:
+        raise ExpressionError("the rig has no texture (uvs and texture): no albedo to aim at")
+    I = _sample(images.grey.unsqueeze(1), view.u, view.v)[:, 0]
+    # texels one pixel spans at the vertex's depth, times the footprint's std
+    texels_per_px = model.texels_per_m.to(I.dtype) * view.X[..., 2] / images.K[:, 0, 0, None]  # (B, N)
+    sigma = texels_per_px * opt.texture_footprint_px
+    a = _interpolate_levels(model.albedo.to(I.dtype), model.albedo_sigma.to(I.dtype), sigma)
+    basis = torch.cat((torch.ones_like(view.n_cam[..., :1]), view.n_cam), dim=-1) * a.unsqueeze(
+        -1
+    )  # (B, N, 4)
+    w = visible.to(I.dtype)
+    for _ in range(2):
+        Aw = basis * w.unsqueeze(-1)
+        H = Aw.mT @ basis + 1e-6 * torch.eye(4, dtype=I.dtype)
+        c = torch.linalg.solve(H, (Aw.mT @ I.unsqueeze(-1))).squeeze(-1)
+        r = (basis @ c.unsqueeze(-1)).squeeze(-1) - I
+        w = visible.to(I.dtype) * (opt.texture_huber * 2 / r.abs().clamp_min(1e-12)).clamp(max=1.0)
+    return (basis @ c.unsqueeze(-1)).squeeze(-1)
+
+
+def _interpolate_levels(levels: Tensor, at: Tensor, sigma: Tensor) -> Tensor:
+    """Linear interpolation between the (L, N) ``levels`` known at the increasing ``at`` (L,),
+    per vertex at ``sigma`` (B, N) (clamped to the range): (B, N)."""
+    s = sigma.clamp(float(at[0]), float(at[-1]))
+    hi = torch.searchsorted(at, s.contiguous()).clamp(1, len(at) - 1)
+    lo = hi - 1
+    f = (s - at[lo]) / (at[hi] - at[lo])
+    n = torch.arange(levels.shape[1])
+    return (1 - f) * levels[lo, n] + f * levels[hi, n]
+
+
 def _visible(
     model: ExpressionModel,
     pose: Rigid,
@@ -458,18 +576,60 @@ def _visible(
     images: FrameImages,
     opt: ExpressionOptions,
     view: View | None = None,
+    free_space: bool = False,
 ) -> Tensor:
-    """Vertices that face the camera and sit on the measured surface (not occluded)."""
-    view = view or View.of(model, pose, x, images.K)
+    """Vertices that face the camera, are not hidden by another part of the model (an eyeball
+    under its lid: closer than the depth gate, so the depth alone cannot tell) and sit on the
+    measured surface (not occluded).
+
+    free_space: also those the depth sees through (measured depth behind the vertex, or none):
+    the camera would see them if the model were right, so their intensity still constrains it."""
+    seen, on_surface = _visibility(view or View.of(model, pose, x, images.K), images, opt)
+    return seen if free_space else on_surface
+
+
+def _visibility(view: View, images: FrameImages, opt: ExpressionOptions) -> tuple[Tensor, Tensor]:
+    """(B, N) both tests of ``_visible``: (free-space visible, on the measured surface)."""
     X = view.X
-    faces = (X * view.n_cam).sum(-1) < -0.2 * X.norm(dim=-1)
+    cos = -(X * view.n_cam).sum(-1) / X.norm(dim=-1)
+    faces = cos > 0.2
     B, H, W = images.depth.shape
     u = torch.round(view.u)
     v = torch.round(view.v)
     inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
     flat = (v.clamp(0, H - 1) * W + u.clamp(0, W - 1)).long()
     z = torch.gather(images.depth.reshape(B, -1), 1, flat)
-    return faces & inside & (z > 0) & ((z - X[..., 2]).abs() < opt.max_distance_m)
+    shown = faces & inside & ~_behind_the_model(view, faces & inside, cos, images.K)
+    measured = z > 0
+    seen = shown & ~(measured & (z < X[..., 2] - opt.max_distance_m))
+    return seen, shown & measured & ((z - X[..., 2]).abs() < opt.max_distance_m)
+
+
+def _behind_the_model(view: View, front: Tensor, cos: Tensor, K: Tensor, tol_m: float = 1.5e-3) -> Tensor:
+    """(B, N) vertices more than ``tol_m`` behind the nearest ``front`` vertex within a pixel of
+    theirs (a z-buffer of the vertices, each splatted over its 3x3 pixels: the subsample leaves
+    gaps); the tolerance grows by a pixel and a half of the vertex's own slope, so that a steep
+    surface does not hide itself."""
+    u = view.u.round().long()
+    v = view.v.round().long()
+    big = torch.iinfo(torch.long).max
+    u0 = int(torch.where(front, u, big).min()) - 1
+    v0 = int(torch.where(front, v, big).min()) - 1
+    if u0 > big // 2:  # nothing in front
+        return torch.zeros_like(front)
+    Wc = int(torch.where(front, u, -big).max()) + 2 - u0
+    Hc = int(torch.where(front, v, -big).max()) + 2 - v0
+    z = view.X[..., 2]
+    u, v = (u - u0).clamp(0, Wc - 1), (v - v0).clamp(0, Hc - 1)
+    zf = torch.where(front, z, math.inf)
+    zbuf = z.new_full((z.shape[0], Hc * Wc), math.inf)
+    for du in (-1, 0, 1):
+        for dv in (-1, 0, 1):
+            cell = (v + dv).clamp(0, Hc - 1) * Wc + (u + du).clamp(0, Wc - 1)
+            zbuf.scatter_reduce_(1, cell, zf, "amin")
+    c = cos.clamp(0.2, 1.0)
+    tol = tol_m + 1.5 * z / K[:, 0, 0, None] * (1 - c * c).sqrt() / c
+    return z > torch.gather(zbuf, 1, v * Wc + u) + tol
 
 
 def fit_expression(
@@ -479,7 +639,7 @@ def fit_expression(
     x0: Tensor,
     options: ExpressionOptions | None = None,
     *,
-    texture: tuple[Tensor, Tensor] | None = None,
+    texture: tuple[Tensor, Tensor] | Literal["rig"] | None = None,
     prior: WindowPriorLike | None = None,
     history: Tensor | None = None,
     initial: bool = False,
@@ -488,7 +648,9 @@ def fit_expression(
     """Blendshape weights of a batch of frames with the head pose fixed (or refined: ``joint``).
 
     images: ``FrameImages`` of B frames; pose: ``cam_from_head`` (B,); x0: (B, m) start (the
-    previous frame's weights); texture: ``capture_texture`` output or None (no texture term);
+    previous frame's weights); texture: target intensities, ``capture_texture`` output (a
+    tracked frame's), ``"rig"`` (the rig's texture shaded as this frame shows it, as
+    ``shaded_albedo`` at (pose, x0), fitted within the first round) or None (no texture term);
     prior + history (B, n, m): the previous n solutions, oldest first, or None (no prior term);
     initial: x0 is no previous solution (first frame, recovery): ``init_outer_iterations`` rounds
     with the correspondence gate shrinking from ``init_distance_m`` to ``max_distance_m``;
@@ -511,7 +673,7 @@ def fit_expression(
 
     imgs = FrameImages(rep(images.depth), rep(images.grey), rep(images.grad), rep(images.K))
     poses = Rigid(rep(pose.rotation), rep(pose.translation))
-    tex = None if texture is None else (rep(texture[0]), rep(texture[1]))
+    tex = texture if texture is None or isinstance(texture, str) else (rep(texture[0]), rep(texture[1]))
     hist = None if history is None else rep(history)
     res = _fit_rounds(model, imgs, poses, xs, opt, tex, prior, hist, initial, joint)
     if res.cam_from_head is not None:
@@ -592,13 +754,15 @@ def _fit_rounds(
     pose: Rigid,
     x: Tensor,
     opt: ExpressionOptions,
-    texture: tuple[Tensor, Tensor] | None,
+    texture: tuple[Tensor, Tensor] | Literal["rig"] | None,
     prior: WindowPriorLike | None,
     history: Tensor | None,
     initial: bool,
     joint: bool = False,
 ) -> ExpressionResult:
-    """The rounds of ``fit_expression`` from one start per sample."""
+    """The rounds of ``fit_expression`` from one start per sample. Which vertices the texture
+    term sees is decided in the first round (a frame's rounds move the face by a fraction of a
+    pixel), except from a first frame's start, where every round decides anew."""
     use_tex = opt.use_texture and texture is not None
     use_prior = opt.use_prior and prior is not None and history is not None and opt.prior_weight > 0
     cost = x.new_zeros(x.shape[0])
@@ -622,7 +786,12 @@ def _fit_rounds(
         points = [view.X]  # the vertices each system's rows belong to (for the pose columns)
         if use_tex:
             assert texture is not None
-            visible = _visible(model, pose, x, images, opt, view)
+            if k == 0 or initial:
+                seen, on_surface = _visibility(view, images, opt)
+                visible = seen if opt.texture_free_space else on_surface
+                if isinstance(texture, str):
+                    texture = (_shade(model, view, on_surface, images, opt), on_surface)
+            assert not isinstance(texture, str)
             *tex_rows, jcam = _texture_parts(
                 model, pose, x, texture[0], texture[1], visible, images, opt, view
             )

@@ -16,24 +16,39 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import yaml
 
-from torchface.errors import TorchfaceError
+from torchface.config import ConfigError, as_dict, fill, read_yaml
 from torchface.models.names import ARKIT52, mapping_for
 
 DEFAULT_PROTOCOL = Path(__file__).resolve().parents[2] / "configs" / "capture.yaml"
 NEUTRAL = "neutral"
 
 
-class ProtocolError(TorchfaceError):
+class ProtocolError(ConfigError):
     """The protocol file is unreadable or a key/value in it is invalid (the message names it)."""
+
+
+def _number(value: Any, where: str, lo: float, hi: float, lo_open: bool = False) -> float:
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if ok:
+        ok = (value > lo if lo_open else value >= lo) and value <= hi
+    if not ok:
+        low = f"({lo}" if lo_open else f"[{lo}"
+        raise ProtocolError(f"{where}: expected a number in {low}, {hi}], got {value!r}")
+    return float(value)
+
+
+def _text(value: Any, where: str) -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise ProtocolError(f"{where}: expected a non-empty string, got {value!r}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -44,6 +59,12 @@ class HeadTurn:
     yaw_deg: float = 25.0
     pitch_deg: float = 10.0
     period_s: float = 4.0
+
+    def __post_init__(self) -> None:
+        _text(self.instruction, "instruction")
+        _number(self.yaw_deg, "yaw_deg", 0.0, 60.0)
+        _number(self.pitch_deg, "pitch_deg", 0.0, 45.0)
+        _number(self.period_s, "period_s", 0.0, 120.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -60,6 +81,13 @@ class ProtocolExpression:
     instruction: str
     weights: dict[str, float] = field(default_factory=dict)
     hold_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        _text(self.name, "name")
+        _text(self.instruction, "instruction")
+        for k, v in self.weights.items():
+            _number(v, f"weights.{k}", 0.0, 1.0)
+        _number(self.hold_s, "hold_s", 0.0, 600.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -131,121 +159,58 @@ class Protocol:
         return labels
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            "countdown_s": self.countdown_s,
-            "head_turn": {
-                "instruction": self.head_turn.instruction,
-                "yaw_deg": self.head_turn.yaw_deg,
-                "pitch_deg": self.head_turn.pitch_deg,
-                "period_s": self.head_turn.period_s,
-            },
-            "expressions": [
-                {"name": e.name, "instruction": e.instruction, "weights": dict(e.weights), "hold_s": e.hold_s}
-                for e in self.expressions
-            ],
-        }
+        """The protocol as the YAML's plain data (without ``source``)."""
+        d = as_dict(self)
+        return {k: d[k] for k in ("countdown_s", "head_turn", "expressions")}
 
 
 # ------------------------------------------------------------------------------ loading
-_TOP_KEYS = ("countdown_s", "head_turn", "expressions")
-_TURN_KEYS = ("instruction", "yaw_deg", "pitch_deg", "period_s")
-_EXPR_KEYS = ("name", "instruction", "weights", "hold_s")
+@dataclass(frozen=True)
+class _ProtocolFile:
+    """The keys of a protocol file (``Protocol`` adds the file it came from)."""
 
+    expressions: list[ProtocolExpression]
+    countdown_s: float = 3.0
+    head_turn: HeadTurn = field(default_factory=HeadTurn)
 
-def _number(value: Any, where: str, lo: float, hi: float, lo_open: bool = False) -> float:
-    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-    if ok:
-        ok = (value > lo if lo_open else value >= lo) and value <= hi
-    if not ok:
-        low = f"({lo}" if lo_open else f"[{lo}"
-        raise ProtocolError(f"{where}: expected a number in {low}, {hi}], got {value!r}")
-    return float(value)
-
-
-def _text(value: Any, where: str) -> str:
-    if not isinstance(value, str) or not value.strip():
-        raise ProtocolError(f"{where}: expected a non-empty string, got {value!r}")
-    return value.strip()
-
-
-def _check_keys(d: Any, allowed: tuple[str, ...], where: str) -> Mapping[str, Any]:
-    if not isinstance(d, Mapping):
-        raise ProtocolError(f"{where}: expected a mapping, got {d!r}")
-    for k in d:
-        if k not in allowed:
-            raise ProtocolError(f"{where}.{k}: unknown key; allowed here: {list(allowed)}")
-    return d
+    def __post_init__(self) -> None:
+        _number(self.countdown_s, "countdown_s", 0.0, 60.0)
+        if not self.expressions:
+            raise ProtocolError("expressions: expected a non-empty list, got []")
 
 
 def protocol_from_dict(data: Any, source: str = "protocol") -> Protocol:
     """A ``Protocol`` from plain data (the YAML's structure), every key and value checked."""
-    d = _check_keys(data, _TOP_KEYS, source)
-    countdown = _number(d.get("countdown_s", 3.0), f"{source}: countdown_s", 0.0, 60.0)
-    turn_d = _check_keys(d.get("head_turn") or {}, _TURN_KEYS, f"{source}: head_turn")
-    base = HeadTurn()
-    turn = HeadTurn(
-        instruction=_text(turn_d.get("instruction", base.instruction), f"{source}: head_turn.instruction"),
-        yaw_deg=_number(turn_d.get("yaw_deg", base.yaw_deg), f"{source}: head_turn.yaw_deg", 0.0, 60.0),
-        pitch_deg=_number(
-            turn_d.get("pitch_deg", base.pitch_deg), f"{source}: head_turn.pitch_deg", 0.0, 45.0
-        ),
-        period_s=_number(
-            turn_d.get("period_s", base.period_s), f"{source}: head_turn.period_s", 0.0, 120.0, lo_open=True
-        ),
-    )
-    raw = d.get("expressions")
-    if not isinstance(raw, list) or not raw:
-        raise ProtocolError(f"{source}: expressions: expected a non-empty list, got {raw!r}")
+    d: _ProtocolFile = fill(_ProtocolFile, data, source=source, error=ProtocolError)
     known = set(ARKIT52)
-    exprs: list[ProtocolExpression] = []
     seen: set[str] = set()
-    for i, item in enumerate(raw):
-        where = f"{source}: expressions[{i}]"
-        e = _check_keys(item, _EXPR_KEYS, where)
-        for k in ("name", "instruction"):
-            if k not in e:
-                raise ProtocolError(f"{where}.{k}: missing")
-        name = _text(e["name"], f"{where}.name")
-        where = f"{source}: expressions[{i}] ({name})"
-        if not all(c.isalnum() or c in "_-" for c in name):
-            raise ProtocolError(f"{where}.name: use letters, digits, '_' and '-' only, got {name!r}")
-        if name in seen:
-            raise ProtocolError(f"{where}.name: {name!r} appears twice")
-        seen.add(name)
-        weights_d = e.get("weights") or {}
-        if not isinstance(weights_d, Mapping):
-            raise ProtocolError(
-                f"{where}.weights: expected a mapping ARKit name -> weight, got {weights_d!r}"
-            )
-        weights: dict[str, float] = {}
-        for k, v in weights_d.items():
+    for i, e in enumerate(d.expressions):
+        where = f"{source}: expressions[{i}] ({e.name})"
+        if not all(c.isalnum() or c in "_-" for c in e.name):
+            raise ProtocolError(f"{where}.name: use letters, digits, '_' and '-' only, got {e.name!r}")
+        if e.name in seen:
+            raise ProtocolError(f"{where}.name: {e.name!r} appears twice")
+        seen.add(e.name)
+        for k in e.weights:
             if k not in known:
                 raise ProtocolError(
                     f"{where}.weights.{k}: not an ARKit blendshape name (ARKit's 52, camelCase, "
                     f"e.g. jawOpen, mouthSmileLeft)"
                 )
-            weights[str(k)] = _number(v, f"{where}.weights.{k}", 0.0, 1.0)
-        hold = _number(e.get("hold_s", 3.0), f"{where}.hold_s", 0.0, 600.0, lo_open=True)
-        exprs.append(ProtocolExpression(name, _text(e["instruction"], f"{where}.instruction"), weights, hold))
+    exprs = d.expressions
     if exprs[0].name != NEUTRAL:
         raise ProtocolError(
             f"{source}: expressions[0].name: the first expression must be {NEUTRAL!r}, got {exprs[0].name!r}"
         )
     if any(exprs[0].weights.values()):
         raise ProtocolError(f"{source}: expressions[0] (neutral).weights: neutral must have no weights")
-    return Protocol(tuple(exprs), countdown, turn, source)
+    return Protocol(tuple(exprs), d.countdown_s, d.head_turn, source)
 
 
 def load_protocol(path: str | os.PathLike[str] | None = None) -> Protocol:
     """Read a protocol YAML (default ``configs/capture.yaml``); ``ProtocolError`` names a bad key."""
     p = Path(path) if path is not None else DEFAULT_PROTOCOL
-    try:
-        data = yaml.safe_load(p.read_text())
-    except OSError as e:
-        raise ProtocolError(f"{p}: cannot read the protocol ({e.strerror or e})") from None
-    except yaml.YAMLError as e:
-        raise ProtocolError(f"{p}: not valid YAML ({e})") from None
-    return protocol_from_dict(data, str(p))
+    return protocol_from_dict(read_yaml(p, error=ProtocolError), str(p))
 
 
 def weights_for(protocol: Protocol, template_names: Sequence[str]) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -10,6 +11,7 @@ import torch
 from torchface.geometry.camera import Intrinsics
 from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, look_at_head
 from torchface.registration.expression import (
+    ExpressionError,
     ExpressionModel,
     ExpressionOptions,
     FrameImages,
@@ -18,6 +20,7 @@ from torchface.registration.expression import (
     capture_texture,
     fit_expression,
     geometry_rows,
+    shaded_albedo,
     texture_system,
 )
 from torchface.render.offscreen import Renderer, import_pyrender
@@ -141,16 +144,23 @@ def test_sobel_gradient_is_the_image_derivative() -> None:
     assert torch.allclose(img.grad[0, 1][inner], dv[inner], atol=2e-3)
 
 
-@pytest.mark.parametrize("use_texture", [False, True])
-def test_warm_started_fit_recovers_the_rendered_expression(rig, frames, use_texture: bool) -> None:
+@pytest.mark.parametrize("target", ["none", "neutral frame", "rig texture"])
+def test_warm_started_fit_recovers_the_rendered_expression(rig, frames, target: str) -> None:
+    """From a perturbed start: without texture, with the texture seen in a frame of the neutral
+    (model-based flow from it; the vertices the depth sees through kept out, since a target
+    taken in another frame is wrong there), and with the rig's own shaded texture."""
     pose, neutral, posed = frames
-    opt = ExpressionOptions(use_texture=use_texture, outer_iterations=3)
+    opt = ExpressionOptions(
+        use_texture=target != "none", outer_iterations=3, texture_free_space=target == "rig texture"
+    )
     model = ExpressionModel.from_rig(rig, opt)
     texture = capture_texture(model, pose, torch.zeros(1, rig.num_shapes), images_of(neutral))
     truth = true_weights(rig)[None]
     start = (truth + 0.1 * torch.rand(1, rig.num_shapes, generator=torch.Generator().manual_seed(1))).clamp(
         0, 1
     )
+    if target == "rig texture":
+        texture = shaded_albedo(model, pose, start, images_of(posed), opt)
     res = fit_expression(model, images_of(posed), pose, start, opt, texture=texture)
     err = (rig.evaluate(res.weights[0]) - rig.evaluate(truth[0])).norm(dim=-1)
     start_err = (rig.evaluate(start[0]) - rig.evaluate(truth[0])).norm(dim=-1)
@@ -290,3 +300,109 @@ def test_prepare_with_a_roi_equals_the_full_gradient_inside(frames) -> None:
     inner = (slice(None), slice(None), slice(v0 + 1, v1 - 1), slice(u0 + 1, u1 - 1))
     torch.testing.assert_close(part.grad[inner], full.grad[inner])
     assert float(part.grad[:, :, :v0].abs().max()) == 0.0
+
+
+def test_albedo_levels_are_the_texture_low_passed_at_each_sigma(rig) -> None:
+    from scipy.ndimage import gaussian_filter, map_coordinates
+
+    model = ExpressionModel.from_rig(rig, ExpressionOptions(max_vertices=500))
+    assert model.albedo is not None and model.albedo_sigma is not None
+    grey = rig.texture.double().numpy() @ [0.299, 0.587, 0.114] / 255.0
+    H, W = grey.shape
+    uv = rig.uvs[model.index].double().numpy()
+    rows, cols = (1 - uv[:, 1]) * (H - 1), uv[:, 0] * (W - 1)  # UV origin bottom-left
+    for level, sigma in zip(model.albedo, model.albedo_sigma.tolist()):
+        low = gaussian_filter(grey, sigma, mode="nearest") if sigma > 0 else grey
+        ref = map_coordinates(low, [rows, cols], order=1, mode="nearest")
+        assert float(abs(level.double().numpy() - ref).max()) < 0.01, sigma
+
+
+def test_texture_resolution_of_a_flat_square() -> None:
+    from torchface.models.rig import Rig
+    from torchface.registration.expression import _albedo_fields
+
+    side = 0.1  # m, the whole 64 x 32 texture on it
+    neutral = torch.tensor([[0.0, 0, 0], [side, 0, 0], [side, side, 0], [0, side, 0]])
+    rig = Rig(
+        neutral=neutral,
+        deltas=torch.zeros(1, 4, 3),
+        triangles=torch.tensor([[0, 1, 2], [0, 2, 3]]),
+        names=("jawOpen",),
+        regions={},
+        landmarks={},
+        uvs=torch.tensor([[0.0, 0], [1, 0], [1, 1], [0, 1]]),
+        texture=torch.full((32, 64, 3), 128, dtype=torch.uint8),
+    )
+    got = _albedo_fields(rig, torch.arange(4))
+    torch.testing.assert_close(got["texels_per_m"], torch.full((4,), math.sqrt(64 * 32) / side))
+    torch.testing.assert_close(got["albedo"], torch.full_like(got["albedo"], 128 / 255), atol=1e-5, rtol=0)
+    assert _albedo_fields(replace(rig, texture=None, uvs=None), torch.arange(4)) == {}
+
+
+def test_albedo_levels_interpolate_linearly_in_sigma() -> None:
+    import numpy as np
+
+    from torchface.registration.expression import _interpolate_levels
+
+    at = torch.tensor([0.0, 1.0, 2.0, 4.0])
+    levels = torch.rand(4, 5, generator=torch.Generator().manual_seed(0))
+    sigma = torch.tensor([[0.5, 3.0, 9.0, -1.0, 2.0], [1.0, 0.0, 3.9, 0.25, 4.0]])
+    got = _interpolate_levels(levels, at, sigma)
+    for b in range(2):
+        for n in range(5):
+            ref = np.interp(float(sigma[b, n]), at.numpy(), levels[:, n].numpy())
+            assert float(got[b, n]) == pytest.approx(ref)
+
+
+def test_shaded_albedo_predicts_the_rendered_texture(rig, frames) -> None:
+    pose, _, posed = frames
+    opt = ExpressionOptions()
+    model = ExpressionModel.from_rig(rig, opt)
+    images = images_of(posed)
+    truth = true_weights(rig)[None]
+    seen, ok = capture_texture(model, pose, truth, images, opt)
+    T, valid = shaded_albedo(model, pose, truth, images, opt)
+    assert torch.equal(valid, ok)
+    err = (T - seen)[ok].abs()
+    # the best single gain on the albedo (no shading model) for comparison
+    a = model.albedo[0][None].expand_as(seen)[ok]
+    gain = float((a * seen[ok]).sum() / (a * a).sum())
+    flat = (gain * a - seen[ok]).abs()
+    assert float(err.median()) < 0.02
+    assert float(err.median()) < 0.6 * float(flat.median())
+    # the target knows the expression: where the expression moves the face by over a
+    # millimetre, the neutral's target misses the image by far more than the truth's
+    neutral = torch.zeros_like(truth)
+    seen0, ok0 = capture_texture(model, pose, neutral, images, opt)
+    T0, _ = shaded_albedo(model, pose, neutral, images, opt)
+    moved = (model.vertices(truth) - model.vertices(neutral)).norm(dim=-1) > 1e-3
+    both = ok & ok0 & moved
+    assert int(both.sum()) > 50
+    assert float((T0 - seen0)[both].abs().median()) > 2 * float((T - seen)[both].abs().median())
+
+
+def test_shaded_albedo_needs_a_textured_rig(rig, frames) -> None:
+    pose, _, posed = frames
+    model = ExpressionModel.from_rig(replace(rig, texture=None), ExpressionOptions(max_vertices=500))
+    assert model.albedo is None
+    with pytest.raises(ExpressionError, match="no texture"):
+        shaded_albedo(model, pose, torch.zeros(1, rig.num_shapes), images_of(posed))
+
+
+@pytest.mark.parametrize("depth_m, strict, free", [(5.0, False, True), (0.3, False, False)])
+def test_free_space_visibility(rig, frames, depth_m: float, strict: bool, free: bool) -> None:
+    """Depth behind the face (the camera sees through the model there): hidden by the strict
+    test, visible with ``free_space``; depth in front of it (an occluder): hidden by both."""
+    from torchface.registration.expression import _visible
+
+    pose, _, posed = frames
+    opt = ExpressionOptions(max_vertices=500)
+    model = ExpressionModel.from_rig(rig, opt)
+    img = images_of(posed)
+    x = true_weights(rig)[None]
+    on_face = _visible(model, pose, x, img, opt)
+    assert int(on_face.sum()) > 100
+    wall = replace(img, depth=torch.full_like(img.depth, depth_m))
+    assert bool(_visible(model, pose, x, wall, opt)[on_face].any()) == strict
+    assert bool(_visible(model, pose, x, wall, opt, free_space=True)[on_face].all()) == free
+    assert bool(_visible(model, pose, x, wall, opt, free_space=True)[on_face].any()) == free
