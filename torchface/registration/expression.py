@@ -530,14 +530,13 @@ def shaded_albedo(
     """
     opt = options or ExpressionOptions()
     view = View.of(model, pose, x, images.K)
-    visible = _visible(model, pose, x, images, opt, view)
-    return _shade(model, view, visible, images, opt), visible
+    return _shade(model, view, _visible(model, pose, x, images, opt, view), images, opt)
 
 
 def _shade(
     model: ExpressionModel, view: View, visible: Tensor, images: FrameImages, opt: ExpressionOptions
-) -> Tensor:
-    """``shaded_albedo``'s target T (B, N) for a view and its visible vertices."""
+) -> tuple[Tensor, Tensor]:
+    """``shaded_albedo`` for a view and its visible vertices: (T (B, N), valid (B, N))."""
     if model.albedo is None or model.albedo_sigma is None or model.texels_per_m is None:
         raise ExpressionError("the rig has no texture (uvs and texture): no albedo to aim at")
     I = _sample(images.grey.unsqueeze(1), view.u, view.v)[:, 0]
@@ -545,17 +544,27 @@ def _shade(
     texels_per_px = model.texels_per_m.to(I.dtype) * view.X[..., 2] / images.K[:, 0, 0, None]  # (B, N)
     sigma = texels_per_px * opt.texture_footprint_px
     a = _interpolate_levels(model.albedo.to(I.dtype), model.albedo_sigma.to(I.dtype), sigma)
-    basis = torch.cat((torch.ones_like(view.n_cam[..., :1]), view.n_cam), dim=-1) * a.unsqueeze(
-        -1
-    )  # (B, N, 4)
+    basis = _shading_basis(view) * a.unsqueeze(-1)
+    c = _shading_fit(basis, I, visible, opt.texture_huber)
+    return (basis @ c.unsqueeze(-1)).squeeze(-1), visible
+
+
+def _shading_basis(view: View) -> Tensor:
+    """(B, N, 4) first-order spherical harmonics (1, n) of the camera-frame normals."""
+    return torch.cat((torch.ones_like(view.n_cam[..., :1]), view.n_cam), dim=-1)
+
+
+def _shading_fit(basis: Tensor, I: Tensor, visible: Tensor, huber: float, rounds: int = 2) -> Tensor:
+    """(B, 4) coefficients c of ``I ~= basis @ c`` over the visible rows: least squares, then
+    reweighted (Huber at twice ``huber``) so that what the model misplaces does not bend it."""
     w = visible.to(I.dtype)
-    for _ in range(2):
+    for _ in range(rounds):
         Aw = basis * w.unsqueeze(-1)
-        H = Aw.mT @ basis + 1e-6 * torch.eye(4, dtype=I.dtype)
+        H = Aw.mT @ basis + 1e-6 * torch.eye(basis.shape[-1], dtype=I.dtype)
         c = torch.linalg.solve(H, (Aw.mT @ I.unsqueeze(-1))).squeeze(-1)
         r = (basis @ c.unsqueeze(-1)).squeeze(-1) - I
-        w = visible.to(I.dtype) * (opt.texture_huber * 2 / r.abs().clamp_min(1e-12)).clamp(max=1.0)
-    return (basis @ c.unsqueeze(-1)).squeeze(-1)
+        w = visible.to(I.dtype) * (2 * huber / r.abs().clamp_min(1e-12)).clamp(max=1.0)
+    return c
 
 
 def _interpolate_levels(levels: Tensor, at: Tensor, sigma: Tensor) -> Tensor:
@@ -790,7 +799,7 @@ def _fit_rounds(
                 seen, on_surface = _visibility(view, images, opt)
                 visible = seen if opt.texture_free_space else on_surface
                 if isinstance(texture, str):
-                    texture = (_shade(model, view, on_surface, images, opt), on_surface)
+                    texture = _shade(model, view, on_surface, images, opt)
             assert not isinstance(texture, str)
             *tex_rows, jcam = _texture_parts(
                 model, pose, x, texture[0], texture[1], visible, images, opt, view
@@ -856,17 +865,26 @@ def _normal_form(systems: list[tuple[Tensor, Tensor, Tensor]], x: Tensor) -> tup
     """``(H, g, c)`` of the weighted least-squares rows ``sum_i w_i (A_i x - b_i)^2 / 2`` of
     several linear systems at x: ``H = A^T W A`` once per round, so the solver's iterations cost
     (P, P) products instead of (N, P) ones. Exact: the rows are linear in x."""
-    A = torch.cat([a for a, _, _ in systems], dim=1)
-    b = torch.cat([b for _, b, _ in systems], dim=1)
-    w = torch.cat([w for _, _, w in systems], dim=1)
-    r = (A @ x.unsqueeze(-1)).squeeze(-1) - b
-    Aw = A * w.unsqueeze(-1)
-    # H[b, p, q] = sum_n A[b, n, p] w[b, n] A[b, n, q]; g[b, p] = sum_n A[b, n, p] w[b, n] r[b, n]
-    # per sample (B is 1 while tracking): the same float32 kernels batched or not, so a
-    # batch gives the per-sample results bit for bit
-    H = torch.stack([Aw[i].mT @ A[i] for i in range(A.shape[0])])
-    g = torch.stack([r[i] @ Aw[i] for i in range(A.shape[0])])
-    return H, g, 0.5 * (w * r * r).sum(-1)
+    # per sample (B is 1 while tracking) and per system, over the accepted rows only: the same
+    # float32 kernels batched or not, so a batch gives the per-sample results bit for bit
+    Hs, gs, cs = [], [], []
+    for i in range(x.shape[0]):
+        H = x.new_zeros(x.shape[-1], x.shape[-1])
+        g = x.new_zeros(x.shape[-1])
+        c = x.new_zeros(())
+        for A, b, w in systems:
+            keep = (w[i] > 0).nonzero().squeeze(-1)
+            Ai, wi = A[i, keep], w[i, keep]
+            r = Ai @ x[i] - b[i, keep]
+            Aw = Ai * wi.unsqueeze(-1)
+            # H[p, q] = sum_n A[n, p] w[n] A[n, q]; g[p] = sum_n A[n, p] w[n] r[n]
+            H = H + Aw.mT @ Ai
+            g = g + r @ Aw
+            c = c + 0.5 * (wi * r * r).sum()
+        Hs.append(H)
+        gs.append(g)
+        cs.append(c)
+    return torch.stack(Hs), torch.stack(gs), torch.stack(cs)
 
 
 def _rms(system: tuple[Tensor, Tensor, Tensor], x: Tensor) -> tuple[Tensor, Tensor]:
