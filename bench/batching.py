@@ -9,7 +9,9 @@ ICT rig when ``../shared/data/ict-facekit`` exists):
 - B short Kinect-noisy sequences (``SynthConfig(frames=30, noise="kinect", seed=k)``, the
   ``alex_rom_3`` take from a different start per recording, head motion as ``bench/track.py``),
   cached under ``--work``; the prior as ``bench/track.py`` fits it (``prior_for``);
-- per time step t and recording: the expression stage's inputs as the tracker builds them —
+- per time step t and recording: the expression stage's inputs as the tracker builds them
+  (with the texture term aiming at the previous frame's capture, the tracker's path for a rig
+  without a texture; the default ``rig`` target fits its shading inside the same call) —
   ``FrameImages.prepare`` over the face box, the ground-truth ``cam_from_head``, the previous
   frame's true rig weights as x0, the texture captured at the previous frame (true pose and
   weights), the previous n true solutions as the prior's history;

@@ -13,7 +13,9 @@ tracked with the exact rig that rendered it:
   ``no-texture``, ``neither``, ``noise-free``, ``joint`` / ``sequential`` (whichever of pose and
   expression refinement is not the default), ``tex-previous`` / ``tex-first`` (the texture
   term aiming at the previous / the first tracked frame instead of the rig's shaded texture; a
-  rig without a texture, the ICT face, uses ``previous`` in ``full`` already);
+  rig without a texture, the ICT face, uses ``previous`` in ``full`` already); for a rig without
+  a texture also ``painted``: tracked with a copy painted in the uniform colour it was rendered
+  with, so that the texture term has the rig's own (flat) texture to aim at;
 - figures per row: face vertex error (head frame, mm) median / p95, the same around the eyes and
   the mouth, ARKit MAE, correlation with the truth of the key shapes, jitter (mean vertex
   acceleration, mm/frame^2) vs the truth's, and speed on one thread: fps from the median and
@@ -74,6 +76,24 @@ def rig_spec(name: str, work: Path) -> tuple[str, Rig] | None:
 
         save_rig(import_ict(kit), path)
     return str(path), open_rig(path)
+
+
+def painted(spec: str, rig: Rig, work: Path) -> str | None:
+    """For a rig without a texture (the ICT face): a copy painted in the renderer's uniform skin
+    colour — what rendered its sequences — so that its own texture can be the texture term's
+    target (``painted`` rows); None for a textured rig or one without UVs."""
+    if rig.texture is not None or rig.uvs is None:
+        return None
+    from dataclasses import replace
+
+    from torchface.models.rig import save_rig
+    from torchface.render.offscreen import SKIN_RGB
+
+    path = work / f"{Path(spec).stem}_painted.npz"
+    if not path.is_file():
+        skin = torch.tensor([round(c * 255) for c in SKIN_RGB], dtype=torch.uint8)
+        save_rig(replace(rig, texture=skin.expand(8, 8, 3).clone()), path)
+    return str(path)
 
 
 def prior_for(spec: str, name: str, work: Path) -> Path:
@@ -270,10 +290,13 @@ def main() -> None:
         prior = prior_for(spec, rig_name, work)
         seqs = {n: [sequence(rig, rig_name, work, frames, n, start_s=t) for t in starts] for n in NOISES}
         print(f"{rig_name}: prior and sequences ready in {time.perf_counter() - t0:.0f} s", flush=True)
-        for variant, noise, use_prior, overrides in variants:
+        paint = painted(spec, rig, work) if not args.variants or "painted" in args.variants else None
+        extra_rows = [("painted", "kinect", True, [])] if paint else []
+        for variant, noise, use_prior, overrides in variants + extra_rows:
             row = track_row(
-                rig_name, variant, spec, rig, seqs[noise], prior if use_prior else None, overrides, work
-            )
+                rig_name, variant, paint if variant == "painted" and paint else spec, rig, seqs[noise],
+                prior if use_prior else None, overrides, work,
+            )  # fmt: skip
             extra["evaluations"][f"{rig_name}/{variant}"] = row.pop("_eval")
             rows.append(row)
             print(

@@ -79,3 +79,9 @@ expression:                 # the non-rigid stage: blendshape weights by a MAP f
     texture_free_space: true  # rows also where the depth sees through a vertex (an eyelid closed too far)
     texture_footprint_px: 0.65  # the rig's texture is low-passed to a camera pixel (Gaussian std, px)
     max_vertices: 4000      # vertices used by the fit (evenly strided)
+    init_outer_iterations: 8  # a first frame (start, recovery): more rounds ...
+    init_distance_m: 0.04   # ... the correspondence gate shrinking from this to max_distance_m
+    init_starts: 3          # extra starts: the shapes that move the face most set to init_start_weight
+    init_start_weight: 0.6
+    joint_pose_sigma_deg: 0.3  # joint refinement: Gaussian prior on the refined pose (0 = none)
+    joint_pose_sigma_m: 0.0005

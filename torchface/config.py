@@ -274,6 +274,11 @@ def _coerce(tp: Any, value: Any, where: str, default: Any, ctx: _Ctx) -> Any:
             raise ctx.fail(where, f"expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                raise ctx.fail(where, f"expected a number, got {value!r}") from None
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ctx.fail(where, f"expected a number, got {value!r}")
         if not math.isfinite(value):

@@ -144,9 +144,10 @@ class Tracker:
         self._texture: tuple[Tensor, Tensor] | None = None  # target intensities, valid (1, N)
         self._reference = ex.texture_reference
         if self._reference == "rig" and self._model is not None and self._model.albedo is None:
-            # measured: a texture captured in the first frame instead (its shading divided out)
-            # bakes that frame's tracking error in and tracks worse than frame-to-frame flow
-            log.info("the rig has no texture: the texture term aims at the previous frame's instead")
+            if ex.solver.use_texture:
+                # measured: a texture captured in the first frame instead (its shading divided
+                # out) bakes that frame's tracking error in and tracks worse than frame-to-frame flow
+                log.info("the rig has no texture: the texture term aims at the previous frame's instead")
             self._reference = "previous"
         self._history: list[Tensor] = []  # previous solutions (m,), oldest first
         self._last_fit: ExpressionResult | None = None

@@ -82,6 +82,14 @@ class PriorConfig:
     plot_shapes: list[str] = field(default_factory=lambda: ["jawOpen", "eyeBlinkLeft", "mouthSmileLeft"])
     search: SearchConfig = field(default_factory=SearchConfig)
 
+    def __post_init__(self) -> None:
+        for name, low in (("n", 0), ("K", 1), ("q", 1), ("max_iter", 1), ("chunk_size", 1)):
+            if not getattr(self, name) >= low:
+                raise ConfigError(f"{name}: expected an integer >= {low}, got {getattr(self, name)!r}")
+        for name in ("fps", "max_gap_s", "tol"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name}: expected > 0, got {getattr(self, name)!r}")
+
 
 def load_config(
     path: str | os.PathLike[str] | None = None, overrides: Mapping[str, Any] | None = None

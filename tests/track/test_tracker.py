@@ -123,3 +123,59 @@ def test_a_prior_without_history_runs(sequence: tuple[list, list]) -> None:
     tr = Tracker(rig, load_config(None), prior=prior)
     results = [tr.process(f) for f in sequence[1][:3]]
     assert all(r.weights is not None for r in results)
+
+
+def _expression_frames(rig, n: int) -> tuple[list, list]:
+    """n noise-free frames of ``rig`` turning while it blinks and opens the jaw: (frames, weights)."""
+    from tests._faces import small_intrinsics
+    from torchface.geometry.transforms import Rigid
+    from torchface.render.offscreen import Renderer
+    from torchface.sensors.frame import Frame
+
+    K = small_intrinsics()
+    weights, frames = [], []
+    with Renderer(K) as r:
+        for i, pose in enumerate(_poses(n)):
+            w = rig.zeros()
+            w[rig.index("eyeBlinkLeft")] = 0.9 * i / (n - 1)
+            w[rig.index("jawOpen")] = 0.3 * i / (n - 1)
+            out = r.render_rig(rig, w, Rigid(pose.rotation.float(), pose.translation.float()))
+            depth = np.where(out.depth > 0, out.depth, 1.6).astype(np.float32)
+            color = np.where((out.depth > 0)[..., None], out.color, 90).astype(np.uint8)
+            frames.append(Frame(timestamp=i / 30, color=color, depth=depth, intrinsics=K, index=i))
+            weights.append(w)
+    return frames, weights
+
+
+def test_a_textured_rig_tracks_its_expression_against_its_texture() -> None:
+    """The default rig has a texture: the texture term aims at it (``rig``, the default), so a
+    blink and a jaw opening are followed to their end; aiming at the previous frame instead
+    lags behind a fast blink (each frame's target is the last, slightly-too-open, solution)."""
+    from torchface.models import open_rig
+
+    rig = open_rig("default")
+    frames, truth = _expression_frames(rig, 8)
+    errors = {}
+    for reference in ("rig", "previous"):
+        tr = Tracker(rig, load_config(None, [f"expression.texture_reference={reference}"]))
+        results = [tr.process(f) for f in frames]
+        assert all(r.status in ("init", "tracking") for r in results), [r.reason for r in results]
+        last = results[-1].weights
+        assert last is not None and math.isfinite(results[-1].expression["texture_rms"])
+        errors[reference] = {
+            n: abs(float(last[rig.index(n)] - truth[-1][rig.index(n)])) for n in ("eyeBlinkLeft", "jawOpen")
+        }
+    assert max(errors["rig"].values()) < 0.15, errors
+    assert errors["rig"]["eyeBlinkLeft"] < errors["previous"]["eyeBlinkLeft"], errors
+
+
+def test_a_rig_without_texture_aims_at_the_previous_frame(sequence: tuple[list, list], caplog) -> None:
+    import logging
+
+    rig = make_face_rig()
+    assert rig.texture is None
+    with caplog.at_level(logging.INFO, logger="track.tracker"):
+        tr = Tracker(rig, load_config(None))
+    assert "no texture" in caplog.text
+    results = [tr.process(f) for f in sequence[1][:3]]
+    assert math.isfinite(results[-1].expression["texture_rms"])

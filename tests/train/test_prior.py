@@ -153,3 +153,17 @@ def test_bad_config_file_via_cli(takes, tmp_path, capsys) -> None:
         == 2
     )
     assert f"{bad}: latent: unknown key" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("key, value", [("n", -3), ("K", 0), ("q", 0), ("fps", 0.0)])
+def test_config_ranges_name_the_key(key: str, value: object) -> None:
+    with pytest.raises(ConfigError, match=key):
+        load_config(None, {key: value})
+
+
+def test_missing_policies_are_the_corpus_readers() -> None:
+    import typing
+
+    from train.corpus import MISSING_POLICIES
+
+    assert typing.get_args(typing.get_type_hints(PriorConfig)["missing"]) == MISSING_POLICIES

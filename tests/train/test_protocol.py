@@ -114,3 +114,15 @@ def test_schedule_and_assignment() -> None:
         None,
         None,
     ]
+
+
+def test_text_is_stripped_and_empty_weights_are_none() -> None:
+    from train.calibrate.protocol import protocol_from_dict as from_dict
+
+    p = from_dict(
+        {"expressions": [{"name": " neutral ", "instruction": "Relax.\n", "weights": None, "hold_s": 2.0}]},
+        source="t.yaml",
+    )
+    assert p.expressions[0].name == "neutral"
+    assert p.expressions[0].instruction == "Relax."
+    assert p.expressions[0].weights == {}

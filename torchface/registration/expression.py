@@ -6,8 +6,9 @@ The energy (DESIGN.md, "The tracking objective") over weights x (B, m) in [0, 1]
   model vertex ``v(x) = R (neutral_v + sum_k x_k delta_kv) + t`` to its projective
   correspondence ``q_v`` (the depth pixel it projects to) with the data normal ``n_v``;
 - texture: ``sum_v w_v (I(p_v(x)) - T_v)^2 / sigma_im^2``, the linearised photometric residual of
-  model-based optical flow: ``p_v`` is the vertex's projection, ``T_v`` its intensity in the
-  texture captured for the rig (``capture_texture``), ``I`` the frame's grey image;
+  model-based optical flow: ``p_v`` is the vertex's projection, ``I`` the frame's grey image,
+  ``T_v`` the vertex's intensity in the rig's own texture as this frame shades it
+  (``shaded_albedo``; ``texture="rig"``) or as a tracked frame showed it (``capture_texture``);
 - prior: ``prior_weight * -log p([X_n; x])`` of an animation prior (``torchface.priors``), through
   its Gauss-Newton majorizer at the current iterate.
 
@@ -102,6 +103,26 @@ class ExpressionOptions:
             raise ExpressionError(
                 f"max_normal_angle_deg: expected in (0, 90], got {self.max_normal_angle_deg}"
             )
+        for name in (
+            "texture_footprint_px",
+            "joint_pose_sigma_deg",
+            "joint_pose_sigma_m",
+            "init_start_weight",
+        ):
+            if not getattr(self, name) >= 0:
+                raise ExpressionError(f"{name}: expected >= 0, got {getattr(self, name)}")
+        for name in ("max_vertices", "init_outer_iterations"):
+            if not getattr(self, name) >= 1:
+                raise ExpressionError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if self.init_starts < 0:
+            raise ExpressionError(f"init_starts: expected >= 0, got {self.init_starts}")
+        if not self.init_distance_m > 0:
+            raise ExpressionError(f"init_distance_m: expected > 0, got {self.init_distance_m}")
+        if self.texture_regions_only and not self.texture_region_gain > 1:
+            raise ExpressionError(
+                f"texture_region_gain: expected > 1 with texture_regions_only (the rows are the "
+                f"vertices with a gain above 1), got {self.texture_region_gain}"
+            )
 
 
 class WindowPriorLike(Protocol):
@@ -188,8 +209,9 @@ class ExpressionModel:
 
     index: (N,) vertex indices into the rig; neutral (N, 3); deltas (m, N, 3) (model frame)
     deltas_cnk: (3, N, m) the same deltas laid out for building Jacobian rows
-    neutral_normals: (N, 3) unit normals of the neutral: used only to reject correspondences
-        and hidden vertices, where the change of normals with expression does not matter
+    neutral_normals: (N, 3) unit normals of the neutral: to reject correspondences and hidden
+        vertices, and as the shading's normals (a lid or the jaw turns its normals by some tens
+        of degrees: a fraction of a per-frame shading the fit spreads over the whole face)
     texture_gain: (N,) texture-term weight per vertex (higher around mouth and eyes)
     texture_rows: (Nt,) positions in the subsample that carry texture rows, or None for all;
         texture_deltas_cnk (3, Nt, m) their deltas
@@ -472,7 +494,7 @@ def _texture_parts(
     jmodel = jcam @ R  # R^T j: d I / d X_model
     A = model.rows(jmodel, texture=True)
     resid = I - texture
-    b = (A @ x.unsqueeze(-1)).squeeze(-1) - resid
+    b = (A * x.unsqueeze(1)).sum(-1) - resid  # elementwise: the same per sample batched or not
     ok = inside & texture_valid & visible
     huber = options.texture_huber
     robust = (huber / resid.abs().clamp_min(1e-12)).clamp(max=1.0)
@@ -546,7 +568,12 @@ def _shade(
     a = _interpolate_levels(model.albedo.to(I.dtype), model.albedo_sigma.to(I.dtype), sigma)
     basis = _shading_basis(view) * a.unsqueeze(-1)
     c = _shading_fit(basis, I, visible, opt.texture_huber)
-    return (basis @ c.unsqueeze(-1)).squeeze(-1), visible
+    # a sample with too few vertices on the data has no shading estimate: no target
+    valid = visible & (visible.sum(-1, keepdim=True) >= _MIN_SHADING_VERTICES)
+    return (basis * c.unsqueeze(1)).sum(-1), valid
+
+
+_MIN_SHADING_VERTICES = 50  # visible vertices a shading fit (4 unknowns) needs to be trusted
 
 
 def _shading_basis(view: View) -> Tensor:
@@ -557,14 +584,17 @@ def _shading_basis(view: View) -> Tensor:
 def _shading_fit(basis: Tensor, I: Tensor, visible: Tensor, huber: float, rounds: int = 2) -> Tensor:
     """(B, 4) coefficients c of ``I ~= basis @ c`` over the visible rows: least squares, then
     reweighted (Huber at twice ``huber``) so that what the model misplaces does not bend it."""
-    w = visible.to(I.dtype)
-    for _ in range(rounds):
-        Aw = basis * w.unsqueeze(-1)
-        H = Aw.mT @ basis + 1e-6 * torch.eye(basis.shape[-1], dtype=I.dtype)
-        c = torch.linalg.solve(H, (Aw.mT @ I.unsqueeze(-1))).squeeze(-1)
-        r = (basis @ c.unsqueeze(-1)).squeeze(-1) - I
-        w = visible.to(I.dtype) * (2 * huber / r.abs().clamp_min(1e-12)).clamp(max=1.0)
-    return c
+    cs = []
+    for i in range(basis.shape[0]):  # per sample: the same kernels batched or not
+        A, y, w = basis[i], I[i], visible[i].to(I.dtype)
+        for _ in range(rounds):
+            Aw = A * w.unsqueeze(-1)
+            H = Aw.mT @ A + 1e-6 * torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
+            c = torch.linalg.solve(H, Aw.mT @ y)
+            r = (A * c).sum(-1) - y
+            w = visible[i].to(I.dtype) * (2 * huber / r.abs().clamp_min(1e-12)).clamp(max=1.0)
+        cs.append(c)
+    return torch.stack(cs)
 
 
 def _interpolate_levels(levels: Tensor, at: Tensor, sigma: Tensor) -> Tensor:
@@ -667,6 +697,11 @@ def fit_expression(
     face's centroid per round (``pose_columns``); the refined pose is ``result.cam_from_head``.
     """
     opt = options or ExpressionOptions()
+    if isinstance(texture, str):
+        if texture != "rig":
+            raise ExpressionError(f"texture: expected 'rig', a (T, valid) pair or None, got {texture!r}")
+        if opt.use_texture and model.albedo is None:
+            raise ExpressionError("texture='rig': the rig has no texture (uvs and texture) to aim at")
     x0 = x0.clamp(0.0, 1.0)
     if not (initial and opt.init_starts > 0):
         return _fit_rounds(model, images, pose, x0, opt, texture, prior, history, initial, joint)
@@ -799,11 +834,13 @@ def _fit_rounds(
                 seen, on_surface = _visibility(view, images, opt)
                 visible = seen if opt.texture_free_space else on_surface
                 if isinstance(texture, str):
-                    texture = _shade(model, view, on_surface, images, opt)
-            assert not isinstance(texture, str)
-            *tex_rows, jcam = _texture_parts(
-                model, pose, x, texture[0], texture[1], visible, images, opt, view
-            )
+                    # the shading is fitted where the model sits on the data; the rig's albedo
+                    # is known everywhere, so the rows are gated by ``visible`` alone
+                    T, fitted = _shade(model, view, on_surface, images, opt)
+                    target = (T, fitted.any(-1, keepdim=True).expand_as(T))
+            if not isinstance(texture, str):
+                target = texture
+            *tex_rows, jcam = _texture_parts(model, pose, x, target[0], target[1], visible, images, opt, view)
             tex = (tex_rows[0], tex_rows[1], tex_rows[2])
             data.append(tex)
             dirs.append(jcam)
@@ -891,5 +928,5 @@ def _rms(system: tuple[Tensor, Tensor, Tensor], x: Tensor) -> tuple[Tensor, Tens
     """RMS of the unweighted residuals over accepted rows, and the fraction of rows accepted."""
     A, b, w = system
     ok = w > 0
-    r = ((A @ x.unsqueeze(-1)).squeeze(-1) - b) * ok
+    r = ((A * x.unsqueeze(1)).sum(-1) - b) * ok
     return ((r * r).sum(-1) / ok.sum(-1).clamp_min(1)).sqrt(), ok.float().mean(-1)

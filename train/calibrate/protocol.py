@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -83,8 +83,9 @@ class ProtocolExpression:
     hold_s: float = 3.0
 
     def __post_init__(self) -> None:
-        _text(self.name, "name")
-        _text(self.instruction, "instruction")
+        # text stripped, as a person writes YAML (``instruction: |`` ends in a newline)
+        object.__setattr__(self, "name", _text(self.name, "name").strip())
+        object.__setattr__(self, "instruction", _text(self.instruction, "instruction").strip())
         for k, v in self.weights.items():
             _number(v, f"weights.{k}", 0.0, 1.0)
         _number(self.hold_s, "hold_s", 0.0, 600.0, lo_open=True)
@@ -181,6 +182,13 @@ class _ProtocolFile:
 
 def protocol_from_dict(data: Any, source: str = "protocol") -> Protocol:
     """A ``Protocol`` from plain data (the YAML's structure), every key and value checked."""
+    if isinstance(data, Mapping) and isinstance(data.get("expressions"), list):
+        # an empty ``weights:`` (YAML null) means no weights
+        raw = [
+            {**e, "weights": {}} if isinstance(e, Mapping) and "weights" in e and e["weights"] is None else e
+            for e in data["expressions"]
+        ]
+        data = {**data, "expressions": raw}
     d: _ProtocolFile = fill(_ProtocolFile, data, source=source, error=ProtocolError)
     known = set(ARKIT52)
     seen: set[str] = set()

@@ -146,22 +146,21 @@ def test_sobel_gradient_is_the_image_derivative() -> None:
 
 @pytest.mark.parametrize("target", ["none", "neutral frame", "rig texture"])
 def test_warm_started_fit_recovers_the_rendered_expression(rig, frames, target: str) -> None:
-    """From a perturbed start: without texture, with the texture seen in a frame of the neutral
-    (model-based flow from it; the vertices the depth sees through kept out, since a target
-    taken in another frame is wrong there), and with the rig's own shaded texture."""
+    """From a perturbed start (every shape off by up to 0.1): without texture, with the texture
+    seen in a frame of the neutral (model-based flow from it), and with the rig's own shaded
+    texture. Rows where the depth sees through the model are left out (``texture_free_space``
+    is for tracking, where the start is the last frame's solution, not a start this far off)."""
     pose, neutral, posed = frames
-    opt = ExpressionOptions(
-        use_texture=target != "none", outer_iterations=3, texture_free_space=target == "rig texture"
-    )
+    opt = ExpressionOptions(use_texture=target != "none", outer_iterations=3, texture_free_space=False)
     model = ExpressionModel.from_rig(rig, opt)
     texture = capture_texture(model, pose, torch.zeros(1, rig.num_shapes), images_of(neutral))
     truth = true_weights(rig)[None]
     start = (truth + 0.1 * torch.rand(1, rig.num_shapes, generator=torch.Generator().manual_seed(1))).clamp(
         0, 1
     )
-    if target == "rig texture":
-        texture = shaded_albedo(model, pose, start, images_of(posed), opt)
-    res = fit_expression(model, images_of(posed), pose, start, opt, texture=texture)
+    res = fit_expression(
+        model, images_of(posed), pose, start, opt, texture="rig" if target == "rig texture" else texture
+    )
     err = (rig.evaluate(res.weights[0]) - rig.evaluate(truth[0])).norm(dim=-1)
     start_err = (rig.evaluate(start[0]) - rig.evaluate(truth[0])).norm(dim=-1)
     assert float(err.median()) < 2e-4
@@ -170,9 +169,10 @@ def test_warm_started_fit_recovers_the_rendered_expression(rig, frames, target: 
     assert ((res.weights >= 0) & (res.weights <= 1)).all()
 
 
-def test_batched_fit_equals_per_sample(rig, frames) -> None:
+@pytest.mark.parametrize("texture, joint", [(None, False), ("rig", False), ("rig", True)])
+def test_batched_fit_equals_per_sample(rig, frames, texture, joint: bool) -> None:
     pose, _, posed = frames
-    opt = ExpressionOptions(use_texture=False, max_vertices=1500)
+    opt = ExpressionOptions(use_texture=texture is not None, max_vertices=1500)
     model = ExpressionModel.from_rig(rig, opt)
     img = images_of(posed)
     imgs = FrameImages(
@@ -183,11 +183,10 @@ def test_batched_fit_equals_per_sample(rig, frames) -> None:
     )
     poses = Rigid(pose.rotation.expand(2, 3, 3), pose.translation.expand(2, 3))
     x0 = torch.stack((torch.zeros(rig.num_shapes), true_weights(rig) * 0.5))
-    both = fit_expression(model, imgs, poses, x0, opt)
+    both = fit_expression(model, imgs, poses, x0, opt, texture=texture, joint=joint)
     for i in range(2):
-        one = fit_expression(model, img, pose, x0[i : i + 1], opt)
-        # float32: the (P, P) normal-form products round differently batched (<= 2e-5 seen)
-        torch.testing.assert_close(both.weights[i], one.weights[0], rtol=1e-4, atol=5e-5)
+        one = fit_expression(model, img, pose, x0[i : i + 1], opt, texture=texture, joint=joint)
+        assert torch.equal(both.weights[i], one.weights[0])
 
 
 def test_options_are_checked() -> None:
@@ -406,3 +405,22 @@ def test_free_space_visibility(rig, frames, depth_m: float, strict: bool, free: 
     assert bool(_visible(model, pose, x, wall, opt)[on_face].any()) == strict
     assert bool(_visible(model, pose, x, wall, opt, free_space=True)[on_face].all()) == free
     assert bool(_visible(model, pose, x, wall, opt, free_space=True)[on_face].any()) == free
+
+
+def test_rig_target_is_fitted_at_the_start_and_gated_by_visibility_only(rig, frames) -> None:
+    """``texture="rig"`` = the target ``shaded_albedo`` gives at the start, valid wherever the
+    texture rows see the vertex (free space included): the albedo is known everywhere."""
+    pose, _, posed = frames
+    opt = ExpressionOptions(outer_iterations=2, max_vertices=1500)
+    model = ExpressionModel.from_rig(rig, opt)
+    images = images_of(posed)
+    start = true_weights(rig)[None] * 0.5
+    T, _ = shaded_albedo(model, pose, start, images, opt)
+    given = fit_expression(model, images, pose, start, opt, texture=(T, torch.ones_like(T, dtype=torch.bool)))
+    fitted = fit_expression(model, images, pose, start, opt, texture="rig")
+    assert torch.equal(given.weights, fitted.weights)
+    with pytest.raises(ExpressionError, match="expected 'rig'"):
+        fit_expression(model, images, pose, start, opt, texture="previous")  # type: ignore[arg-type]
+    bare = ExpressionModel.from_rig(replace(rig, texture=None), opt)
+    with pytest.raises(ExpressionError, match="no texture"):
+        fit_expression(bare, images, pose, start, opt, texture="rig")
