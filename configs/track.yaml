@@ -11,10 +11,10 @@ rigid:
     mouth: 0.05             # the `mouth` region (moves with expression)
     eyes: 0.1               # `eye_left`, `eye_right`
   icp:                      # projective point-to-plane ICP while tracking (from the previous pose)
-    max_iterations: 3
+    max_iterations: 2          # the joint pose refinement follows: 3 measured no more accurate, 1.6 ms slower
     initial_distance_m: 0.02   # pair distance gate of the first iteration ...
     max_distance_m: 0.008      # ... shrinking by gate_decay per iteration down to this
-    gate_decay: 0.6
+    gate_decay: 0.4            # (the final gate by the 2nd iteration: convergence is judged there)
     edge_m: 0.02               # depth-edge threshold at 1 m (scaled by depth)
     stencil_px: 2              # neighbour offset for data normals and the edge test
     max_normal_angle_deg: 60.0 # model vs data normal

@@ -68,7 +68,7 @@ class RigidConfig:
     max_points: int = 1500
     icp: IcpOptions = field(
         default_factory=lambda: IcpOptions(
-            max_iterations=3, converge_rotation_rad=1e-3, converge_translation_m=2e-4
+            max_iterations=2, gate_decay=0.4, converge_rotation_rad=1e-3, converge_translation_m=2e-4
         )
     )
     init_icp: IcpOptions = field(default_factory=_init_icp)

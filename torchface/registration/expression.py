@@ -293,7 +293,7 @@ def _albedo_fields(rig: Rig, index: Tensor) -> dict[str, Any]:
     vertices ``index``: {} when the rig has no texture."""
     if rig.texture is None or rig.uvs is None:
         return {}
-    tex = (rig.texture.float() @ torch.tensor(_LUMA) / 255.0)[None, None]  # (1, 1, Ht, Wt)
+    tex = (rig.texture.float() @ torch.tensor(_LUMA, device=rig.texture.device) / 255.0)[None, None]
     Ht, Wt = tex.shape[-2:]
     uv = rig.uvs[index].float()
     # UV origin bottom-left: row 0 of the image is v = 1
@@ -604,7 +604,7 @@ def _interpolate_levels(levels: Tensor, at: Tensor, sigma: Tensor) -> Tensor:
     hi = torch.searchsorted(at, s.contiguous()).clamp(1, len(at) - 1)
     lo = hi - 1
     f = (s - at[lo]) / (at[hi] - at[lo])
-    n = torch.arange(levels.shape[1])
+    n = torch.arange(levels.shape[1], device=levels.device)
     return (1 - f) * levels[lo, n] + f * levels[hi, n]
 
 
