@@ -66,6 +66,7 @@ from torchface.registration.expression import (  # noqa: E402
     ExpressionResult,
     FrameImages,
     capture_texture,
+    face_box,
     fit_expression,
 )
 from torchface.sensors.frame import Frame  # noqa: E402
@@ -136,21 +137,6 @@ def load_recording(seq: Path, rig: Rig) -> Recording:
     order = [names.index(n) for n in rig.names]
     P = torch.from_numpy(poses).float()
     return Recording(frames, Rigid(P[:, :3, :3], P[:, :3, 3]), torch.from_numpy(w[:, order]).float())
-
-
-def face_box(
-    model: ExpressionModel, pose: Rigid, x: Tensor, K: Tensor, margin_px: int = 12
-) -> tuple[int, int, int, int]:
-    """The projected bounding box of the face at pose (1,) and weights x (1, m), as the tracker's."""
-    X = model.vertices(x)[0] @ pose.rotation[0].mT + pose.translation[0]
-    u = K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]
-    v = K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]
-    return (
-        int(u.min()) - margin_px,
-        int(v.min()) - margin_px,
-        int(u.max()) + margin_px + 1,
-        int(v.max()) + margin_px + 1,
-    )
 
 
 def prepare(model: ExpressionModel, rec: Recording, t: int, opt: ExpressionOptions) -> FrameImages:

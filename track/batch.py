@@ -31,13 +31,10 @@ from pathlib import Path
 
 import torch
 
-from torchface.errors import TorchfaceError
-from torchface.models import open_rig
-from torchface.priors.prior_file import load_prior
 from torchface.sensors.sources import open_source
 from track.config import TrackConfig
 from track.outputs import Outputs, ResultWriter
-from track.tracker import FrameResult, Tracker
+from track.tracker import FrameResult, open_tracker
 
 log = logging.getLogger(__name__)
 
@@ -72,13 +69,8 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
     """Track every frame of ``cfg.source``; write the artifacts of the module docstring
     (through ``track.outputs.ResultWriter``, which ``live`` uses too)."""
     t0 = time.perf_counter()
-    rig = open_rig(cfg.rig)
-    prior = None
-    if cfg.prior is not None:
-        if not Path(cfg.prior).is_file():
-            raise TorchfaceError(f"{cfg.prior}: no such prior file")
-        prior = load_prior(cfg.prior, rig_names=rig.names).window_prior(torch.float64)
-    tracker = Tracker(rig, cfg.track, prior=prior)
+    tracker = open_tracker(cfg.rig, cfg.prior, cfg.track)
+    rig = tracker.rig
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     src = open_source(cfg.source)

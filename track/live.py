@@ -289,20 +289,13 @@ def run(
     """
     import torch
 
-    from torchface.models import open_rig
-    from torchface.priors.prior_file import load_prior
     from track.outputs import ResultWriter
-    from track.tracker import Tracker
+    from track.tracker import open_tracker
 
     t_wall0 = time.perf_counter()
     stop = stop or threading.Event()
-    rig = open_rig(cfg.rig)
-    prior = None
-    if cfg.prior is not None:
-        if not Path(cfg.prior).is_file():
-            raise TorchfaceError(f"{cfg.prior}: no such prior file")
-        prior = load_prior(cfg.prior, rig_names=rig.names).window_prior(torch.float64)
-    tracker = Tracker(rig, cfg.track, prior=prior)
+    tracker = open_tracker(cfg.rig, cfg.prior, cfg.track)
+    rig = tracker.rig
     all_sinks: list[Sink] = []
     writer = None
     recorder = None

@@ -40,6 +40,7 @@ from torchface.registration.expression import (
     ExpressionResult,
     FrameImages,
     capture_texture,
+    face_box,
     fit_expression,
 )
 from torchface.registration.filter import PoseFilter, rotation_angle_deg
@@ -341,19 +342,11 @@ class Tracker:
         self.set_expression(x)
         return x
 
-    def _face_box(self, pose: Rigid, K: Tensor, margin_px: int = 12) -> tuple[int, int, int, int]:
+    def _face_box(self, pose: Rigid, K: Tensor) -> tuple[int, int, int, int]:
         """(u0, v0, u1, v1): the projected bounding box of the face at ``pose``, with a margin."""
         assert self._model is not None
         # the current expression (an open jaw reaches well below the neutral's chin)
-        X = self._model.vertices(self._weights[None])[0] @ pose.rotation[0].mT + pose.translation[0]
-        u = K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]
-        v = K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]
-        return (
-            int(u.min()) - margin_px,
-            int(v.min()) - margin_px,
-            int(u.max()) + margin_px + 1,
-            int(v.max()) + margin_px + 1,
-        )
+        return face_box(self._model, pose, self._weights[None], K)
 
     def _fit_stats(self) -> dict[str, float]:
         res = self._last_fit
@@ -382,3 +375,16 @@ class Tracker:
             self._normals_at = self._points
         else:
             self._points = pts
+
+
+def open_tracker(rig_spec: str, prior_path: str | None, config: TrackConfig) -> Tracker:
+    """A ``Tracker`` of the rig ``rig_spec`` (a rig file or ``default``) with the animation
+    prior file ``prior_path`` (None: no prior); errors name the file."""
+    from torchface.models import open_rig
+    from torchface.priors.prior_file import load_prior
+
+    rig = open_rig(rig_spec)
+    prior = None
+    if prior_path is not None:
+        prior = load_prior(prior_path, rig_names=rig.names).window_prior(torch.float64)
+    return Tracker(rig, config, prior=prior)

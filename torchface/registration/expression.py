@@ -328,6 +328,22 @@ def _albedo_fields(rig: Rig, index: Tensor) -> dict[str, Any]:
     }
 
 
+def face_box(
+    model: ExpressionModel, pose: Rigid, x: Tensor, K: Tensor, margin_px: int = 12
+) -> tuple[int, int, int, int]:
+    """(u0, v0, u1, v1): the projected bounding box of the subsample at ``pose`` (1,) and
+    weights x (1, m), with a margin (the ``roi`` of ``FrameImages.prepare``)."""
+    X = model.vertices(x)[0] @ pose.rotation[0].mT + pose.translation[0]
+    u = K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]
+    v = K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]
+    return (
+        int(u.min()) - margin_px,
+        int(v.min()) - margin_px,
+        int(u.max()) + margin_px + 1,
+        int(v.max()) + margin_px + 1,
+    )
+
+
 def _sample(img: Tensor, u: Tensor, v: Tensor) -> Tensor:
     """Bilinear samples of img (B, C, H, W) at pixel coordinates u, v (B, N): (B, C, N)."""
     H, W = img.shape[-2:]
