@@ -122,6 +122,8 @@ class Tracker:
         self.rig = rig.to(dtype=torch.float32)
         self.config = config or TrackConfig()
         self.prior = prior  # a WindowPrior (torchface.priors.runtime) or None
+        # the prior for a history of k = 0..n previous solutions (index k)
+        self._priors = [] if prior is None else [prior.shorter(k) for k in range(prior.n + 1)]
         w = self.rig.zeros()
         for name, value in self.config.expression.weights.items():
             w[self.rig.index(name)] = float(value)
@@ -309,11 +311,12 @@ class Tracker:
         images = FrameImages.prepare(depth, color, K, roi=self._face_box(pose, K))
         x0 = self._weights[None]
         prior, history = None, None
-        n = self.prior.n if self.prior is not None else 0
-        if self.prior is not None and opt.use_prior and len(self._history) >= n:
-            prior = self.prior
-            # n = 0 (a per-frame prior): an empty history
-            history = torch.stack(self._history[-n:])[None] if n else x0.new_zeros(1, 0, x0.shape[-1])
+        if self._priors and opt.use_prior:
+            # a track's first frames have fewer than n previous solutions: the prior's exact
+            # marginal over the frames there are (the first frame: the prior of x alone)
+            k = min(len(self._history), len(self._priors) - 1)
+            prior = self._priors[k]
+            history = torch.stack(self._history[-k:])[None] if k else x0.new_zeros(1, 0, x0.shape[-1])
         res = fit_expression(
             self._model,
             images,

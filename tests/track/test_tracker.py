@@ -125,6 +125,30 @@ def test_a_prior_without_history_runs(sequence: tuple[list, list]) -> None:
     assert all(r.weights is not None for r in results)
 
 
+def test_the_first_frame_of_a_track_has_the_prior(sequence: tuple[list, list]) -> None:
+    """With fewer than n previous solutions the fit uses the prior's marginal over the frames
+    there are: a sharp prior at 0.5 holds the very first frame there, not only later ones."""
+    import torch
+
+    from torchface.priors.mppca import MPPCAParams
+    from torchface.priors.runtime import WindowPrior
+
+    rig = make_face_rig()
+    m, n = rig.num_shapes, 2
+    params = MPPCAParams(
+        pi=torch.ones(1, dtype=torch.float64),
+        mu=torch.full((1, (n + 1) * m), 0.5, dtype=torch.float64),
+        W=torch.eye((n + 1) * m, 1, dtype=torch.float64)[None] * 1e-3,
+        sigma2=torch.full((1,), 1e-6, dtype=torch.float64),
+    )
+    prior = WindowPrior(params, n=n, names=rig.names, fps=30.0)
+    first = Tracker(rig, load_config(None), prior=prior).process(sequence[1][0])
+    free = Tracker(rig, load_config(None)).process(sequence[1][0])
+    assert first.status == "init" and first.weights is not None and free.weights is not None
+    torch.testing.assert_close(first.weights, torch.full((m,), 0.5), atol=0.02, rtol=0)
+    assert float((free.weights - 0.5).abs().max()) > 0.2  # the data alone is elsewhere
+
+
 def _expression_frames(rig, n: int) -> tuple[list, list]:
     """n noise-free frames of ``rig`` turning while it blinks and opens the jaw: (frames, weights)."""
     from tests._faces import small_intrinsics

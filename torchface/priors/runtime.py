@@ -104,6 +104,16 @@ class WindowPrior(nn.Module):
     def D(self) -> int:
         return int(self.mu.shape[1])
 
+    def shorter(self, k: int) -> WindowPrior:
+        """The exact marginal over the last k+1 frames (0 <= k <= n): the prior of a frame with
+        only k previous solutions, such as the first frames of a track (k = 0: x alone)."""
+        if not 0 <= k <= self.n:
+            raise ShapeError(f"prior: a window of k = {k} previous frames is not in [0, {self.n}]")
+        if k == self.n:
+            return self
+        dims = torch.arange((self.n - k) * self.m, (self.n + 1) * self.m)
+        return WindowPrior(self.params.marginal(dims), k, self.names, self.fps, dtype=self.mu.dtype)
+
     def stack(self, x: Tensor, history: Tensor) -> Tensor:
         """x: (B, m), history: (B, n, m) oldest first -> y: (B, D) window, current last."""
         check_shape("x", x, (None, self.m))

@@ -119,3 +119,32 @@ def test_sample_is_bounded_and_shaped() -> None:
     prior = make_prior(2)
     out = prior.sample(20, torch.full((2, M), 0.5, dtype=F64), torch.Generator().manual_seed(0))
     assert out.shape == (20, M) and out.min() >= 0 and out.max() <= 1
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_shorter_window_is_the_dense_marginal(k) -> None:
+    """A track's first frames: the prior over the last k+1 frames is the mixture's exact marginal
+    (checked against the dense covariances' marginal Gaussians)."""
+    prior = make_prior(3, seed=k)
+    short = prior.shorter(k)
+    assert (short.n, short.m, short.D) == (k, M, (k + 1) * M)
+    x, h = inputs(prior, 6)
+    hk = h[:, prior.n - k :]  # the k newest previous frames
+    y = torch.cat([hk.reshape(6, -1), x], dim=-1)
+    keep = slice((prior.n - k) * M, None)
+    C = dense_covariances(prior.params)[:, keep, keep]
+    ref = -torch.logsumexp(
+        torch.stack(
+            [
+                torch.distributions.MultivariateNormal(prior.params.mu[j, keep], C[j]).log_prob(y)
+                + prior.params.pi[j].log()
+                for j in range(prior.K)
+            ],
+            dim=-1,
+        ),
+        dim=-1,
+    )
+    torch.testing.assert_close(short.neg_log_prior(x, hk), ref, rtol=1e-10, atol=1e-10)
+    assert prior.shorter(3) is prior
+    with pytest.raises(ShapeError, match="k = 4"):
+        prior.shorter(4)
