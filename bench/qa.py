@@ -18,9 +18,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._common import report  # noqa: E402
-from tests.track.test_qa import ground_truth_result  # noqa: E402
 from torchface.models import open_rig  # noqa: E402
 from torchface.synth.sequence import SynthConfig, synthesize  # noqa: E402
+from track.evaluate import write_truth_result  # noqa: E402
 from track.qa import STAGES, QAConfig, run  # noqa: E402
 
 
@@ -39,7 +39,7 @@ def main() -> None:
             synthesize(open_rig("default"), take, SynthConfig(frames=args.frames, overwrite=True))
         gt = root / "gt"
         if not gt.is_dir():
-            ground_truth_result(take, gt, lost={args.frames // 2})
+            write_truth_result(take, gt, lost={args.frames // 2})
         rows = []
         for name, extra in (("overlay", {}), ("overlay+wireframe", {"wireframe": True})):
             cfg = QAConfig(source=f"tum:{take}", result=gt, rig="default", out=root / f"qa-{name}.mp4",

@@ -14,13 +14,15 @@ the ground truth written beside a synthetic sequence:
 
 Frames are matched by timestamp; a frame the tracker lost counts in ``lost`` and nowhere else.
 ``evaluate_many`` pools the figures over several takes (e.g. segments spread over a long
-performance).
+performance). ``write_truth_result`` writes a take's ground truth as a result folder (what a
+perfect tracker would write: for checking the QA and export paths against the truth).
 """
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,11 +31,11 @@ import numpy as np
 import torch
 
 from torchface.errors import TorchfaceError
-from torchface.io.livelink import read_livelink_csv
-from torchface.io.table import read_weights_table
+from torchface.io.livelink import read_livelink_csv, write_livelink_csv
+from torchface.io.table import read_weights_table, write_weights_table
 from torchface.models.names import ARKIT52
 from torchface.models.rig import Rig
-from torchface.sensors.tum import read_tum_trajectory
+from torchface.sensors.tum import read_tum_trajectory, write_tum_trajectory
 from track.result import match_times
 
 KEY_SHAPES = ("jawOpen", "eyeBlinkLeft", "eyeBlinkRight", "mouthSmileLeft", "mouthSmileRight", "browInnerUp")
@@ -167,3 +169,34 @@ def evaluate_many(
         "key_correlation": {k: corr[k] for k in KEY_SHAPES},
         "jitter_mm_per_frame2": jitter,
     }
+
+
+def write_truth_result(take: Path, out: Path, lost: Collection[int] = ()) -> Path:
+    """A result folder (``poses.txt``, ``weights.csv``, ``weights_rig.csv``,
+    ``diagnostics.json``, as ``torchface-track batch`` writes them) holding the synthetic take's
+    ground truth (frames matched by row); frames in ``lost`` are written as lost (no pose).
+    ``out`` must not exist yet."""
+    t, P = read_tum_trajectory(take / "groundtruth.txt")
+    tw, W, names = read_weights_table(take / "weights_gt_rig.csv")
+    arkit = read_livelink_csv(take / "weights_gt.csv").weights
+    if not len(t) == len(tw) == len(arkit):
+        raise TorchfaceError(f"{take}: the ground-truth files have different frame counts")
+    keep = np.array([i not in lost for i in range(len(t))], dtype=bool)
+    out.mkdir(parents=True)
+    write_tum_trajectory(out / "poses.txt", t[keep], P[keep])
+    write_weights_table(out / "weights_rig.csv", tw[keep], W[keep], names)
+    write_livelink_csv(out / "weights.csv", tw[keep], arkit[keep])
+    per_frame: list[dict[str, Any]] = [
+        {"index": i, "timestamp": round(float(ti), 6), "status": "lost" if i in lost else "tracking",
+         "rmse_m": None if i in lost else 0.0, "reason": "ground truth: marked lost" if i in lost else "",
+         "timings_ms": {}}
+        for i, ti in enumerate(t)
+    ]  # fmt: skip
+    diag = {
+        "format": "torchface-track-diagnostics",
+        "version": 1,
+        "source": str(take),
+        "per_frame": per_frame,
+    }
+    (out / "diagnostics.json").write_text(json.dumps(diag))
+    return out

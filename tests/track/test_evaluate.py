@@ -79,3 +79,22 @@ def test_evaluate_many_pools_the_takes(tmp_path: Path) -> None:
     assert pooled and min(pooled) > 0.9
     with pytest.raises(ValueError, match="no takes"):
         evaluate_many([], rig)
+
+
+def test_the_truth_as_a_result_evaluates_to_no_error(tmp_path: Path) -> None:
+    """``write_truth_result`` of a synthetic take: a result folder the evaluation (and QA) read
+    like a tracker's, with zero error, and the frames named lost reported lost."""
+    from torchface.synth.sequence import SynthConfig, synthesize
+    from track.evaluate import write_truth_result
+
+    rig = make_face_rig()
+    from tests._faces import small_intrinsics
+
+    synthesize(rig, tmp_path / "take", SynthConfig(frames=6, intrinsics=small_intrinsics(), seed=1))
+    out = write_truth_result(tmp_path / "take", tmp_path / "truth", lost={2})
+    ev = evaluate(out, tmp_path / "take", rig)
+    assert ev["frames"] == 6 and ev["tracked"] == 5 and ev["lost"] == 1
+    assert ev["vertex_mm"]["median"] == pytest.approx(0.0, abs=1e-3)
+    assert ev["rotation_deg"]["median"] == pytest.approx(0.0, abs=1e-3)
+    assert ev["translation_mm"]["median"] == pytest.approx(0.0, abs=1e-3)
+    assert ev["arkit_mae"] == pytest.approx(0.0, abs=1e-5)

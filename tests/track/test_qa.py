@@ -3,7 +3,6 @@ frame at the take's size and rate, lost and unreadable frames are marked, not dr
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -22,38 +21,14 @@ except ImportError as e:
 from tests.torchface.render.test_overlay import iou, rasterise  # noqa: E402
 from torchface.io.table import read_weights_table, write_weights_table  # noqa: E402
 from torchface.models import open_rig  # noqa: E402
-from torchface.sensors.tum import read_tum_trajectory, write_tum_trajectory  # noqa: E402
+from torchface.sensors.tum import read_tum_trajectory  # noqa: E402
+from track.evaluate import write_truth_result  # noqa: E402
 from track.qa import FrameComposer, QAConfig, QAError, run  # noqa: E402
 from track.result import load_result  # noqa: E402
 
 FRAMES = 8
 LOST = 3  # a frame the "tracker" lost
 BROKEN = 5  # a frame whose colour file is corrupt on disk
-
-
-def ground_truth_result(take: Path, out: Path, lost: set[int]) -> Path:
-    """A tracking result folder holding the take's ground truth (frames in ``lost`` without a
-    pose), in the files ``torchface-track batch`` writes."""
-    t, P = read_tum_trajectory(take / "groundtruth.txt")
-    tw, W, names = read_weights_table(take / "weights_gt_rig.csv")
-    keep = np.array([i not in lost for i in range(len(t))])
-    out.mkdir(parents=True)
-    write_tum_trajectory(out / "poses.txt", t[keep], P[keep])
-    write_weights_table(out / "weights_rig.csv", tw[keep], W[keep], names)
-    per_frame = [
-        {"index": i, "timestamp": round(float(ti), 6), "status": "lost" if i in lost else "tracking",
-         "rmse_m": None if i in lost else 0.001, "reason": "test: no face found" if i in lost else "",
-         "timings_ms": {"total": 40.0}}
-        for i, ti in enumerate(t)
-    ]  # fmt: skip
-    diag = {
-        "format": "torchface-track-diagnostics",
-        "version": 1,
-        "source": str(take),
-        "per_frame": per_frame,
-    }
-    (out / "diagnostics.json").write_text(json.dumps(diag))
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +40,7 @@ def take(tmp_path_factory: pytest.TempPathFactory) -> Path:
     rig = open_rig("default")
     cfg = SynthConfig(frames=FRAMES, intrinsics=Intrinsics.kinect_v1().scaled(0.5), seed=3, yaw_deg=30.0)
     synthesize(rig, root / "take", cfg)
-    ground_truth_result(root / "take", root / "gt", lost={LOST})
+    write_truth_result(root / "take", root / "gt", lost={LOST})
     return root
 
 
