@@ -3,12 +3,14 @@
 For the default rig and the ICT rig (from ../shared/data when present), rendered with the exact
 rig the tracker uses at 640x480 with Kinect v1 noise and a wall at 1.6 m:
 - ``motion``: head_trajectory with |yaw| <= 25, |pitch| <= 15, |roll| <= 5 degrees, +-3 cm, at
-  0.75 m: median / p95 rotation and translation error of the filtered pose, lost frames after
+  0.75 m: median / p95 rotation and translation error of the filtered pose, its jitter (mean
+  norm of the second difference, deg / mm; the truth's own in the JSON), lost frames after
   the first lock, the rigid stage's time per frame (median, p95) on one thread;
+  ``motion-nofilter``: the same frames with ``filter.window=1`` (the filter's input);
 - ``static``: a still head, independent noise per frame: frame-to-frame jitter with and without
   the filter (reduction, floor 50 %);
 - ``fast-turn``: a 50-degree yaw turn in 0.5 s: lag of the filtered pose behind the raw one,
-  in frames (floor 1);
+  in frames, negative when it leads (an overshoot; floor |lag| <= 1);
 - ``recovery``: 20 empty frames (the wall only) in the middle: frames reported lost, frames until
   the pose is back after the face returns (floor 5);
 - ``kd-ref``: projective ICP vs the k-d-tree reference on the same frames and start poses.
@@ -117,6 +119,28 @@ def jitter(results: list[FrameResult], raw: bool) -> tuple[float, float]:
     return float(np.mean(dr)), float(np.mean(dt))
 
 
+def second_difference(
+    results: list[FrameResult], R: np.ndarray | None = None, t: np.ndarray | None = None
+) -> tuple[float, float]:
+    """Mean norm of the second difference of the filtered poses (or of R, t when given), over
+    runs of consecutive tracked frames: rotation (deg, of the frame-to-frame rotation vectors)
+    and translation (mm)."""
+    from scipy.spatial.transform import Rotation
+
+    if R is None or t is None:
+        tracked = [r for r in results if r.cam_from_head is not None]
+        idx = np.array([r.index for r in tracked])
+        R = np.stack([r.cam_from_head.rotation.numpy() for r in tracked])  # type: ignore[union-attr]
+        t = np.stack([r.cam_from_head.translation.numpy() for r in tracked])  # type: ignore[union-attr]
+    else:
+        idx = np.arange(len(R))
+    ok = (idx[2:] - idx[:-2]) == 2
+    rv = np.degrees((Rotation.from_matrix(R[1:]) * Rotation.from_matrix(R[:-1]).inv()).as_rotvec())
+    dr = np.linalg.norm(rv[1:] - rv[:-1], axis=1)[ok]
+    dt = np.linalg.norm(t[2:] - 2 * t[1:-1] + t[:-2], axis=1)[ok] * 1e3
+    return float(dr.mean()), float(dt.mean())
+
+
 def yaw_deg(R: np.ndarray) -> float:
     """Yaw of a cam_from_head rotation (the head's own y axis), as trajectory.py defines it."""
     Rh = np.diag([1.0, -1.0, -1.0]) @ R
@@ -124,7 +148,8 @@ def yaw_deg(R: np.ndarray) -> float:
 
 
 def fast_turn_lag(results: list[FrameResult]) -> float:
-    """Frames by which the filtered yaw trails the raw yaw, by least-squares shift (0..3, 0.05 steps)."""
+    """Frames by which the filtered yaw trails the raw yaw, by least-squares shift (-3..3, 0.05 steps;
+    negative: it leads)."""
     raw = np.array(
         [yaw_deg(r.cam_from_head_raw.rotation.numpy()) for r in results if r.cam_from_head_raw is not None]
     )
@@ -133,10 +158,10 @@ def fast_turn_lag(results: list[FrameResult]) -> float:
     )
     n = np.arange(len(raw), dtype=np.float64)
     best, best_err = 0.0, math.inf
-    for s in np.arange(0.0, 3.0001, 0.05):
+    for s in sorted(np.round(np.arange(-3.0, 3.0001, 0.05), 2) + 0.0, key=abs):  # + 0.0: no -0.0
         shifted = np.interp(n - s, n, raw)  # raw delayed by s frames
         err = float(np.sum((filt[5:] - shifted[5:]) ** 2))
-        if err < best_err:
+        if err < best_err - 1e-12:  # ties: the smallest |shift| (first in this order)
             best, best_err = float(s), err
     return best
 
@@ -215,6 +240,11 @@ def main(argv: list[str] | None = None) -> int:
         lost = sum(1 for r in results[first:] if not r.has_pose)
         rig_ms = np.array([r.timings_ms["rigid"] for r in results[first + 1 :] if r.status == "tracking"])
         tot_ms = np.array([r.timings_ms["total"] for r in results[first + 1 :] if r.status == "tracking"])
+        jit_r, jit_t = second_difference(results)
+        jit_gt_r, jit_gt_t = second_difference([], R, t)
+        results_nof = track(rig, frames, ["filter.window=1"])
+        rot_n, tr_n = errors(results_nof, R, t)
+        jit_nr, jit_nt = second_difference(results_nof)
         kd_r, kd_t = kd_agreement(rig, frames, results)
         clean = render(rig, R[:12], t[:12], seed=args.seed, noisy=False)
         kdc_r, kdc_t = kd_agreement(rig, clean, track(rig, clean), count=4)
@@ -234,10 +264,35 @@ def main(argv: list[str] | None = None) -> int:
                 "rigid_p95_ms": float(np.percentile(rig_ms, 95)),
                 "total_med_ms": float(np.median(tot_ms)),
                 "iters_med": float(np.median([r.iterations for r in results[first + 1 :]])),
+                "jit_deg": jit_r,
+                "jit_mm": jit_t,
                 "result": f"kd-ref max diff: clean {kdc_r:.3f} deg / {kdc_t:.3f} mm, "
                 f"noisy {kd_r:.3f} deg / {kd_t:.3f} mm",
             }
         )
+        rows.append(
+            {
+                "rig": name,
+                "scenario": "motion-nofilter",
+                "frames": len(frames),
+                "rot_med_deg": float(np.median(rot_n)),
+                "rot_p95_deg": float(np.percentile(rot_n, 95)),
+                "trans_med_mm": float(np.median(tr_n)),
+                "trans_p95_mm": float(np.percentile(tr_n, 95)),
+                "jit_deg": jit_nr,
+                "jit_mm": jit_nt,
+                "lost": sum(1 for r in results_nof[first:] if not r.has_pose),
+                "result": f"truth's own jitter {jit_gt_r:.3f} deg / {jit_gt_t:.3f} mm",
+            }
+        )
+        extra[f"{name}_motion_jitter"] = {
+            "filtered_deg": jit_r,
+            "filtered_mm": jit_t,
+            "unfiltered_deg": jit_nr,
+            "unfiltered_mm": jit_nt,
+            "truth_deg": jit_gt_r,
+            "truth_mm": jit_gt_t,
+        }
 
         # a still head: jitter with and without the filter (same frames, same tracker otherwise)
         n_static = 60
@@ -346,6 +401,8 @@ def main(argv: list[str] | None = None) -> int:
         "rigid_p95_ms",
         "total_med_ms",
         "iters_med",
+        "jit_deg",
+        "jit_mm",
         "result",
     ]
     report("rigid", cols, rows, extra)

@@ -30,11 +30,13 @@ rigid:
     initial_distance_m: 0.06
     gate_decay: 0.8
 
-filter:                     # adaptive temporal filter of the head pose
-  window: 5                 # poses averaged (1 = off)
-  strength: 1.0             # > 1 smooths more, < 1 less
-  translation_scale_m: 0.0025  # per-frame motion that makes older poses' weights fall by e
-  rotation_scale_deg: 1.0
+filter:                     # temporal filter of the head pose: a constant-velocity fit over the last
+                            # `window` poses, weights exp(-j s) j frames back (s: the window's top speed)
+  window: 8                 # poses fitted (1 = off; 2 = the newest pose); longer: less jitter, more
+                            # error when the head speeds up or slows down
+  strength: 1.0             # > 1 smooths more, < 1 less (divides the speed s)
+  translation_scale_m: 0.00875  # per-frame translation that counts as speed 1 (weights fall by e a frame)
+  rotation_scale_deg: 3.5   # per-frame rotation that counts as speed 1
 
 detect:                     # finding the face at the start and after a loss
   method: auto              # auto (Haar cascade, then nearest head-sized depth blob) | haar | depth

@@ -1,18 +1,29 @@
-"""Adaptive temporal filter of head poses over a short sliding window (Weise et al. 2011, sec. 5).
+"""Adaptive temporal filter of head poses: a constant-velocity fit over an adaptive sliding window.
 
-The filtered pose of frame i is a weighted mean of the last ``window`` raw poses with weights
-``w_j = exp(-j * s_i)`` for the pose j frames back, where ``s_i`` is the largest per-frame
-speed inside the window, in units of the configured scales, divided by ``strength``:
+From the paper (Weise et al. 2011, sec. 5): the filtered pose of frame i is computed from the
+last ``window`` raw poses with weights ``w_j = exp(-j * s_i)`` for the pose j frames back, where
+``s_i`` is the largest per-frame speed inside the window, in units of the configured scales,
+divided by ``strength``:
 ``speed_k = max(|t_k - t_(k-1)| / translation_scale_m, angle(R_k, R_(k-1)) / rotation_scale_deg)``.
 (The window maximum, not the newest speed alone, so that a head that stops after a turn is not
-pulled back towards the poses of the turn still in the window.)
-A still head (speed ~ sensor jitter) gives nearly uniform weights, which average the jitter
-away; a fast turn gives weights that vanish beyond the newest pose, so the output follows real
-motion without lag (the lag in frames is ``sum_j j w_j / sum_j w_j``).
+pulled towards the poses of the turn still in the window.) A still head gives nearly uniform
+weights over the whole window; a fast turn gives weights that vanish beyond the newest pose, so
+the output is the raw pose.
 
-Translations are averaged linearly; rotations by the normalised weighted mean of unit
-quaternions in one hemisphere (exact enough for the small spread of a window). Poses are
-``cam_from_head`` as ``Rigid`` with rotation (3, 3), translation (3,); float64 inside.
+Not from the paper: the paper takes the weighted *mean* of the window, which trails a moving head
+by ``sum_j j w_j / sum_j w_j`` frames (measured with window 5 and 1 deg per unit of speed: about
+one frame at 0.5 deg/frame, three times the error of its input pose). Here the same weights go
+into a weighted least-squares fit of a constant-velocity model ``x_j = a - b j`` to the window,
+evaluated at the newest frame (j = 0): the output is the intercept ``a = sum_j h_j x_j`` with
+``h_j = w_j (S2 - S1 j) / (S0 S2 - S1^2)``, ``S_k = sum_j w_j j^k``, so ``sum_j h_j = 1`` and
+``sum_j h_j j = 0``: a constant-velocity motion passes through unchanged (no lag), and noise is
+still averaged over the window (white noise is scaled by ``sqrt(sum_j h_j^2)``, ``last_gain``).
+Only a change of velocity inside the window (a start or stop) leaves an error, and the paper's
+adaptive weights shrink the window exactly when the head moves fast. Translations are fitted
+in the camera frame; rotations in the tangent space of the newest pose,
+``x_j = log(R_0^T R_j)`` (exact for a constant angular velocity), and the output is
+``R_0 exp(a)``. Poses are ``cam_from_head`` as ``Rigid`` with rotation (3, 3), translation (3,);
+float64 inside.
 """
 
 from __future__ import annotations
@@ -25,18 +36,20 @@ import torch
 from torch import Tensor
 
 from torchface.errors import TorchfaceError
-from torchface.geometry.transforms import Rigid, quaternion_wxyz_to_matrix
+from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, matrix_to_axis_angle
 
 
 @dataclass(frozen=True)
 class FilterOptions:
-    """window: poses averaged (1 = off); strength: > 1 smooths more, < 1 less;
-    translation_scale_m, rotation_scale_deg: per-frame motion that counts as one unit of speed."""
+    """window: poses fitted (1 = off; 2 passes the newest pose through);
+    strength: > 1 smooths more, < 1 less (divides the speed);
+    translation_scale_m, rotation_scale_deg: per-frame motion that counts as one unit of speed
+    (older poses' weights fall by a factor e per frame back at one unit)."""
 
-    window: int = 5
+    window: int = 8
     strength: float = 1.0
-    translation_scale_m: float = 0.0025
-    rotation_scale_deg: float = 1.0
+    translation_scale_m: float = 0.00875
+    rotation_scale_deg: float = 3.5
 
     def __post_init__(self) -> None:
         if not (isinstance(self.window, int) and 1 <= self.window <= 60):
@@ -59,36 +72,55 @@ def window_weights(speed: float, n: int) -> Tensor:
     return torch.exp(-j * speed)
 
 
-def weighted_mean_pose(
-    rotations: Tensor, translations: Tensor, weights: Tensor, quaternions: Tensor | None = None
-) -> Rigid:
-    """Weighted mean of poses. rotations: (n, 3, 3); translations: (n, 3); weights: (n,) -> one pose.
+def constant_velocity_coefficients(weights: Tensor) -> Tensor:
+    """(n,) coefficients h of the weighted least-squares line through samples 0..n-1 frames back,
+    evaluated at 0 (the newest): intercept = sum_j h_j x_j. weights: (n,) >= 0, newest first.
 
-    quaternions: (n, 4) (w, x, y, z) of ``rotations`` if the caller has them (saves converting)."""
-    w = weights / weights.sum()
-    q = Rigid(rotations, translations).quaternion_wxyz() if quaternions is None else quaternions
-    sign = torch.where((q * q[:1]).sum(-1) < 0, -1.0, 1.0).to(q)  # one hemisphere as the newest
-    qm = (w[:, None] * sign[:, None] * q).sum(0)
-    return Rigid(quaternion_wxyz_to_matrix(qm), (w[:, None] * translations).sum(0))
+    sum h = 1 and sum h_j j = 0. When the weights leave fewer than two samples (n = 1, or the
+    samples besides the heaviest carry < 1e-12 of its weight) h picks the heaviest sample."""
+    w = weights.to(torch.float64) / weights.max()
+    j = torch.arange(len(w), dtype=torch.float64)
+    s0, s1, s2 = w.sum(), (w * j).sum(), (w * j * j).sum()
+    det = s0 * s2 - s1 * s1  # = sum_{k<l} w_k w_l (l - k)^2 >= the weight besides the largest (1)
+    if len(w) < 2 or float(det) <= 1e-12:
+        h = torch.zeros_like(w)
+        h[int(torch.argmax(w))] = 1.0
+        return h
+    return w * (s2 - s1 * j) / det
+
+
+def fit_constant_velocity(rotations: Tensor, translations: Tensor, weights: Tensor) -> Rigid:
+    """The constant-velocity pose at the newest sample. rotations: (n, 3, 3); translations: (n, 3);
+    weights: (n,), all newest first -> one pose (float64). Rotations are fitted as
+    log(R_0^T R_j) in the tangent space of the newest, R_0."""
+    h = constant_velocity_coefficients(weights)
+    R = rotations.to(torch.float64)
+    tangent = matrix_to_axis_angle(R[0].T @ R)  # (n, 3); exactly zero for the newest
+    a = (h[:, None] * tangent).sum(0)
+    t = (h[:, None] * translations.to(torch.float64)).sum(0)
+    return Rigid(R[0] @ axis_angle_to_matrix(a), t)
 
 
 class PoseFilter:
-    """Streams poses through the adaptive filter; ``reset`` after a loss of tracking."""
+    """Streams poses through the adaptive filter; ``reset`` after a loss of tracking.
+
+    After each ``update``: ``last_speed`` is the speed s of the weights, ``last_gain`` the factor
+    by which white noise of the raw poses is scaled, ``sqrt(sum_j h_j^2)`` (1 = no smoothing)."""
 
     def __init__(self, options: FilterOptions | None = None) -> None:
         self.options = options or FilterOptions()
         self._R: deque[Tensor] = deque(maxlen=self.options.window)
         self._t: deque[Tensor] = deque(maxlen=self.options.window)
-        self._q: deque[Tensor] = deque(maxlen=self.options.window)  # quaternions of _R, once each
         self._speeds: deque[float] = deque(maxlen=max(1, self.options.window - 1))
         self.last_speed = 0.0
-        self.last_lag = 0.0
+        self.last_gain = 1.0
 
     def reset(self) -> None:
         self._R.clear()
         self._t.clear()
-        self._q.clear()
         self._speeds.clear()
+        self.last_speed = 0.0
+        self.last_gain = 1.0
 
     def __len__(self) -> int:
         return len(self._R)
@@ -105,13 +137,10 @@ class PoseFilter:
             self.last_speed = max(self._speeds) / o.strength
         self._R.appendleft(R)
         self._t.appendleft(t)
-        self._q.appendleft(Rigid(R, t).quaternion_wxyz())
-        if len(self._R) == 1:
-            self.last_lag = 0.0
+        if len(self._R) <= 2:  # a line through two poses is the newest pose
+            self.last_gain = 1.0
             return Rigid(R.to(pose.rotation.dtype), t.to(pose.translation.dtype))
         w = window_weights(self.last_speed, len(self._R))
-        self.last_lag = float((torch.arange(len(w), dtype=w.dtype) * w).sum() / w.sum())
-        out = weighted_mean_pose(
-            torch.stack(list(self._R)), torch.stack(list(self._t)), w, torch.stack(list(self._q))
-        )
+        self.last_gain = float(constant_velocity_coefficients(w).norm())
+        out = fit_constant_velocity(torch.stack(list(self._R)), torch.stack(list(self._t)), w)
         return Rigid(out.rotation.to(pose.rotation.dtype), out.translation.to(pose.translation.dtype))
