@@ -4,8 +4,10 @@ An archive of ``--recordings`` synthetic Kinect-noisy takes of the default rig (
 each, generated animation and head motion, cached under ``--work``) tracked with the default
 configuration and a prior fitted on a generated corpus: one worker (one after another in this
 process), local worker processes (2 = both cores), and a Dask LocalCluster with 2 worker
-processes. Figures: wall time, recordings per minute, frames per second over the archive; the
-outputs of every mode are checked equal to the one-worker run's.
+processes. Figures: wall time, recordings per minute, frames per second over the archive and
+once the workers are up (``fps_jobs``: the jobs' own time spread over the workers;
+``startup_s``: the rest, starting processes and importing torch); the outputs of every mode are
+checked equal to the one-worker run's.
 
     .venv/bin/python bench/batch.py [--recordings 6] [--frames 90] [--work DIR]
 """
@@ -79,13 +81,17 @@ def main() -> None:
         texts = {r.name: (r.out / "weights_rig.csv").read_text() for r in results if r.status == "done"}
         if not reference:
             reference = texts
+        # the jobs' own time (each recording from opening the rig to the last file), spread
+        # over the workers: the rate once they are up, without starting processes
+        busy = sum(r.seconds for r in results) / workers
         rows.append({
             "mode": label, "recordings": len(results), "frames": frames, "wall_s": wall,
-            "rec_per_min": 60 * len(results) / wall, "fps": frames / wall, "failed": len(failed),
-            "same_as_1_worker": texts == reference,
+            "rec_per_min": 60 * len(results) / wall, "fps": frames / wall, "fps_jobs": frames / busy,
+            "startup_s": wall - busy, "failed": len(failed), "same_as_1_worker": texts == reference,
         })  # fmt: skip
         print(f"  {label}: {wall:.1f} s", flush=True)
-    cols = ["mode", "recordings", "frames", "wall_s", "rec_per_min", "fps", "failed", "same_as_1_worker"]
+    cols = ["mode", "recordings", "frames", "wall_s", "rec_per_min", "fps", "fps_jobs", "startup_s", "failed",
+            "same_as_1_worker"]  # fmt: skip
     report("batch", cols, rows, {"frames_per_recording": args.frames})
 
 

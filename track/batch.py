@@ -69,35 +69,39 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
     """Track every frame of ``cfg.source``; write the artifacts of the module docstring
     (through ``track.outputs.ResultWriter``, which ``live`` uses too)."""
     t0 = time.perf_counter()
-    tracker = open_tracker(cfg.rig, cfg.prior, cfg.track)
-    rig = tracker.rig
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    src = open_source(cfg.source)
-    results: list[FrameResult] = []
     threads_before = torch.get_num_threads()
+    # the set-up too: its few large operations (blurs, SVDs) on all cores would spin against
+    # the other workers' (measured: a first job 3 s slower with two workers)
     torch.set_num_threads(max(1, cfg.threads))
     try:
+        tracker = open_tracker(cfg.rig, cfg.prior, cfg.track)
+        rig = tracker.rig
+        out = Path(cfg.out)
+        out.mkdir(parents=True, exist_ok=True)
+        src = open_source(cfg.source)
+        results: list[FrameResult] = []
         try:
-            total = len(src)  # type: ignore[arg-type]
-        except TypeError:
-            total = 0
-        if cfg.max_frames is not None:
-            total = min(total, cfg.max_frames) if total else cfg.max_frames
-        with ResultWriter(
-            out, list(rig.names), str(cfg.source), str(cfg.rig), cfg.prior, cfg.track
-        ) as writer:
-            for frame in src:
-                if cfg.max_frames is not None and len(results) >= cfg.max_frames:
-                    break
-                r = tracker.process(frame)
-                results.append(r)
-                writer.write(r)
-                if progress is not None:
-                    progress(len(results), max(total, len(results)))
-        skipped = [str(s) for s in getattr(src, "skipped", [])]
+            try:
+                total = len(src)  # type: ignore[arg-type]
+            except TypeError:
+                total = 0
+            if cfg.max_frames is not None:
+                total = min(total, cfg.max_frames) if total else cfg.max_frames
+            with ResultWriter(
+                out, list(rig.names), str(cfg.source), str(cfg.rig), cfg.prior, cfg.track
+            ) as writer:
+                for frame in src:
+                    if cfg.max_frames is not None and len(results) >= cfg.max_frames:
+                        break
+                    r = tracker.process(frame)
+                    results.append(r)
+                    writer.write(r)
+                    if progress is not None:
+                        progress(len(results), max(total, len(results)))
+            skipped = [str(s) for s in getattr(src, "skipped", [])]
+        finally:
+            src.close()
     finally:
-        src.close()
         torch.set_num_threads(threads_before)
 
     fps = float(getattr(src, "fps", 0.0)) or 30.0

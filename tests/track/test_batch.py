@@ -157,3 +157,31 @@ def test_batch_with_two_sources_writes_one_folder_each(recording: tuple[Path, Pa
             assert (out / name / f).is_file(), (name, f)
     a = (out / "rec" / "weights_rig.csv").read_text()
     assert a == (out / "rec-2" / "weights_rig.csv").read_text()  # the same recording, the same result
+
+
+def test_the_set_up_runs_on_the_configured_threads(
+    recording: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Opening the rig and prior (blurs, SVDs) uses ``threads`` too, not every core: with two
+    workers a multi-threaded set-up spins against the other process. The caller's setting is
+    restored afterwards."""
+    import torch
+
+    import track.batch as batch
+
+    rec, rig_path = recording
+    seen = []
+    real = batch.open_tracker
+
+    def spy(*args: object, **kw: object) -> object:
+        seen.append(torch.get_num_threads())
+        return real(*args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(batch, "open_tracker", spy)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        batch.run(batch.BatchConfig(source=f"tum:{rec}", rig=str(rig_path), out=tmp_path / "o", max_frames=2))
+        assert seen == [1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
