@@ -148,9 +148,7 @@ def bench_one(name: str, template: Rig, scans_kind: str, seed: int) -> dict[str,
         "nonrigid_rms_median_mm": float(np.median(nr)),
         "ebfr_residual_mm": rep["ebfr"]["example_residual_mm"][-1],
         "weights_err_generic": float(np.abs(G[got] - P[got]).mean()),
-        "weights_err_ebfr": float(
-            np.abs(res.report and np.array(_weights(rep, template, labels, got)) - P[got]).mean()
-        ),
+        "weights_err_ebfr": float(np.abs(_weights(rep, template, labels, got) - P[got]).mean()),
         "scan_s": t_scan,
         **{k: v for k, v in rep["timings_s"].items()},
     }

@@ -41,9 +41,10 @@ def main() -> None:
         if not gt.is_dir():
             write_truth_result(take, gt, lost={args.frames // 2})
         rows = []
-        for name, extra in (("overlay", {}), ("overlay+wireframe", {"wireframe": True})):
+        for name, wireframe in (("overlay", False), ("overlay+wireframe", True)):
+            summary = None if wireframe else root / "summary.png"
             cfg = QAConfig(source=f"tum:{take}", result=gt, rig="default", out=root / f"qa-{name}.mp4",
-                           summary=root / "summary.png" if not extra else None, **extra)  # fmt: skip
+                           summary=summary, wireframe=wireframe)  # fmt: skip
             r = run(cfg)
             rows.append(
                 {

@@ -170,8 +170,8 @@ def track_row(
         ),
         "mae": ev["arkit_mae"],
     }
-    for k, short in KEYS.items():
-        row[short] = ev["key_correlation"][k]
+    for name, short in KEYS.items():
+        row[short] = ev["key_correlation"][name]
     row.update(
         jitter=jit.get("tracked"),
         jit_gt=jit.get("truth"),
@@ -291,7 +291,9 @@ def main() -> None:
         seqs = {n: [sequence(rig, rig_name, work, frames, n, start_s=t) for t in starts] for n in NOISES}
         print(f"{rig_name}: prior and sequences ready in {time.perf_counter() - t0:.0f} s", flush=True)
         paint = painted(spec, rig, work) if not args.variants or "painted" in args.variants else None
-        extra_rows = [("painted", "kinect", True, [])] if paint else []
+        extra_rows: list[tuple[str, str, bool, list[str]]] = (
+            [("painted", "kinect", True, [])] if paint else []
+        )
         for variant, noise, use_prior, overrides in variants + extra_rows:
             row = track_row(
                 rig_name, variant, paint if variant == "painted" and paint else spec, rig, seqs[noise],

@@ -68,7 +68,8 @@ expression:                 # the non-rigid stage: blendshape weights by a MAP f
                             # prior on alex_rom_3 + jmtechart), not the benchmark's take
     prior_weight: 1.0       # multiplies -log p of the animation prior
     use_texture: true
-    use_prior: true         # needs --prior
+    use_prior: true         # needs --prior; from a track's first frame on (with fewer than the
+                            # prior's n previous solutions: its exact marginal over those there are)
     outer_iterations: 2     # re-association / re-linearisation rounds per frame
     inner_iterations: 4     # box-constrained Gauss-Newton iterations per round
     max_distance_m: 0.01    # correspondence gate
