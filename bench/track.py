@@ -21,8 +21,10 @@ tracked with the exact rig that rendered it:
   acceleration, mm/frame^2) vs the truth's, and speed on one thread: fps from the median and
   p95 of the whole per-frame time, and the per-stage medians (ms);
 - batch throughput on both cores: two recordings tracked by a pool of two processes vs one
-  after another in one process (frames per second over both); solving recordings as one
-  batch per time step instead is measured by ``bench/batching.py`` (slower: see there).
+  after another in one process (frames per second over both, and once the workers are up: the
+  processes' start, about 2.5 s of importing torch, weighs on two short recordings; see
+  ``bench/batch.py`` for an archive); solving recordings as one batch per time step instead is
+  measured by ``bench/batching.py`` (slower: see there).
 
 Sequences, priors and results are cached under ``--work`` (not the repo).
 
@@ -198,7 +200,9 @@ def throughput(spec: str, seqs: list[Path], prior: Path, work: Path) -> list[dic
         results = run_many(cfg, [str(s) for s in seqs], workers=workers, resume=False)
         wall = time.perf_counter() - t0
         n = sum(r.frames for r in results)
-        rows.append({"mode": mode, "recordings": len(seqs), "frames": n, "wall_s": wall, "fps": n / wall})
+        busy = sum(r.seconds for r in results) / workers  # the jobs' own time over the workers
+        rows.append({"mode": mode, "recordings": len(seqs), "frames": n, "wall_s": wall, "fps": n / wall,
+                     "fps_jobs": n / busy, "startup_s": wall - busy})  # fmt: skip
     return rows
 
 
@@ -322,7 +326,8 @@ def main() -> None:
         print()
         for r in tp_rows:
             print(f"throughput {r['mode']:>9}: {r['recordings']} recordings, {r['frames']} frames in "
-                  f"{r['wall_s']:.1f} s = {r['fps']:.1f} frames/s")  # fmt: skip
+                  f"{r['wall_s']:.1f} s = {r['fps']:.1f} frames/s; {r['fps_jobs']:.1f} frames/s once the "
+                  f"workers are up ({r['startup_s']:.1f} s to start them)")  # fmt: skip
 
 
 if __name__ == "__main__":

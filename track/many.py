@@ -252,8 +252,10 @@ def _on_processes(
 ) -> None:
     # spawn: a forked torch with threads already started can deadlock
     ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager:
-        events = manager.Queue()
+    # the workers inherit the queue at start (no manager process: spawning one re-imports the
+    # main module, torch included, before the pool starts: measured 2.5 s)
+    events = ctx.Queue()
+    try:
         caught = _pool_round(todo, workers, ctx, events, record, on_progress)
         # a worker that died (a segfault, the OOM killer) broke its pool and every job in it:
         # those go once more, each alone, so only the one that kills its worker fails
@@ -261,6 +263,20 @@ def _on_processes(
             for n, c in _pool_round([job], 1, ctx, events, record, on_progress):
                 record(JobResult(n, str(c.source), Path(c.out), "failed",
                                  error="its worker process died (killed or crashed)"))  # fmt: skip
+    finally:
+        events.close()
+
+
+_EVENTS: Any = None  # a worker process's progress queue (set by ``_start_worker``)
+
+
+def _start_worker(events: Any) -> None:
+    global _EVENTS
+    _EVENTS = events
+
+
+def _worker_job(cfg: BatchConfig, name: str) -> JobResult:
+    return _job(cfg, name, _EVENTS)
 
 
 def _pool_round(
@@ -273,9 +289,11 @@ def _pool_round(
 ) -> list[tuple[str, BatchConfig]]:
     """Run ``jobs`` on a pool; returns the jobs lost to a broken pool."""
     lost = []
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as ex:
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_start_worker, initargs=(events,)
+    ) as ex:
         futures: dict[Future[JobResult], tuple[str, BatchConfig]] = {
-            ex.submit(_job, c, n, events): (n, c) for n, c in jobs
+            ex.submit(_worker_job, c, n): (n, c) for n, c in jobs
         }
         waiting = set(futures)
         while waiting:

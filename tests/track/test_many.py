@@ -72,12 +72,21 @@ def test_a_corrupt_recording_fails_alone_and_a_rerun_resumes(
     out = tmp_path / "out"
     cfg = _cfg(rig_path, out)
     seen: list[str] = []
-    results = run_many(cfg, [str(takes)], workers=2, on_job=lambda r: seen.append(r.name))
+    progress: dict[str, tuple[int, int]] = {}
+    results = run_many(
+        cfg,
+        [str(takes)],
+        workers=2,
+        on_job=lambda r: seen.append(r.name),
+        on_progress=lambda name, done, total: progress.__setitem__(name, (done, total)),
+    )
     by_name = {r.name: r for r in results}
     assert [r.name for r in results] == ["take_a", "take_b", "take_broken"]
     assert sorted(seen) == ["take_a", "take_b", "take_broken"]
     assert by_name["take_a"].status == by_name["take_b"].status == "done"
     assert by_name["take_a"].frames == 5
+    # the worker processes' per-frame progress reaches this process, up to the last frame
+    assert progress == {"take_a": (5, 5), "take_b": (5, 5)}
     bad = by_name["take_broken"]
     assert bad.status == "failed" and "recording.json" in bad.error
     for name in ("take_a", "take_b"):
