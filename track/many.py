@@ -17,10 +17,11 @@ the recording folder's name, made unique). What a user of an archive relies on:
   measured faster than one after another, see ``bench/batch.py``), or a Dask cluster
   (``dask="local"`` or ``"tcp://HOST:PORT"``, one task per recording, client setup shared with
   prior fitting in ``torchface.parallel``). A remote cluster's workers must see the same paths.
-- Not built: solving several recordings as one batched problem per time step. The per-frame
-  work is dominated by per-sample steps (projective lookups, detection, the pose filter) that
-  do not batch, and a process per core already keeps both cores busy (``bench/track.py``'s
-  throughput rows).
+- Not built: solving several recordings as one batched problem per time step. Measured
+  (``bench/batching.py``): one batched expression fit over B recordings' frames is only 1.2-1.5x
+  faster than B single fits, and ICP, image preparation and the pose filter stay per
+  recording, so one batching process would run about 1.2x a serial tracker against about 1.9x
+  for a process per core (``bench/batch.py``).
 - Progress: a callback per finished job, and per frame of each running job from local worker
   processes (``JobProgress``); the CLI draws a bar per recording.
 """
