@@ -235,7 +235,9 @@ def build_user_rig(
         P0 = prepared[i0]
         cols, seen = vertex_colors(B0, P0[0], np.asarray(s0.colors, dtype=np.float64), P0[2], tri)
         size = (cfg.texture_size, cfg.texture_size)
-        texture = torch.from_numpy(bake_texture(template.uvs.double().numpy(), tri, cols, size))
+        texture = torch.from_numpy(
+            bake_texture(template.uvs.double().numpy(), tri, cols, size, observed=seen)
+        )
         rep["texture"] = {"size": list(size), "vertices_observed": round(float(seen.mean()), 4)}
     else:
         rep["texture"] = {

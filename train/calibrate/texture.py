@@ -7,6 +7,11 @@
 2. ``bake_texture``: the per-vertex colours are rasterised into UV space (barycentric
    interpolation over each triangle, texel row = (1 - v)(H - 1), column = u (W - 1), as
    ``torchface.models.rig`` states); texels no triangle covers take the nearest covered texel.
+   Where triangles overlap in UV space (both eyeballs on one island, the eyeball's hidden back
+   projected onto its front) the triangle with the most observed corners wins, so a colour
+   the scan saw is not painted over by one filled in from the neighbours (measured: the
+   eyeball's filled back had covered the iris with skin, and the tracker then turned the
+   user's gaze to find it).
 
 The result is stored as ``Rig.texture`` (H, W, 3) uint8 with the rig's ``uvs``, the way every
 rig stores its albedo; colours include the capture's lighting (that is what the tracker sees).
@@ -70,18 +75,30 @@ def vertex_colors(
 
 
 def bake_texture(
-    uvs: np.ndarray, triangles: np.ndarray, colors: np.ndarray, size: tuple[int, int] = (512, 512)
+    uvs: np.ndarray,
+    triangles: np.ndarray,
+    colors: np.ndarray,
+    size: tuple[int, int] = (512, 512),
+    observed: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Rasterise per-vertex colours (V, 3) in [0, 1] into a UV texture (H, W, 3) uint8."""
+    """Rasterise per-vertex colours (V, 3) in [0, 1] into a UV texture (H, W, 3) uint8.
+
+    observed: (V,) bool, the vertices whose colour the scan saw (``vertex_colors``); where
+    triangles overlap in UV space the one with the most observed corners wins, ties going to
+    the later triangle. None: all observed (the later triangle wins)."""
     from scipy.ndimage import distance_transform_edt
 
     H, W = size
     if uvs.shape != (len(colors), 2):
         raise ShapeError(f"uvs: expected ({len(colors)}, 2), got {uvs.shape}")
+    if observed is not None and np.shape(observed) != (len(colors),):
+        raise ShapeError(f"observed: expected ({len(colors)},), got {np.shape(observed)}")
     px = np.stack([uvs[:, 0] * (W - 1), (1.0 - uvs[:, 1]) * (H - 1)], axis=1)  # (V, 2) col, row
     tex = np.zeros((H, W, 3))
-    covered = np.zeros((H, W), dtype=bool)
+    best = np.full(H * W, -1.0)  # the score of the triangle a texel holds (-1: none yet)
     tri = np.asarray(triangles, dtype=np.int64)
+    seen = np.ones(len(colors)) if observed is None else np.asarray(observed, dtype=np.float64)
+    score = seen[tri].mean(1)  # (F,) share of observed corners
     p = px[tri]  # (F, 3, 2)
     lo = np.floor(p.min(1)).astype(np.int64)
     hi = np.ceil(p.max(1)).astype(np.int64)
@@ -106,14 +123,26 @@ def bake_texture(
             eps = -1e-6
             inside = (l0 >= eps) & (l1 >= eps) & (l2 >= eps) & (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
             n, yy, xx = np.nonzero(inside)
-            col = colors[tri[chunk]]  # (n, 3 corners, 3)
+            if not len(n):
+                continue
+            flat = cy[n, yy, xx] * W + cx[n, yy, xx]
+            # per texel the best-scored hit, the later triangle among equals (and against what
+            # earlier chunks wrote)
+            s_hit = score[chunk][n] + 1e-9 * chunk[n] / len(tri)
+            order = np.lexsort((s_hit, flat))
+            last = np.r_[flat[order][1:] != flat[order][:-1], True]
+            pick = order[last]
+            pick = pick[s_hit[pick] >= best[flat[pick]]]
+            n, yy, xx = n[pick], yy[pick], xx[pick]
+            col = colors[tri[chunk[n]]]  # (n, 3 corners, 3)
             val = (
-                l0[n, yy, xx, None] * col[n, 0]
-                + l1[n, yy, xx, None] * col[n, 1]
-                + l2[n, yy, xx, None] * col[n, 2]
+                l0[n, yy, xx, None] * col[:, 0]
+                + l1[n, yy, xx, None] * col[:, 1]
+                + l2[n, yy, xx, None] * col[:, 2]
             )
-            tex[cy[n, yy, xx], cx[n, yy, xx]] = val
-            covered[cy[n, yy, xx], cx[n, yy, xx]] = True
+            tex.reshape(-1, 3)[flat[pick]] = val
+            best[flat[pick]] = s_hit[pick]
+    covered = (best >= 0).reshape(H, W)
     if covered.any() and not covered.all():
         _, (iy, ix) = distance_transform_edt(~covered, return_indices=True)
         tex = tex[iy, ix]
