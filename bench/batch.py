@@ -5,9 +5,9 @@ each, generated animation and head motion, cached under ``--work``) tracked with
 configuration and a prior fitted on a generated corpus: one worker (one after another in this
 process), local worker processes (2 = both cores), and a Dask LocalCluster with 2 worker
 processes. Figures: wall time, recordings per minute, frames per second over the archive and
-once the workers are up (``fps_jobs``: the jobs' own time spread over the workers;
-``startup_s``: the rest, starting processes and importing torch); the outputs of every mode are
-checked equal to the one-worker run's.
+once the workers are up (``fps_jobs``: the jobs' own time spread over the workers, as if they
+were perfectly balanced; ``startup_s``: the rest, starting processes, importing torch and
+workers idle at the end); the outputs of every mode are checked equal to the one-worker run's.
 
     .venv/bin/python bench/batch.py [--recordings 6] [--frames 90] [--work DIR]
 """

@@ -36,7 +36,8 @@ filter:                     # temporal filter of the head pose: a constant-veloc
                             # error when the head speeds up or slows down
   strength: 1.0             # > 1 smooths more, < 1 less (divides the speed s)
   translation_scale_m: 0.00875  # per-frame translation that counts as speed 1 (weights fall by e a frame)
-  rotation_scale_deg: 3.5   # per-frame rotation that counts as speed 1
+  rotation_scale_deg: 3.5   # per-frame rotation that counts as speed 1 (both scales measured for this
+                            # fit: the paper's weighted mean had 1 deg and 2.5 mm)
 
 detect:                     # finding the face at the start and after a loss
   method: auto              # auto (Haar cascade, then nearest head-sized depth blob) | haar | depth

@@ -46,8 +46,8 @@ class BatchConfig:
     """source: a source URI (``tum:DIR``, ``rec:DIR``, a bare directory...); rig: rig file or
     ``default``; out: output folder; prior: animation prior file for the expression fit;
     track: the tracker's configuration; max_frames: stop after this many frames; threads:
-    torch intra-op threads while tracking (1: per-frame tensors are small, more threads only
-    contend; run several recordings in parallel instead)."""
+    torch intra-op threads for the set-up and tracking (1: per-frame tensors are small, more
+    threads only contend; run several recordings in parallel instead)."""
 
     source: str
     rig: str

@@ -156,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. filter.window=7"
     )
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
-    p.add_argument("--threads", type=int, default=1, help="torch threads while tracking (default 1)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads for set-up and tracking (default 1)")
     p.add_argument(
         "--workers", type=int, default=2,
         help="several recordings: worker processes (default 2; 1 = one after another here), or Dask workers",

@@ -31,11 +31,13 @@ import numpy as np
 import torch
 
 from torchface.errors import TorchfaceError
+from torchface.io.atomic import atomic_write_text
 from torchface.io.livelink import read_livelink_csv, write_livelink_csv
 from torchface.io.table import read_weights_table, write_weights_table
 from torchface.models.names import ARKIT52
 from torchface.models.rig import Rig
 from torchface.sensors.tum import read_tum_trajectory, write_tum_trajectory
+from track.outputs import DIAGNOSTICS, DIAGNOSTICS_FORMAT, DIAGNOSTICS_VERSION, POSES, WEIGHTS, WEIGHTS_RIG
 from track.result import match_times
 
 KEY_SHAPES = ("jawOpen", "eyeBlinkLeft", "eyeBlinkRight", "mouthSmileLeft", "mouthSmileRight", "browInnerUp")
@@ -181,22 +183,20 @@ def write_truth_result(take: Path, out: Path, lost: Collection[int] = ()) -> Pat
     arkit = read_livelink_csv(take / "weights_gt.csv").weights
     if not len(t) == len(tw) == len(arkit):
         raise TorchfaceError(f"{take}: the ground-truth files have different frame counts")
+    outside = sorted(i for i in lost if not 0 <= i < len(t))
+    if outside:
+        raise TorchfaceError(f"lost: frames {outside} are not in {take} ({len(t)} frames)")
     keep = np.array([i not in lost for i in range(len(t))], dtype=bool)
     out.mkdir(parents=True)
-    write_tum_trajectory(out / "poses.txt", t[keep], P[keep])
-    write_weights_table(out / "weights_rig.csv", tw[keep], W[keep], names)
-    write_livelink_csv(out / "weights.csv", tw[keep], arkit[keep])
+    write_tum_trajectory(out / POSES, t[keep], P[keep])
+    write_weights_table(out / WEIGHTS_RIG, tw[keep], W[keep], names)
+    write_livelink_csv(out / WEIGHTS, tw[keep], arkit[keep])
     per_frame: list[dict[str, Any]] = [
         {"index": i, "timestamp": round(float(ti), 6), "status": "lost" if i in lost else "tracking",
          "rmse_m": None if i in lost else 0.0, "reason": "ground truth: marked lost" if i in lost else "",
          "timings_ms": {}}
         for i, ti in enumerate(t)
     ]  # fmt: skip
-    diag = {
-        "format": "torchface-track-diagnostics",
-        "version": 1,
-        "source": str(take),
-        "per_frame": per_frame,
-    }
-    (out / "diagnostics.json").write_text(json.dumps(diag))
+    diag = {"format": DIAGNOSTICS_FORMAT, "version": DIAGNOSTICS_VERSION, "source": str(take)}
+    atomic_write_text(out / DIAGNOSTICS, json.dumps({**diag, "per_frame": per_frame}))
     return out

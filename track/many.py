@@ -10,8 +10,9 @@ the recording folder's name, made unique). What a user of an archive relies on:
   process) is reported by name with the reason; the others finish. ``run_many`` never raises
   for a bad recording; the CLI exits non-zero when any job failed.
 - Resumable: a job whose output folder already holds a finished result for the same source,
-  rig, prior, configuration and frame limit (``diagnostics.json`` with no ``.partial`` file left beside it)
-  is skipped; a result of another configuration, or one left half-written by a killed run, is
+  rig, prior, configuration, frame limit and tracker revision (``track.outputs.RESULTS_REVISION``;
+  ``diagnostics.json`` with no ``.partial`` file left beside it) is skipped; a result of
+  another configuration or revision, or one left half-written by a killed run, is
   tracked again.
 - Where: local worker processes by default (``workers``, spawned, one torch thread each:
   measured faster than one after another, see ``bench/batch.py``), or a Dask cluster
@@ -21,7 +22,8 @@ the recording folder's name, made unique). What a user of an archive relies on:
   (``bench/batching.py``): one batched expression fit over B recordings' frames is only 1.2-1.5x
   faster than B single fits, and ICP, image preparation and the pose filter stay per
   recording, so one batching process would run about 1.2x a serial tracker against about 1.9x
-  for a process per core (``bench/batch.py``).
+  for a process per core (``bench/batch.py``: 1.6x wall clock on 6 recordings of 90 frames,
+  1.9x once the workers are up).
 - Progress: a callback per finished job, and per frame of each running job from local worker
   processes (``JobProgress``); the CLI draws a bar per recording.
 """
@@ -45,7 +47,7 @@ from torchface.errors import TorchfaceError
 from torchface.sensors.sources import UnknownSourceError, detect_format, parse_uri
 from track.batch import BatchConfig
 from track.config import as_dict
-from track.outputs import DIAGNOSTICS, POSES, WEIGHTS, WEIGHTS_RIG
+from track.outputs import DIAGNOSTICS, POSES, RESULTS_REVISION, WEIGHTS, WEIGHTS_RIG
 
 log = logging.getLogger(__name__)
 
@@ -158,6 +160,7 @@ def finished(cfg: BatchConfig) -> bool:
         and d.get("prior") == cfg.prior
         and d.get("config") == json.loads(json.dumps(as_dict(cfg.track)))
         and d.get("max_frames") == cfg.max_frames
+        and d.get("results_revision") == RESULTS_REVISION
     )
     if not same:
         log.info("%s: an earlier result of other settings is there; tracking again", out)
@@ -253,19 +256,13 @@ def _on_processes(
 ) -> None:
     # spawn: a forked torch with threads already started can deadlock
     ctx = mp.get_context("spawn")
-    # the workers inherit the queue at start (no manager process: spawning one re-imports the
-    # main module, torch included, before the pool starts: measured 2.5 s)
-    events = ctx.Queue()
-    try:
-        caught = _pool_round(todo, workers, ctx, events, record, on_progress)
-        # a worker that died (a segfault, the OOM killer) broke its pool and every job in it:
-        # those go once more, each alone, so only the one that kills its worker fails
-        for job in caught:
-            for n, c in _pool_round([job], 1, ctx, events, record, on_progress):
-                record(JobResult(n, str(c.source), Path(c.out), "failed",
-                                 error="its worker process died (killed or crashed)"))  # fmt: skip
-    finally:
-        events.close()
+    caught = _pool_round(todo, workers, ctx, record, on_progress)
+    # a worker that died (a segfault, the OOM killer) broke its pool and every job in it:
+    # those go once more, each alone, so only the one that kills its worker fails
+    for job in caught:
+        for n, c in _pool_round([job], 1, ctx, record, on_progress):
+            record(JobResult(n, str(c.source), Path(c.out), "failed",
+                             error="its worker process died (killed or crashed)"))  # fmt: skip
 
 
 _EVENTS: Any = None  # a worker process's progress queue (set by ``_start_worker``)
@@ -284,38 +281,50 @@ def _pool_round(
     jobs: list[tuple[str, BatchConfig]],
     workers: int,
     ctx: Any,
-    events: Any,
     record: Callable[[JobResult], None],
     on_progress: JobProgress | None,
 ) -> list[tuple[str, BatchConfig]]:
     """Run ``jobs`` on a pool; returns the jobs lost to a broken pool."""
     lost = []
-    with ProcessPoolExecutor(
-        max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_start_worker, initargs=(events,)
-    ) as ex:
-        futures: dict[Future[JobResult], tuple[str, BatchConfig]] = {
-            ex.submit(_worker_job, c, n): (n, c) for n, c in jobs
-        }
-        waiting = set(futures)
-        while waiting:
-            done, waiting = wait(waiting, timeout=0.2, return_when=FIRST_COMPLETED)
-            _drain(events, on_progress)
-            for f in done:
-                try:
-                    record(f.result())
-                except BrokenProcessPool:
-                    lost.append(futures[f])
-    _drain(events, on_progress)
+    finished: set[str] = set()
+    # the workers inherit the progress queue at start (a manager process instead re-imports the
+    # main module, torch included, before the pool starts: 2.5 s); one queue per pool, as a
+    # worker killed inside a put leaves the queue's lock held for good
+    events = ctx.Queue()
+    try:
+        with ProcessPoolExecutor(
+            max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_start_worker, initargs=(events,)
+        ) as ex:
+            futures: dict[Future[JobResult], tuple[str, BatchConfig]] = {
+                ex.submit(_worker_job, c, n): (n, c) for n, c in jobs
+            }
+            waiting = set(futures)
+            while waiting:
+                done, waiting = wait(waiting, timeout=0.2, return_when=FIRST_COMPLETED)
+                _drain(events, on_progress, finished)
+                for f in done:
+                    try:
+                        r = f.result()
+                    except BrokenProcessPool:
+                        lost.append(futures[f])
+                        continue
+                    finished.add(r.name)
+                    record(r)
+        _drain(events, on_progress, finished)
+    finally:
+        events.close()
     return lost
 
 
-def _drain(events: Any, on_progress: JobProgress | None) -> None:
+def _drain(events: Any, on_progress: JobProgress | None, finished: set[str]) -> None:
+    """Pass on the queued progress events, but none of a job already reported finished (a
+    worker's puts arrive asynchronously, possibly after its result)."""
     while True:
         try:
             ev = events.get_nowait()
-        except (queue.Empty, OSError, EOFError):
+        except (queue.Empty, OSError, EOFError, ValueError):  # ValueError: a closed queue
             return
-        if on_progress is not None:
+        if on_progress is not None and ev[0] not in finished:
             on_progress(*ev)
 
 

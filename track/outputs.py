@@ -38,6 +38,13 @@ WEIGHTS_RIG = "weights_rig.csv"
 PARTIAL_POSES = POSES + ".partial"
 PARTIAL_DIAGNOSTICS = "diagnostics.partial.jsonl"
 
+DIAGNOSTICS_FORMAT = "torchface-track-diagnostics"
+DIAGNOSTICS_VERSION = 1
+# bumped whenever the tracker's results for one configuration change (a resumed batch run
+# tracks a recording again when its result is of another revision): 2 = the prior from a
+# track's first frame and the constant-velocity pose filter
+RESULTS_REVISION = 2
+
 POSES_HEADER = (
     "# cam_from_head (head pose in the OpenCV camera frame, rig model frame), metres\n"
     "# timestamp tx ty tz qx qy qz qw\n"
@@ -166,8 +173,9 @@ class ResultWriter:
             self.out / POSES, POSES_HEADER + "".join(line + "\n" for line in self._lines)
         )
         diag: dict[str, Any] = {
-            "format": "torchface-track-diagnostics",
-            "version": 1,
+            "format": DIAGNOSTICS_FORMAT,
+            "version": DIAGNOSTICS_VERSION,
+            "results_revision": RESULTS_REVISION,
             "source": self.source,
             "rig": self.rig,
             "prior": self.prior,

@@ -19,7 +19,7 @@ import numpy as np
 from torchface.errors import TorchfaceError
 from torchface.io.table import read_weights_table
 from torchface.sensors.tum import read_tum_trajectory
-from track.outputs import DIAGNOSTICS, POSES, WEIGHTS_RIG
+from track.outputs import DIAGNOSTICS, DIAGNOSTICS_FORMAT, POSES, WEIGHTS_RIG
 
 MATCH_TOL_S = 1e-4  # result files keep 6 decimals of the source's timestamps
 
@@ -94,7 +94,7 @@ def load_result(outdir: str | os.PathLike[str]) -> TrackingResult:
         diag = json.loads((d / DIAGNOSTICS).read_text())
     except (OSError, ValueError) as e:
         raise ResultError(f"{d / DIAGNOSTICS}: not readable JSON ({e})") from e
-    if not isinstance(diag, dict) or diag.get("format") != "torchface-track-diagnostics":
+    if not isinstance(diag, dict) or diag.get("format") != DIAGNOSTICS_FORMAT:
         raise ResultError(f"{d / DIAGNOSTICS}: not a torchface-track diagnostics file")
     per_frame = diag.get("per_frame")
     if not isinstance(per_frame, list):

@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from tests._faces import make_face_rig
+from tests._faces import make_face_rig, small_intrinsics
 from torchface.io.livelink import write_livelink_csv
 from torchface.io.table import write_weights_table
 from torchface.models.names import ARKIT52, mapping_for
 from torchface.sensors.tum import write_tum_trajectory
-from track.evaluate import evaluate, evaluate_many
+from torchface.synth.sequence import SynthConfig, synthesize
+from track.evaluate import evaluate, evaluate_many, write_truth_result
 
 
 def _write(d: Path, rig, times: np.ndarray, w: np.ndarray, poses: np.ndarray, gt: bool) -> None:
@@ -84,12 +85,7 @@ def test_evaluate_many_pools_the_takes(tmp_path: Path) -> None:
 def test_the_truth_as_a_result_evaluates_to_no_error(tmp_path: Path) -> None:
     """``write_truth_result`` of a synthetic take: a result folder the evaluation (and QA) read
     like a tracker's, with zero error, and the frames named lost reported lost."""
-    from torchface.synth.sequence import SynthConfig, synthesize
-    from track.evaluate import write_truth_result
-
     rig = make_face_rig()
-    from tests._faces import small_intrinsics
-
     synthesize(rig, tmp_path / "take", SynthConfig(frames=6, intrinsics=small_intrinsics(), seed=1))
     out = write_truth_result(tmp_path / "take", tmp_path / "truth", lost={2})
     ev = evaluate(out, tmp_path / "take", rig)
@@ -98,3 +94,5 @@ def test_the_truth_as_a_result_evaluates_to_no_error(tmp_path: Path) -> None:
     assert ev["rotation_deg"]["median"] == pytest.approx(0.0, abs=1e-3)
     assert ev["translation_mm"]["median"] == pytest.approx(0.0, abs=1e-3)
     assert ev["arkit_mae"] == pytest.approx(0.0, abs=1e-5)
+    with pytest.raises(ValueError, match=r"frames \[9\] are not in"):
+        write_truth_result(tmp_path / "take", tmp_path / "other", lost={9})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -72,21 +73,25 @@ def test_a_corrupt_recording_fails_alone_and_a_rerun_resumes(
     out = tmp_path / "out"
     cfg = _cfg(rig_path, out)
     seen: list[str] = []
-    progress: dict[str, tuple[int, int]] = {}
+    events: list[tuple[str, str, int, int]] = []
     results = run_many(
         cfg,
         [str(takes)],
         workers=2,
-        on_job=lambda r: seen.append(r.name),
-        on_progress=lambda name, done, total: progress.__setitem__(name, (done, total)),
+        on_job=lambda r: (seen.append(r.name), events.append(("job", r.name, 0, 0))),
+        on_progress=lambda name, done, total: events.append(("frame", name, done, total)),
     )
     by_name = {r.name: r for r in results}
     assert [r.name for r in results] == ["take_a", "take_b", "take_broken"]
     assert sorted(seen) == ["take_a", "take_b", "take_broken"]
     assert by_name["take_a"].status == by_name["take_b"].status == "done"
     assert by_name["take_a"].frames == 5
-    # the worker processes' per-frame progress reaches this process, up to the last frame
-    assert progress == {"take_a": (5, 5), "take_b": (5, 5)}
+    # the worker processes' per-frame progress reaches this process, and never after the job's
+    # own result (the CLI would open a new bar for a finished recording)
+    for name in ("take_a", "take_b"):
+        mine = [e for e in events if e[1] == name]
+        assert mine[-1][0] == "job" and len(mine) >= 2
+        assert all(e[0] == "frame" and 1 <= e[2] <= e[3] == 5 for e in mine[:-1])
     bad = by_name["take_broken"]
     assert bad.status == "failed" and "recording.json" in bad.error
     for name in ("take_a", "take_b"):
@@ -107,6 +112,12 @@ def test_a_corrupt_recording_fails_alone_and_a_rerun_resumes(
     other = _cfg(rig_path, out, **{"filter.window": 3})
     third = {r.name: r for r in run_many(other, [str(takes / "take_a"), str(takes / "take_b")], workers=1)}
     assert third["take_a"].status == third["take_b"].status == "done"
+    # a result of an older tracker (same settings, results that have changed since) too
+    a = BatchConfig(str(takes / "take_a"), str(rig_path), out / "take_a", track=other.track)
+    assert finished(a)
+    diag = json.loads((out / "take_a" / "diagnostics.json").read_text())
+    (out / "take_a" / "diagnostics.json").write_text(json.dumps({**diag, "results_revision": 1}))
+    assert not finished(a)
 
 
 def test_dask_gives_the_local_outputs(archive: tuple[Path, Path], tmp_path: Path) -> None:

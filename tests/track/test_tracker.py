@@ -127,7 +127,8 @@ def test_a_prior_without_history_runs(sequence: tuple[list, list]) -> None:
 
 def test_the_first_frame_of_a_track_has_the_prior(sequence: tuple[list, list]) -> None:
     """With fewer than n previous solutions the fit uses the prior's marginal over the frames
-    there are: a sharp prior at 0.5 holds the very first frame there, not only later ones."""
+    there are: a sharp prior at 0.5 holds the very first frame there, not only later ones, and
+    again the first frames after a reset (a recovery starts a new track)."""
     import torch
 
     from torchface.priors.mppca import MPPCAParams
@@ -142,10 +143,18 @@ def test_the_first_frame_of_a_track_has_the_prior(sequence: tuple[list, list]) -
         sigma2=torch.full((1,), 1e-6, dtype=torch.float64),
     )
     prior = WindowPrior(params, n=n, names=rig.names, fps=30.0)
-    first = Tracker(rig, load_config(None), prior=prior).process(sequence[1][0])
+    tr = Tracker(rig, load_config(None), prior=prior)
+    results = []
+    for i, frame in enumerate(sequence[1][:5]):
+        if i == 3:
+            tr.reset()
+        results.append(tr.process(frame))
+    assert [r.status for r in results] == ["init", "tracking", "tracking", "recovered", "tracking"]
+    for r in results:
+        assert r.weights is not None
+        torch.testing.assert_close(r.weights, torch.full((m,), 0.5), atol=0.02, rtol=0)
     free = Tracker(rig, load_config(None)).process(sequence[1][0])
-    assert first.status == "init" and first.weights is not None and free.weights is not None
-    torch.testing.assert_close(first.weights, torch.full((m,), 0.5), atol=0.02, rtol=0)
+    assert free.weights is not None
     assert float((free.weights - 0.5).abs().max()) > 0.2  # the data alone is elsewhere
 
 

@@ -111,7 +111,7 @@ class WindowPrior(nn.Module):
             raise ShapeError(f"prior: a window of k = {k} previous frames is not in [0, {self.n}]")
         if k == self.n:
             return self
-        dims = torch.arange((self.n - k) * self.m, (self.n + 1) * self.m)
+        dims = torch.arange((self.n - k) * self.m, (self.n + 1) * self.m, device=self.params.mu.device)
         return WindowPrior(self.params.marginal(dims), k, self.names, self.fps, dtype=self.mu.dtype)
 
     def stack(self, x: Tensor, history: Tensor) -> Tensor:

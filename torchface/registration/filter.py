@@ -76,8 +76,13 @@ def constant_velocity_coefficients(weights: Tensor) -> Tensor:
     """(n,) coefficients h of the weighted least-squares line through samples 0..n-1 frames back,
     evaluated at 0 (the newest): intercept = sum_j h_j x_j. weights: (n,) >= 0, newest first.
 
-    sum h = 1 and sum h_j j = 0. When the weights leave fewer than two samples (n = 1, or the
-    samples besides the heaviest carry < 1e-12 of its weight) h picks the heaviest sample."""
+    sum h = 1 and sum h_j j = 0. When the weights leave no line to fit (n = 1, or
+    ``det = S0 S2 - S1^2 <= 1e-12`` with the weights relative to the heaviest) h picks the
+    heaviest sample."""
+    if weights.ndim != 1 or weights.numel() == 0 or bool((weights < 0).any()) or not float(weights.max()) > 0:
+        raise TorchfaceError(
+            f"weights: expected (n,) >= 0, n >= 1, with a positive one, got {weights.tolist()}"
+        )
     w = weights.to(torch.float64) / weights.max()
     j = torch.arange(len(w), dtype=torch.float64)
     s0, s1, s2 = w.sum(), (w * j).sum(), (w * j * j).sum()

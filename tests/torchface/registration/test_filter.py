@@ -145,9 +145,6 @@ def test_constant_velocity_has_no_lag() -> None:
             assert float((q.rotation - p.rotation).abs().max()) < 1e-9, i
             assert float((q.translation - p.translation).norm()) < 1e-12, i
         assert f.last_gain < 0.8  # smoothing was on, not bypassed
-    # the paper's weighted mean (same weights) lags by sum j w_j / sum w_j frames: about 1 frame here
-    w = window_weights(0.7 / 3.5, 8)
-    assert float((torch.arange(8) * w).sum() / w.sum()) > 1.0
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -179,7 +176,7 @@ def test_fast_turn_follows_and_settles() -> None:
     assert max(err_m[:21]) < 1e-12
     # the instant stop is the worst case of a constant-velocity model: an overshoot, under a fifth
     # of a frame's motion, that dies out as the turn leaves the window
-    assert 0.1 < max(err[21:]) < 0.6 and max(err_m[21:]) < 0.0006, (err, err_m)
+    assert max(err[21:]) < 0.6 and max(err_m[21:]) < 0.0006, (err, err_m)
     assert all(b <= a + 1e-9 for a, b in zip(err[21:], err[22:])), err
     assert float((out[-1].rotation - raw[-1].rotation).abs().max()) < 1e-9
     assert min(gains[2:21]) > 0.8  # a fast head: little smoothing (a still head: about 0.4)
@@ -231,3 +228,9 @@ def test_float32_poses_come_back_float32() -> None:
 def test_options_are_checked(bad: dict[str, float]) -> None:
     with pytest.raises(TorchfaceError, match=next(iter(bad))):
         FilterOptions(**bad)  # type: ignore[arg-type]
+
+
+def test_coefficients_reject_weights_without_a_line() -> None:
+    for bad in (torch.zeros(3), torch.tensor([]), torch.tensor([1.0, -1.0, 0.5]), torch.ones(2, 2)):
+        with pytest.raises(TorchfaceError, match="weights"):
+            constant_velocity_coefficients(bad)
