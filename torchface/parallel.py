@@ -36,6 +36,18 @@ def check_address(address: str) -> str:
     return address
 
 
+# A local cluster's workers without the housekeeping that competes with a task for the GIL
+# and the allocator (there is no dashboard to feed): the event-loop tick every 20 ms, the
+# statistical profiler every 10 ms, and the nanny's 64 KiB malloc trim threshold, which makes
+# glibc return (and fault back) torch's buffers. Measured on bench/batch.py's archive: a
+# recording 6.5 -> 5.8 s in a worker (a plain pool process: 4.6 s).
+_QUIET_WORKERS = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.profile.enabled": False,
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 1 << 30,
+}
+
+
 @contextlib.contextmanager
 def dask_client(address: str, n_workers: int = 2, processes: bool = False) -> Iterator[Any]:
     """A ``dask.distributed.Client``, closed (with its cluster) on exit.
@@ -47,12 +59,15 @@ def dask_client(address: str, n_workers: int = 2, processes: bool = False) -> It
     check_address(address)
     dd = import_distributed()
     if address == "local":
-        cluster = dd.LocalCluster(
-            n_workers=n_workers,
-            threads_per_worker=1,
-            processes=processes,
-            dashboard_address=None,
-        )
+        import dask
+
+        with dask.config.set(_QUIET_WORKERS):
+            cluster = dd.LocalCluster(
+                n_workers=n_workers,
+                threads_per_worker=1,
+                processes=processes,
+                dashboard_address=None,
+            )
         client = dd.Client(cluster)
         log.info("dask: local cluster with %d worker(s)%s", n_workers, " (processes)" if processes else "")
         try:
