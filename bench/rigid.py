@@ -102,6 +102,16 @@ def errors(
     return np.array(rot), np.array(tr)
 
 
+def error_stats(rot: np.ndarray, trans: np.ndarray) -> dict[str, float]:
+    """Median and p95 of per-frame rotation (deg) and translation (mm) errors, as row fields."""
+    return {
+        "rot_med_deg": float(np.median(rot)),
+        "rot_p95_deg": float(np.percentile(rot, 95)),
+        "trans_med_mm": float(np.median(trans)),
+        "trans_p95_mm": float(np.percentile(trans, 95)),
+    }
+
+
 def track(rig: Rig, frames: list[Frame], overrides: list[str] | None = None) -> list[FrameResult]:
     tracker = Tracker(rig, load_config(None, overrides or []))
     return [tracker.process(f) for f in frames]
@@ -253,10 +263,7 @@ def main(argv: list[str] | None = None) -> int:
                 "rig": name,
                 "scenario": "motion",
                 "frames": len(frames),
-                "rot_med_deg": float(np.median(rot)),
-                "rot_p95_deg": float(np.percentile(rot, 95)),
-                "trans_med_mm": float(np.median(tr)),
-                "trans_p95_mm": float(np.percentile(tr, 95)),
+                **error_stats(rot, tr),
                 "raw_rot_med_deg": float(np.median(rot_raw)),
                 "raw_trans_med_mm": float(np.median(tr_raw)),
                 "lost": lost,
@@ -275,10 +282,7 @@ def main(argv: list[str] | None = None) -> int:
                 "rig": name,
                 "scenario": "motion-nofilter",
                 "frames": len(frames),
-                "rot_med_deg": float(np.median(rot_n)),
-                "rot_p95_deg": float(np.percentile(rot_n, 95)),
-                "trans_med_mm": float(np.median(tr_n)),
-                "trans_p95_mm": float(np.percentile(tr_n, 95)),
+                **error_stats(rot_n, tr_n),
                 "jit_deg": jit_nr,
                 "jit_mm": jit_nt,
                 "lost": sum(1 for r in results_nof[first:] if not r.has_pose),
@@ -346,10 +350,7 @@ def main(argv: list[str] | None = None) -> int:
                 "rig": name,
                 "scenario": "fast-turn",
                 "frames": n_turn,
-                "rot_med_deg": float(np.median(rot_t)),
-                "rot_p95_deg": float(np.percentile(rot_t, 95)),
-                "trans_med_mm": float(np.median(tr_t)),
-                "trans_p95_mm": float(np.percentile(tr_t, 95)),
+                **error_stats(rot_t, tr_t),
                 "lost": sum(1 for r in res_t if not r.has_pose),
                 "result": f"filter lag {lag:.2f} frames (peak {peak:.1f} deg/frame)",
             }
