@@ -1,4 +1,7 @@
-"""``torchface``: model and data tools (rigs, recordings, synthetic sequences)."""
+"""``torchface``: model and data tools (rigs, recordings, synthetic sequences, Kinect devices).
+
+Run ``torchface COMMAND --help`` for a command's options.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +9,7 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-from torchface.cli_common import Progress, add_common, print_json, run_cli
+from torchface.cli_common import Parser, Progress, add_common, print_json, run_cli
 from torchface.models import open_rig, save_rig
 
 
@@ -134,7 +137,7 @@ def _devices(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchface", description=__doc__)
+    parser = Parser(prog="torchface", description=__doc__)
     add_common(parser)
     sub = parser.add_subparsers(metavar="COMMAND")
 
@@ -160,19 +163,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("rig", help="rig file or 'default'")
     p.add_argument("--out", required=True, help="PNG to write")
     p.add_argument("--shapes", help="comma-separated shape names (default: all)")
-    p.add_argument("--cols", type=int, default=8)
+    p.add_argument("--cols", type=int, default=8, help="pictures per row")
     p.set_defaults(handler=_model_render_sheet)
 
     p = sub.add_parser("synth", help="render a synthetic RGB-D sequence of a rig with ground truth")
     p.add_argument("--rig", required=True, help="rig file or 'default'")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--format", choices=["tum", "fakenect", "rec"], default="tum")
-    p.add_argument("--frames", type=int, default=90)
-    p.add_argument("--fps", type=float, default=30.0)
-    p.add_argument("--weights", help="a take to play (Live Link Face CSV, NPZ or JSON); default: generated")
+    p.add_argument(
+        "--format",
+        choices=["tum", "fakenect", "rec"],
+        default="tum",
+        help="recording layout: TUM RGB-D, libfreenect's record (fakenect), or torchface's rec",
+    )
+    p.add_argument("--frames", type=int, default=90, help="frames to render")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the recording")
+    p.add_argument("--weights", help="a take to play (Live Link Face CSV, NPZ or JSON); without: generated")
     p.add_argument("--start", type=float, default=0.0, help="seconds into the take to start")
-    p.add_argument("--noise", choices=["none", "kinect"], default="kinect")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--noise",
+        choices=["none", "kinect"],
+        default="kinect",
+        help="none, or a Kinect v1's depth and colour noise (quantisation, holes, edge noise)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed of the animation, motion and noise")
     p.add_argument("--distance", type=float, default=0.75, help="head distance from the camera, m")
     p.add_argument("--yaw", type=float, default=20.0, help="head yaw amplitude, degrees")
     p.add_argument("--pitch", type=float, default=12.0, help="head pitch amplitude, degrees")
@@ -184,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec = sub.add_parser("recording", help="inspect recordings").add_subparsers(metavar="ACTION")
     p = rec.add_parser("info", help="frames, size, rate, intrinsics and unreadable parts of a source")
     p.add_argument("source", help="tum:DIR, fakenect:DIR, rec:DIR or a bare DIR")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--verify", action="store_true", help="decode every frame to find broken ones")
     p.set_defaults(handler=_recording_info)
 

@@ -1,8 +1,9 @@
 """Shared plumbing of the three command-line tools (torchface, torchface-train, torchface-track).
 
 Each tool is a thin argparse layer over library functions: this module gives them one way to
-set up logging, show progress, print JSON, and turn torchface's input errors into a one-line
-message and exit status 2 instead of a traceback.
+build parsers whose help reads well (``Parser``, ``HelpFormatter``), set up logging, show
+progress, print JSON, and turn torchface's input errors into a one-line message and exit
+status 2 instead of a traceback.
 """
 
 from __future__ import annotations
@@ -10,13 +11,128 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
+import shutil
 import sys
+import textwrap
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from torchface.errors import MissingExtraError, TorchfaceError
 
 Handler = Callable[[argparse.Namespace], int | None]
+
+# Help texts and module docstrings are written in reStructuredText for the code's readers; a
+# terminal shows them as plain text: ``x`` and `x` become 'x', **x** and *x* lose their stars.
+_RST_LITERAL = re.compile(r"(?s)``(.+?)``|(?<![\w`])`([^`\s][^`]*?)`(?![\w`])")
+_RST_EMPHASIS = re.compile(r"(?<![\w*])\*\*?([^*\s][^*]*?)\*?\*(?![\w*])")
+
+
+def plain_text(text: str) -> str:
+    """``text`` with reStructuredText's inline markup turned into what a terminal can show.
+
+    >>> plain_text("writes ``poses.txt`` (see `track.result`), **held** frames")
+    "writes 'poses.txt' (see 'track.result'), held frames"
+    """
+    text = _RST_LITERAL.sub(lambda m: f"'{m.group(1) or m.group(2)}'", text)
+    return _RST_EMPHASIS.sub(r"\1", text)
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """The help layout of every torchface command.
+
+    - descriptions keep their paragraphs, bullet lists and ``::`` literal blocks (diagrams) as
+      written, each paragraph re-wrapped to the terminal; argparse's own formatter runs them
+      all together into one block;
+    - an option's default is shown, ``(default: X)``, unless it has none (None), it is a flag,
+      or its help already names it;
+    - reStructuredText inline markup is shown as plain text (``plain_text``);
+    - at most 100 columns, and options up to 30 columns wide keep their help on the same line.
+    """
+
+    def __init__(self, prog: str, indent_increment: int = 2, max_help_position: int = 32,
+                 width: int | None = None) -> None:  # fmt: skip
+        if width is None:
+            width = min(shutil.get_terminal_size().columns, 100) - 2
+        super().__init__(prog, indent_increment, max_help_position, width)
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        out: list[str] = []
+        literal = False
+        for block in re.split(r"\n\s*\n", textwrap.dedent(text).strip("\n")):
+            lines = block.splitlines()
+            if literal and lines and lines[0][:1].isspace():
+                out.append("\n".join(indent + line.rstrip() for line in lines))
+                continue
+            literal = block.rstrip().endswith("::")
+            if literal:  # "laid out as::" -> "laid out as:", a lone "::" disappears
+                block = re.sub(r"\s*::\s*$", ":" if block.strip() != "::" else "", block.rstrip())
+                if not block:
+                    continue
+            out.append(self._fill_paragraph(plain_text(block), width, indent))
+        return "\n\n".join(out)
+
+    @staticmethod
+    def _fill_paragraph(block: str, width: int, indent: str) -> str:
+        # a paragraph of "- item" lines is a list: one wrapped item each, hanging indent
+        items: list[str] = []
+        for line in block.splitlines():
+            if line.lstrip().startswith("- ") or not items:
+                items.append(line.strip())
+            else:
+                items[-1] += " " + line.strip()
+        if len(items) > 1 or items[0].startswith("- "):
+            head = [] if items[0].startswith("- ") else [items.pop(0)]
+            wrapped = [_fill(h, width, indent, indent) for h in head]
+            wrapped += [_fill(item, width, indent, indent + "  ") for item in items]
+            return "\n".join(wrapped)
+        return _fill(block, width, indent, indent)
+
+    def _split_lines(self, text: str, width: int) -> list[str]:
+        # never break at a hyphen: "torchface-track" or "--max-frames" split in two reads badly
+        return textwrap.wrap(" ".join(plain_text(text).split()), width, break_on_hyphens=False)
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        help_text = action.help or ""
+        default = action.default
+        if (
+            "%(default)" in help_text
+            or default is None
+            or default is argparse.SUPPRESS
+            or action.nargs == 0  # flags: store_true, count, help
+        ):
+            return help_text
+        shown = " ".join(str(d) for d in default) if isinstance(default, list | tuple) else str(default)
+        if re.search(r"\bdefault:?\s+'?" + re.escape(shown) + r"\b", help_text):
+            return help_text
+        return f"{help_text} (default: %(default)s)" if help_text else "default: %(default)s"
+
+
+def _fill(text: str, width: int, first: str, rest: str) -> str:
+    return textwrap.fill(" ".join(text.split()), width, initial_indent=first, subsequent_indent=rest,
+                         break_on_hyphens=False)  # fmt: skip
+
+
+class _SubParsers(argparse._SubParsersAction):  # type: ignore[type-arg]
+    """Subcommands whose own help page starts with their one-line help when they have no description."""
+
+    def add_parser(self, name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        if kwargs.get("description") is None and kwargs.get("help"):
+            kwargs["description"] = kwargs["help"]
+        return super().add_parser(name, **kwargs)
+
+
+class Parser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` with torchface's ``HelpFormatter``, inherited by its subcommands.
+
+    ``add_subparsers`` makes its subcommands of the same class (argparse's default), so one
+    ``Parser`` at the top gives every level the same help layout.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+        self.register("action", "parsers", _SubParsers)
 
 
 def add_common(parser: argparse.ArgumentParser) -> None:

@@ -245,9 +245,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="never sleep: replay as fast as possible (implied without a TTY)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace a recording already at --out")
-    p.add_argument(
-        "--color-format", choices=("png", "jpg"), default="png", help="colour images (default png)"
-    )
+    p.add_argument("--color-format", choices=("png", "jpg"), default="png", help="colour image files")
     p.add_argument(
         "--no-fsync", action="store_true", help="do not fsync each frame (faster, less crash-safe)"
     )

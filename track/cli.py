@@ -1,4 +1,7 @@
-"""``torchface-track``: tracking, capture and QA (and the demo)."""
+"""``torchface-track``: the demo, tracking (batch and live), calibration capture, QA and export.
+
+Run ``torchface-track COMMAND --help`` for a command's options.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from torchface.cli_common import add_common, run_cli
+from torchface.cli_common import Parser, add_common, run_cli
 
 
 def _demo(args: argparse.Namespace) -> None:
@@ -122,17 +125,21 @@ _MODULE_COMMANDS = (
     ("capture", "track.capture", "record the calibration protocol (prompts, countdown, labelled segments)"),
     ("live", "track.live", "track live from a Kinect (or a replay) in realtime, optionally recording"),
     ("qa", "track.qa", "QA overlay video (MP4) and summary picture of a tracking result"),
-    ("export", "track.export", "export a tracking result: Live Link Face CSV, glTF (.glb) or USD"),
+    (
+        "export",
+        "track.export",
+        "export a tracking result: Live Link Face CSV, glTF (.glb), USD, or a VMC replay",
+    ),
 )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchface-track", description=__doc__)
+    parser = Parser(prog="torchface-track", description=__doc__)
     add_common(parser)
     sub = parser.add_subparsers(metavar="COMMAND")
     p = sub.add_parser("demo", help="the end-to-end demo on the embedded default rig")
     p.add_argument("--out", default="demo-out", help="output folder")
-    p.add_argument("--rig", default="default", help="rig file or 'default'")
+    p.add_argument("--rig", default="default", help="rig file, or 'default' for the embedded rig")
     p.add_argument("--frames", type=int, default=120, help="frames of the synthetic performance")
     p.add_argument("--capture-frames", type=int, default=10, help="frames per calibration expression")
     p.add_argument("--no-calibrate", action="store_true", help="track the template's own take (no user rig)")
@@ -156,10 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. filter.window=7"
     )
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
-    p.add_argument("--threads", type=int, default=1, help="torch threads for set-up and tracking (default 1)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads for set-up and tracking")
     p.add_argument(
         "--workers", type=int, default=2,
-        help="several recordings: worker processes (default 2; 1 = one after another here), or Dask workers",
+        help="several recordings: worker processes (1 = one after another, here), or Dask workers",
     )  # fmt: skip
     p.add_argument(
         "--dask", default=None, metavar="ADDRESS",

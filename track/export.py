@@ -271,9 +271,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report", default=None, help="write a JSON report (held frames, retarget names)")
     p.add_argument("--realtime", action="store_true", help="vmc: send at the take's own pace")
     p.add_argument("--vmc-names", choices=("arkit", "rig"), default="arkit",
-                   help="vmc: ARKit Perfect Sync names (default) or the rig's own")  # fmt: skip
+                   help="vmc: ARKit Perfect Sync names or the rig's own")  # fmt: skip
     p.add_argument("--vmc-head", choices=("bone", "root", "both", "none"), default="bone",
-                   help="vmc: head pose as the Head bone (default), the root, both or none")  # fmt: skip
+                   help="vmc: head pose as the Head bone, the root, both or none")  # fmt: skip
 
 
 def main(args: argparse.Namespace) -> None:

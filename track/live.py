@@ -505,7 +505,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vmc", default=None, metavar="HOST:PORT", help="stream over OSC/VMC (receivers: 39539)")
     p.add_argument("--config", default=None, help="tracker config YAML (default values: configs/track.yaml)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key")
-    p.add_argument("--threads", type=int, default=1, help="torch threads while tracking (default 1)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads while tracking")
     p.add_argument("--timeout", type=float, default=2.0, help="a sensor frame must come within this (s)")
     p.add_argument("--no-fsync", action="store_true", help="do not fsync each recorded frame")
 

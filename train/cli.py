@@ -1,11 +1,14 @@
-"""``torchface-train``: calibration (the user's rig) and animation-prior fitting."""
+"""``torchface-train``: calibration (the user's rig) and animation-prior fitting.
+
+Run ``torchface-train COMMAND --help`` for a command's options.
+"""
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
 
-from torchface.cli_common import Progress, add_common, print_json, run_cli
+from torchface.cli_common import Parser, Progress, add_common, print_json, run_cli
 
 
 def _prior(args: argparse.Namespace) -> None:
@@ -98,7 +101,7 @@ def _rig(args: argparse.Namespace) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchface-train", description=__doc__)
+    parser = Parser(prog="torchface-train", description=__doc__)
     add_common(parser)
     sub = parser.add_subparsers(metavar="COMMAND")
 
@@ -115,16 +118,37 @@ def build_parser() -> argparse.ArgumentParser:
         help="report (default: PRIOR.report.json); a .png beside it",
     )
     p.add_argument("--dask", default=None, metavar="ADDRESS|local", help="run the E-step on Dask")
-    p.add_argument("--rig", default=None, help="fit for this rig's shape names (default ARKit 52)")
-    p.add_argument("--missing", choices=("error", "zero"), default=None, help="a rig shape the corpus lacks")
+    p.add_argument("--rig", default=None, help="fit for this rig's shape names (default: ARKit 52)")
+    p.add_argument(
+        "--missing",
+        choices=("error", "zero"),
+        default=None,
+        help="a rig shape the corpus lacks: error, or 0 (default: the config's)",
+    )
     p.add_argument(
         "--holdout", nargs="+", default=None, metavar="TAKE", help="take names held out (default: the last)"
     )
-    p.add_argument("-K", type=int, default=None, help="mixture components")
-    p.add_argument("-q", "--latent", dest="q", type=int, default=None, help="latent size per component")
-    p.add_argument("-n", "--history", dest="n", type=int, default=None, help="frames of history per window")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--max-iter", type=int, default=None)
+    p.add_argument("-K", type=int, default=None, help="mixture components (default: the config's)")
+    p.add_argument(
+        "-q",
+        "--latent",
+        dest="q",
+        type=int,
+        default=None,
+        help="latent size per component (default: the config's)",
+    )
+    p.add_argument(
+        "-n",
+        "--history",
+        dest="n",
+        type=int,
+        default=None,
+        help="frames of history per window (default: the config's)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help="random seed of the initialisation (default: the config's)"
+    )
+    p.add_argument("--max-iter", type=int, default=None, help="most EM iterations (default: the config's)")
     p.add_argument(
         "--search", action="store_true", help="search the config's (K, q, n) grid by held-out likelihood"
     )
@@ -133,9 +157,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("prior-eval", help="log-likelihood of takes under a prior")
     p.add_argument("--prior", required=True, help="prior file (.npz)")
-    p.add_argument("--corpus", nargs="+", required=True, metavar="FILE")
+    p.add_argument(
+        "--corpus", nargs="+", required=True, metavar="FILE", help="takes: .csv (Live Link Face), .npz, .json"
+    )
     p.add_argument("--rig", default=None, help="check the prior against this rig's shape names")
-    p.add_argument("--missing", choices=("error", "zero"), default="error")
+    p.add_argument(
+        "--missing",
+        choices=("error", "zero"),
+        default="error",
+        help="a prior shape the takes lack: error, or 0",
+    )
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(handler=_prior_eval)
 
