@@ -15,7 +15,10 @@ per take::
 - The 52 ARKit shapes in PascalCase, in the app's own order (``JawRight`` before ``JawLeft``,
   ``MouthRight`` before ``MouthLeft``), so columns are read by *name*, never by position; any
   spelling ``torchface.models.names.to_arkit`` accepts is read.
-- Then head and eye rotations (``HeadYaw`` ... ``RightEyeRoll``), kept as ``Take.extra``.
+- Then head and eye rotations (``HeadYaw`` ... ``RightEyeRoll``), kept as ``Take.extra``: radians,
+  Unreal rotators of ARKit's transforms. ``head_yaw_pitch_roll`` (from ``cam_from_head``),
+  ``eye_yaw_pitch_roll`` (from the gaze shapes) and ``livelink_rotations`` (all nine) compute
+  them as the app does; the CSV writer and the Live Link stream both use them.
 
 Real takes contain truncated rows. A row with the wrong number of fields, a cell that is not a
 number, or a NaN/inf is skipped and reported in ``Take.skipped`` with its file and line number
@@ -172,6 +175,111 @@ def _row_rate(times: np.ndarray) -> float:
         if abs(rate - r) <= 0.02 * r:
             return float(r)
     return rate
+
+
+# ----------------------------------------------------------------------------------------- rotations
+
+# The app's rotation columns are Unreal rotators (yaw, pitch, roll; radians) of ARKit transforms
+# brought into Unreal's axes. ARKit's face frame is the rig model frame (x the subject's left,
+# y up, z out of the face); its camera frame has y up and z toward the viewer, so a face looking
+# straight into the camera has the identity rotation. Unreal's axes (left-handed: X forward,
+# Y right, Z up) take ARKit's as X = -z, Y = x, Z = y. Checked on the real takes: these signs
+# give the eye columns' signs (gaze down = positive pitch, gaze toward the subject's right =
+# positive yaw); the takes' head columns are all 0, so the head shares the eye's convention.
+_ARKIT_FROM_CV = np.diag([1.0, -1.0, -1.0])  # OpenCV camera axes -> ARKit camera axes
+_UE_FROM_ARKIT = np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # a reflection
+
+EYE_YAW_PER_WEIGHT: tuple[float, float] = (0.620, 0.571)
+"""Eye yaw (radians) per unit of ``eyeLookIn`` and ``eyeLookOut``: a least-squares fit of the
+three real takes' eye columns on their gaze shapes (rms 0.0028 rad over 8,167 frames)."""
+EYE_PITCH_PER_WEIGHT: tuple[float, float] = (0.614, 0.471)
+"""Eye pitch (radians) per unit of ``eyeLookDown`` and ``eyeLookUp`` (same fit, rms 0.0046 rad)."""
+EYE_YAW_REST = 0.0663
+"""The app's eyes at rest (every gaze shape 0) each point this far outward (radians)."""
+
+
+def head_yaw_pitch_roll(cam_from_head: np.ndarray) -> np.ndarray:
+    """Live Link Face's ``HeadYaw, HeadPitch, HeadRoll`` (radians) of a head pose.
+
+    cam_from_head: (..., 3, 3) rotation or (..., 4, 4) pose, rig model frame -> OpenCV camera
+    returns: (..., 3) yaw (positive: the face turns toward the subject's right), pitch
+        (positive: chin down), roll (positive: the head tilts toward the subject's left
+        shoulder); all 0 for a face looking straight into the camera
+
+    >>> np.round(head_yaw_pitch_roll(np.diag([1.0, -1.0, -1.0])), 6) + 0.0
+    array([0., 0., 0.])
+    """
+    R = np.asarray(cam_from_head, dtype=np.float64)
+    if R.ndim < 2 or R.shape[-2:] not in ((3, 3), (4, 4)):
+        raise ShapeError(f"cam_from_head: expected (..., 3, 3) or (..., 4, 4), got {R.shape}")
+    R = R[..., :3, :3]
+    # Q = U F R U^T: the head's rotation relative to facing the camera, in Unreal's axes
+    Q = _UE_FROM_ARKIT @ (_ARKIT_FROM_CV @ R) @ _UE_FROM_ARKIT.T
+    x = Q[..., :, 0]  # where the rotator takes Unreal's X axis
+    yaw = np.arctan2(x[..., 1], x[..., 0])
+    pitch = np.arctan2(x[..., 2], np.hypot(x[..., 0], x[..., 1]))
+    # Unreal's rotator matrix has Q[2, 1] = -sin(roll) cos(pitch), Q[2, 2] = cos(roll) cos(pitch)
+    roll = np.arctan2(-Q[..., 2, 1], Q[..., 2, 2])
+    return np.stack([yaw, pitch, roll], axis=-1)
+
+
+def head_rotation(yaw_pitch_roll: np.ndarray) -> np.ndarray:
+    """The inverse of ``head_yaw_pitch_roll``: (..., 3) radians -> (..., 3, 3) ``cam_from_head``
+    rotation (OpenCV camera axes), e.g. to place the head of a real take."""
+    a = np.asarray(yaw_pitch_roll, dtype=np.float64)
+    if a.ndim < 1 or a.shape[-1] != 3:
+        raise ShapeError(f"yaw_pitch_roll: expected (..., 3), got {a.shape}")
+    cy, sy = np.cos(a[..., 0]), np.sin(a[..., 0])
+    cp, sp = np.cos(a[..., 1]), np.sin(a[..., 1])
+    cr, sr = np.cos(a[..., 2]), np.sin(a[..., 2])
+    # Unreal's rotator matrix (row i = the image of axis i); Q is its transpose
+    M = np.stack(
+        [
+            np.stack([cp * cy, cp * sy, sp], axis=-1),
+            np.stack([sr * sp * cy - cr * sy, sr * sp * sy + cr * cy, -sr * cp], axis=-1),
+            np.stack([-(cr * sp * cy + sr * sy), cy * sr - cr * sp * sy, cr * cp], axis=-1),
+        ],
+        axis=-2,
+    )
+    Q = np.swapaxes(M, -1, -2)
+    return _ARKIT_FROM_CV @ (_UE_FROM_ARKIT.T @ Q @ _UE_FROM_ARKIT)
+
+
+def eye_yaw_pitch_roll(weights: np.ndarray) -> np.ndarray:
+    """Live Link Face's six eye columns from the gaze shapes of ARKit weights.
+
+    weights: (..., 52) in ``ARKIT52`` order
+    returns: (..., 6) ``LeftEyeYaw, LeftEyePitch, LeftEyeRoll, RightEyeYaw, RightEyePitch,
+        RightEyeRoll`` radians (signs as ``head_yaw_pitch_roll``: gaze toward the subject's
+        right and gaze down are positive). Linear in the shapes (``EYE_*`` constants, fitted
+        on the app's takes); the roll columns are 0 (the shapes carry no eye roll)
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim < 1 or w.shape[-1] != len(ARKIT52):
+        raise ShapeError(f"weights: expected (..., {len(ARKIT52)}) in ARKIT52 order, got {w.shape}")
+    col = {n: w[..., j] for j, n in enumerate(ARKIT52)}
+    k_in, k_out = EYE_YAW_PER_WEIGHT
+    k_down, k_up = EYE_PITCH_PER_WEIGHT
+    out = np.zeros((*w.shape[:-1], 6), dtype=np.float64)
+    for base, side, toward_right in ((0, "Left", 1.0), (3, "Right", -1.0)):
+        # the left eye looks toward the subject's right when it looks in, the right eye out
+        inward = k_in * col[f"eyeLookIn{side}"] - k_out * col[f"eyeLookOut{side}"] - EYE_YAW_REST
+        out[..., base] = toward_right * inward
+        out[..., base + 1] = k_down * col[f"eyeLookDown{side}"] - k_up * col[f"eyeLookUp{side}"]
+    return out
+
+
+def livelink_rotations(cam_from_head: np.ndarray | None, weights: np.ndarray) -> np.ndarray:
+    """The nine rotation columns (``LIVELINK_EXTRA`` order) of frames: (..., 9) radians.
+
+    cam_from_head: (..., 3, 3) / (..., 4, 4) head poses, or None (head columns 0)
+    weights: (..., 52) ARKit weights (the eye columns, ``eye_yaw_pitch_roll``)
+    """
+    eyes = eye_yaw_pitch_roll(weights)
+    head = np.zeros((*eyes.shape[:-1], 3)) if cam_from_head is None else head_yaw_pitch_roll(cam_from_head)
+    if head.shape[:-1] != eyes.shape[:-1]:
+        raise ShapeError(f"cam_from_head {head.shape[:-1]} and weights {eyes.shape[:-1]}: frames differ")
+    return np.concatenate([head, eyes], axis=-1)
 
 
 # ----------------------------------------------------------------------------------------- CSV

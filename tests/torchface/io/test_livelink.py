@@ -13,7 +13,11 @@ from torchface.io.livelink import (
     LIVELINK_EXTRA,
     LIVELINK_SHAPES,
     WeightsFileError,
+    eye_yaw_pitch_roll,
     format_timecode,
+    head_rotation,
+    head_yaw_pitch_roll,
+    livelink_rotations,
     parse_timecode,
     read_livelink_csv,
     read_weights,
@@ -207,3 +211,74 @@ def test_read_weights_errors(tmp_path: Path) -> None:
         read_weights(p)
     with pytest.raises(WeightsFileError, match="unknown weights format"):
         read_weights(tmp_path / "w.txt")
+
+
+# ------------------------------------------------------------------------- rotation columns
+FACING = np.diag([1.0, -1.0, -1.0])  # cam_from_head of a face looking straight into the camera
+
+
+def _turned(axis: list[float], angle: float) -> np.ndarray:
+    """cam_from_head of the facing head rotated by ``angle`` about its own model-frame ``axis``."""
+    from scipy.spatial.transform import Rotation
+
+    return FACING @ Rotation.from_rotvec(np.asarray(axis) * angle).as_matrix()
+
+
+@pytest.mark.parametrize(
+    "axis,angle,expected",
+    [
+        ([0, 1, 0], -0.3, [0.3, 0, 0]),  # the face turns toward the subject's right (-x): yaw +
+        ([1, 0, 0], 0.2, [0, 0.2, 0]),  # face direction (+z) toward -y: chin down, pitch +
+        ([0, 0, 1], -0.25, [0, 0, 0.25]),  # the subject's left (+x) toward -y: left ear down, roll +
+    ],
+)
+def test_head_angles_meaning(axis: list[float], angle: float, expected: list[float]) -> None:
+    np.testing.assert_allclose(head_yaw_pitch_roll(_turned(axis, angle)), expected, atol=1e-12)
+
+
+def test_head_angles_against_unreal_rotator_reference() -> None:
+    # reference: Unreal's rotator is yaw about Z, then pitch about -Y, then roll about -X
+    # (intrinsic, in its own axes), built here with scipy; the axes map X=-z, Y=x, Z=y of ARKit's
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1)
+    a = np.stack([rng.uniform(-3, 3, 40), rng.uniform(-1.5, 1.5, 40), rng.uniform(-3, 3, 40)], axis=1)
+    Q = Rotation.from_euler("ZYX", np.stack([a[:, 0], -a[:, 1], -a[:, 2]], axis=1)).as_matrix()
+    U = np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    R = FACING @ (U.T @ Q @ U)
+    np.testing.assert_allclose(head_yaw_pitch_roll(R), a, atol=1e-9)
+    np.testing.assert_allclose(head_rotation(a), R, atol=1e-12)
+    pose = np.tile(np.eye(4), (40, 1, 1))
+    pose[:, :3, :3] = R
+    np.testing.assert_allclose(head_yaw_pitch_roll(pose), a, atol=1e-9)  # 4x4 poses too
+
+
+def test_head_angles_bad_shape_is_an_error() -> None:
+    with pytest.raises(ValueError, match=r"expected \(\.\.\., 3, 3\)"):
+        head_yaw_pitch_roll(np.eye(2))
+
+
+@pytest.mark.parametrize("name", TAKES)
+def test_eye_columns_match_the_apps(name: str) -> None:
+    # the app writes eye rotations beside the gaze shapes; ours from the shapes must match them
+    take = read_livelink_csv(shared_data("arkit-takes", name))
+    eyes = eye_yaw_pitch_roll(take.weights)
+    for k, col in enumerate(LIVELINK_EXTRA[3:]):
+        if col.endswith("Roll"):
+            assert np.all(eyes[:, k] == 0.0)
+            continue
+        err = eyes[:, k] - take.extra[col]
+        rms = float(np.sqrt(np.mean(err**2)))
+        assert rms < 0.008, f"{col}: rms {rms:.4f} rad"
+        assert rms < 0.2 * float(np.std(take.extra[col])) or np.std(take.extra[col]) < 0.02
+
+
+def test_eye_signs() -> None:
+    w = np.zeros((2, 52))
+    w[0, ARKIT52.index("eyeLookInLeft")] = w[0, ARKIT52.index("eyeLookOutRight")] = 1.0  # both look right
+    w[1, ARKIT52.index("eyeLookDownLeft")] = w[1, ARKIT52.index("eyeLookDownRight")] = 1.0
+    e = eye_yaw_pitch_roll(w)
+    assert e[0, 0] > 0.4 and e[0, 3] > 0.4  # yaw toward the subject's right: positive, both eyes
+    assert e[1, 1] > 0.4 and e[1, 4] > 0.4  # gaze down: positive pitch
+    r = livelink_rotations(None, w)
+    assert r.shape == (2, 9) and np.all(r[:, :3] == 0) and np.array_equal(r[:, 3:], e)
