@@ -1,1 +1,4 @@
-"""Fuzz targets: ``fuzz_<name>(n, seed) -> counts`` per reader, run long by bench/fuzz.py and briefly by the tests."""
+"""Fuzz targets: ``fuzz_<name>(n, seed) -> counts`` per reader.
+
+bench/fuzz.py runs them long; the tests run each briefly.
+"""
