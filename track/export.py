@@ -20,13 +20,14 @@ A vertex of the animated mesh at a keyframe time is therefore ``C (R v(w) + t)``
 ``v(w) = neutral + sum_k w_k deltas_k`` the tracked mesh. A head facing the camera has rotation
 identity and sits at z < 0, its face (+z) toward the camera at the origin.
 
-CSV (Live Link Face layout, the header of the app's takes): ``Timecode`` (60 fps base, starting
-at the take's first timestamp modulo a day), ``BlendShapeCount`` (61), the 52 ARKit shapes
-mapped from the rig by ``torchface.models.names.mapping_for``, then ``HeadYaw``, ``HeadPitch``,
-``HeadRoll`` in radians — intrinsic Y-X-Z Euler angles of the head's rotation relative to facing
-the camera (``C R``), i.e. yaw about the head's up axis (positive: the subject turns to their
-own left), then pitch about its x axis (positive: chin down), then roll about its z axis — and
-the six eye rotation columns as 0 (we do not track gaze).
+CSV (Live Link Face layout, exactly as the app writes its takes; the tracker's own
+``weights.csv`` is the same file): ``torchface.io.livelink.write_livelink_csv`` —
+``Timecode`` (60 fps base, starting at the take's first timestamp modulo a day),
+``BlendShapeCount`` (61), the 52 ARKit shapes mapped from the rig by
+``torchface.models.names.mapping_for``, then ``HeadYaw``, ``HeadPitch``, ``HeadRoll`` from the
+tracked pose (``livelink.head_yaw_pitch_roll``: radians, the app's Unreal rotator convention;
+yaw positive toward the subject's right, pitch positive chin down, roll positive toward the
+left shoulder) and the six eye columns from the gaze shapes (``livelink.eye_yaw_pitch_roll``).
 
 Retargeting (``--target-rig``): the source rig's weights are mapped onto the target rig's shapes
 by ``torchface.models.retarget.retarget_map`` (same names first, then through ARKit 52); the
@@ -131,12 +132,12 @@ def head_trs(cam_from_head: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def head_euler(cam_from_head: np.ndarray) -> dict[str, np.ndarray]:
-    """Live Link Face's ``HeadYaw/HeadPitch/HeadRoll`` (T,) radians (conventions: module docstring)."""
-    from scipy.spatial.transform import Rotation
+    """Live Link Face's ``HeadYaw/HeadPitch/HeadRoll`` (T,) radians of (T, 4, 4) poses
+    (``torchface.io.livelink.head_yaw_pitch_roll``)."""
+    from torchface.io.livelink import head_yaw_pitch_roll
 
-    R = np.einsum("ij,tjk->tik", C_CAMERA, cam_from_head[:, :3, :3])
-    yaw, pitch, roll = Rotation.from_matrix(R).as_euler("YXZ").T
-    return {"HeadYaw": yaw, "HeadPitch": pitch, "HeadRoll": roll}
+    a = head_yaw_pitch_roll(cam_from_head)
+    return {"HeadYaw": a[:, 0], "HeadPitch": a[:, 1], "HeadRoll": a[:, 2]}
 
 
 # ------------------------------------------------------------------------------------ the stage
@@ -204,14 +205,14 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
     times = res.times - res.times[0]
 
     if cfg.format == "csv":
-        from torchface.io.livelink import LIVELINK_EXTRA, write_livelink_csv
+        from torchface.io.livelink import write_livelink_csv
 
         arkit = weights @ mapping.to_arkit.numpy().T  # a = x @ to_arkit^T, (T, 52)
-        extra = {n: np.zeros(res.frames) for n in LIVELINK_EXTRA}
-        extra.update(head_euler(poses))
+        # head columns from the pose; the writer takes the eye columns from the gaze shapes
         write_livelink_csv(
-            cfg.out, times, arkit, ARKIT52, fps=res.fps, extra=extra, start_s=float(res.times[0]) % 86400.0
-        )
+            cfg.out, times, arkit, ARKIT52, fps=res.fps, extra=head_euler(poses),
+            start_s=float(res.times[0]) % 86400.0,
+        )  # fmt: skip
     elif cfg.format == "glb":
         from torchface.io.gltf import GltfAnimation, export_glb
 

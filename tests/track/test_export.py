@@ -132,14 +132,13 @@ def test_csv_reads_back_through_the_corpus_loader(setup: dict) -> None:
     np.testing.assert_allclose(take.segments[0], held(setup["W"]), atol=1e-6)
     raw = read_livelink_csv(out)
     assert raw.timecode_fps == 60 and raw.start_s == pytest.approx(100.0, abs=1e-3)
-    # head rotation: relative to facing the camera, intrinsic Y-X-Z Euler angles (radians)
-    from scipy.spatial.transform import Rotation
+    # head rotation: the app's rotator angles of the pose (radians); eyes from the gaze shapes
+    from torchface.io.livelink import LIVELINK_EXTRA, eye_yaw_pitch_roll, head_rotation
 
-    R_rel = np.einsum("ij,tjk->tik", C_CAMERA, held(setup["P"])[:, :3, :3])
     angles = np.stack([raw.extra["HeadYaw"], raw.extra["HeadPitch"], raw.extra["HeadRoll"]], axis=1)
-    np.testing.assert_allclose(Rotation.from_euler("YXZ", angles).as_matrix(), R_rel, atol=1e-6)
-    for eye in ("LeftEyeYaw", "RightEyeRoll"):
-        np.testing.assert_array_equal(raw.extra[eye], 0.0)
+    np.testing.assert_allclose(head_rotation(angles), held(setup["P"])[:, :3, :3], atol=1e-6)
+    eyes = np.stack([raw.extra[n] for n in LIVELINK_EXTRA[3:]], axis=1)
+    np.testing.assert_allclose(eyes, eye_yaw_pitch_roll(raw.weights), atol=1e-9)
     assert list(raw.names) == list(ARKIT52)
     report = json.loads((setup["root"] / "csv.json").read_text())
     assert report["held_frames"] == list(LOST) and report["lost_frames"] == "hold"
@@ -156,15 +155,16 @@ def test_a_head_facing_the_camera_has_identity_rotation() -> None:
     np.testing.assert_allclose(np.abs(q[0]), [0, 0, 0, 1], atol=1e-12)
 
 
-def test_head_yaw_sign_is_the_subjects_left(setup: dict) -> None:
+def test_head_yaw_sign_is_the_apps(setup: dict) -> None:
     from track.export import head_euler
 
     P = np.eye(4)[None].repeat(2, 0)
     for k, yaw in enumerate((0.0, 20.0)):
-        pose = head_pose(yaw, 0.0, 0.0)
+        pose = head_pose(yaw, 0.0, 0.0)  # turned toward the subject's own left
         P[k, :3, :3] = pose.rotation.numpy()
     e = head_euler(P)
-    np.testing.assert_allclose(e["HeadYaw"], [0.0, math.radians(20.0)], atol=1e-9)
+    # the app's yaw is positive toward the subject's right
+    np.testing.assert_allclose(e["HeadYaw"], [0.0, -math.radians(20.0)], atol=1e-9)
     np.testing.assert_allclose(e["HeadPitch"], 0.0, atol=1e-9)
 
 

@@ -11,7 +11,8 @@ per take::
   app's takes) is not written anywhere: it is inferred from the frames (``FF`` runs 0..base-1
   and wraps when the seconds tick). Rows need not be one per timecode frame: a 30 rows/s take
   on a 60 fps timecode steps ``FF`` by 2.
-- ``BlendShapeCount`` is the number of value columns that follow (61); readers ignore it.
+- ``BlendShapeCount`` (``BlendshapeCount`` in newer app versions; both are read) is the number
+  of value columns that follow (61); readers ignore it. Lines end in ``\\n``; values have 10 decimals.
 - The 52 ARKit shapes in PascalCase, in the app's own order (``JawRight`` before ``JawLeft``,
   ``MouthRight`` before ``MouthLeft``), so columns are read by *name*, never by position; any
   spelling ``torchface.models.names.to_arkit`` accepts is read.
@@ -451,6 +452,37 @@ def _times_for(times: np.ndarray | None, T: int, fps: float, what: str) -> np.nd
     return t
 
 
+COUNT_COLUMN = "BlendShapeCount"
+"""The count column's header as in the real takes (newer app versions spell it
+``BlendshapeCount``; the reader takes either)."""
+
+LIVELINK_HEADER = ",".join(("Timecode", COUNT_COLUMN, *LIVELINK_SHAPES, *LIVELINK_EXTRA))
+"""The app's header line: 2 + 61 columns."""
+
+_PERM = np.array([ARKIT52.index(to_arkit(n) or "") for n in LIVELINK_SHAPES])  # ARKit -> app order
+
+
+def livelink_row(
+    time_of_day_s: float, weights: np.ndarray, rotations: np.ndarray, timecode_fps: int = 60
+) -> str:
+    """One CSV line (no newline) as the app writes it.
+
+    time_of_day_s: the frame's time, seconds since midnight (timecode ``HH:MM:SS:FF.fff``)
+    weights: (52,) ARKit weights in ``ARKIT52`` order (clipped to [0, 1])
+    rotations: (9,) radians in ``LIVELINK_EXTRA`` order (``livelink_rotations``)
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    r = np.asarray(rotations, dtype=np.float64)
+    if w.shape != (len(ARKIT52),) or r.shape != (len(LIVELINK_EXTRA),):
+        raise ShapeError(
+            f"livelink_row: expected weights (52,) and rotations (9,), got {w.shape} and {r.shape}"
+        )
+    values = np.concatenate([np.clip(w[_PERM], 0.0, 1.0), r])
+    # +0.0: a -0.0 would print as "-0.0000000000", which the app never writes
+    cells = ",".join(f"{v + 0.0:.10f}" for v in values)
+    return f"{format_timecode(time_of_day_s, timecode_fps)},{len(values)},{cells}"
+
+
 def write_livelink_csv(
     path: str | os.PathLike[str],
     times: np.ndarray | None,
@@ -462,14 +494,16 @@ def write_livelink_csv(
     timecode_fps: int = 60,
     start_s: float = 0.0,
 ) -> Path:
-    """Write a take as Live Link Face writes it (atomically).
+    """Write a take as Live Link Face writes it (atomically): ``LIVELINK_HEADER``, then one
+    ``livelink_row`` per frame (61 values).
 
     times: (T,) seconds (None: ``arange(T) / fps``); the timecode is ``start_s + times`` on a
         ``timecode_fps`` base (60, as the app)
     weights: (T, m) with shape ``names`` (any accepted spelling); clipped to [0, 1]; ARKit shapes
         not among ``names`` are written as 0
-    extra: optional non-shape columns, each (T,): the app's ``HeadYaw`` ... ``RightEyeRoll`` first
-        in its order, then any others in the given order; written unclipped
+    extra: rotation columns (``LIVELINK_EXTRA`` names), each (T,) radians, written unclipped;
+        head columns not given are 0, eye columns not given come from the gaze shapes
+        (``eye_yaw_pitch_roll``)
     """
     w = _to_arkit_matrix(np.asarray(weights, dtype=np.float64), list(names), str(path))
     T = w.shape[0]
@@ -477,23 +511,19 @@ def write_livelink_csv(
     if timecode_fps not in TIMECODE_RATES:
         raise TorchfaceError(f"timecode_fps: expected one of {TIMECODE_RATES}, got {timecode_fps}")
     extra = dict(extra or {})
-    order = [n for n in LIVELINK_EXTRA if n in extra] + [n for n in extra if n not in LIVELINK_EXTRA]
-    ex = []
-    for n in order:
-        a = np.asarray(extra[n], dtype=np.float64)
+    unknown = [n for n in extra if n not in LIVELINK_EXTRA]
+    if unknown:
+        raise TorchfaceError(
+            f"{path}: extra columns {unknown}: the app's layout has only {list(LIVELINK_EXTRA)}"
+        )
+    rot = livelink_rotations(None, w)
+    for n, a in extra.items():
+        a = np.asarray(a, dtype=np.float64)
         if a.shape != (T,):
             raise ShapeError(f"extra[{n!r}]: expected ({T},), got {a.shape}")
-        ex.append(a)
-    col = {n: j for j, n in enumerate(ARKIT52)}
-    perm = [col[to_arkit(n)] for n in LIVELINK_SHAPES]  # type: ignore[index]
-    body = np.clip(w[:, perm], 0.0, 1.0)
-    if ex:
-        body = np.concatenate([body, np.stack(ex, axis=1)], axis=1)
-    count = body.shape[1]
-    lines = [",".join(("Timecode", "BlendShapeCount", *LIVELINK_SHAPES, *order))]
-    for i in range(T):
-        cells = ",".join(f"{v:.10f}" for v in body[i])
-        lines.append(f"{format_timecode(start_s + t[i], timecode_fps)},{count},{cells}")
+        rot[:, LIVELINK_EXTRA.index(n)] = a
+    lines = [LIVELINK_HEADER]
+    lines += [livelink_row(start_s + t[i], w[i], rot[i], timecode_fps) for i in range(T)]
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return Path(path)

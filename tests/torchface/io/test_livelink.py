@@ -11,6 +11,7 @@ import pytest
 from tests._shared import shared_data
 from torchface.io.livelink import (
     LIVELINK_EXTRA,
+    LIVELINK_HEADER,
     LIVELINK_SHAPES,
     WeightsFileError,
     eye_yaw_pitch_roll,
@@ -282,3 +283,51 @@ def test_eye_signs() -> None:
     assert e[1, 1] > 0.4 and e[1, 4] > 0.4  # gaze down: positive pitch
     r = livelink_rotations(None, w)
     assert r.shape == (2, 9) and np.all(r[:, :3] == 0) and np.array_equal(r[:, 3:], e)
+
+
+@pytest.mark.parametrize("name", TAKES)
+def test_round_trip_of_real_takes_is_byte_identical(tmp_path: Path, name: str) -> None:
+    # the app's take, read and written again: the same header, timecodes, counts and values;
+    # the only cells allowed to differ are the app's shape weights above 1, which we clip
+    src = shared_data("arkit-takes", name)
+    take = read_livelink_csv(src)
+    out = write_livelink_csv(tmp_path / name, take.times, take.weights, extra=take.extra,
+                             start_s=take.start_s, timecode_fps=take.timecode_fps)  # fmt: skip
+    ours, theirs = out.read_text().splitlines(), src.read_text().splitlines()
+    assert ours[0] == theirs[0] == LIVELINK_HEADER
+    assert len(ours) == len(theirs)  # no truncated rows in these takes
+    clipped = 0
+    for a, b in zip(ours[1:], theirs[1:]):
+        if a == b:
+            continue
+        for x, y in zip(a.split(","), b.split(",")):
+            if x != y:
+                assert float(y) > 1.0 and x == "1.0000000000", (x, y)
+                clipped += 1
+    assert clipped == int((read_raw_values(src) > 1.0).sum())
+
+
+def read_raw_values(path: Path) -> np.ndarray:
+    rows = [line.split(",") for line in path.read_text().splitlines()[1:]]
+    return np.array([[float(v) for v in r[2:54]] for r in rows])
+
+
+def test_newer_count_header_spelling_is_read(tmp_path: Path) -> None:
+    src = shared_data("arkit-takes", "jmtechart_myslate_3.csv")
+    q = tmp_path / "newer.csv"
+    q.write_text(src.read_text().replace("Timecode,BlendShapeCount,", "Timecode,BlendshapeCount,", 1))
+    a, b = read_livelink_csv(src), read_livelink_csv(q)
+    np.testing.assert_array_equal(a.weights, b.weights)
+    np.testing.assert_array_equal(a.times, b.times)
+    assert a.extra.keys() == b.extra.keys() and "BlendshapeCount" not in b.extra
+
+
+def test_eye_columns_default_to_the_gaze_shapes(tmp_path: Path) -> None:
+    times, weights, _ = _random_take(T=8)
+    take = read_livelink_csv(write_livelink_csv(tmp_path / "t.csv", times, weights))
+    np.testing.assert_allclose(
+        np.stack([take.extra[n] for n in LIVELINK_EXTRA], axis=1),
+        livelink_rotations(None, weights), atol=1e-9,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="only"):
+        write_livelink_csv(tmp_path / "u.csv", times, weights, extra={"Foo": np.zeros(8)})
