@@ -56,10 +56,10 @@ def _resolve(spec: str) -> Target:
 
 
 def _worker(spec: str, seeds: mp.Queue, results: mp.Queue) -> None:
-    import torch
-
-    torch.set_num_threads(1)
     fn = _resolve(spec)
+    torch = sys.modules.get("torch")  # one thread per worker, where the target uses torch at all
+    if torch is not None:
+        torch.set_num_threads(1)
     while True:
         seed = seeds.get()
         if seed is None:

@@ -169,8 +169,15 @@ class _Fallback(Exception):
     """The fast path cannot handle this file in bulk; use the per-line reader."""
 
 
+# a statement keyword with nothing after it: the bulk scans look for "keyword " and would skip
+# it, so the per-line reader must see the file and name the line
+_BARE_STATEMENT = re.compile(rb"(?m)^(?:v|vt|f|usemtl|mtllib) *(?:#[^\n]*)?$")
+
+
 def _loadtxt_run(run: tuple[int, int, bytes, int], ncols: int) -> np.ndarray:
     _, rows, text, _ = run
+    if not text.isascii():  # loadtxt splits on more than bytes.split() does (e.g. a NO-BREAK SPACE)
+        raise _Fallback
     try:
         arr = np.loadtxt(
             io.BytesIO(text), usecols=range(1, ncols + 1), comments="#", dtype=np.float64, ndmin=2
@@ -235,7 +242,7 @@ def read_obj_vertices(path: str | os.PathLike[str]) -> np.ndarray:
     runs = _runs(data, b"v")
     if not runs:
         raise ObjError(f"{path}: no vertices ('v' lines) in the OBJ file")
-    if b"\\" in data:  # a possible line continuation: the per-line reader rejects those
+    if b"\\" in data or _BARE_STATEMENT.search(data):  # continuations, bare keywords: per line
         return read_obj_reference(path, vertices_only=True).vertices
     try:
         arrays = [_loadtxt_run(r, 3) for r in runs]
@@ -260,6 +267,8 @@ def read_obj(path: str | os.PathLike[str]) -> ObjMesh:
 
 def _read_obj_fast(path: Path, data: bytes) -> ObjMesh:
     if b"\\" in data:  # a possible line continuation: the per-line reader rejects those
+        raise _Fallback
+    if _BARE_STATEMENT.search(data):
         raise _Fallback
     v_runs = _runs(data, b"v")
     if not v_runs:
@@ -424,11 +433,15 @@ def read_obj_reference(path: str | os.PathLike[str], vertices_only: bool = False
             sizes.append(len(corners))
             face_mat.append(current)
         elif key == b"usemtl":
+            if len(tokens) < 2:
+                fail(lineno, "'usemtl' needs a material name")
             name = b" ".join(tokens[1:]).decode("utf-8", "replace")
             if name not in materials:
                 materials.append(name)
             current = materials.index(name)
         elif key == b"mtllib":
+            if len(tokens) < 2:
+                fail(lineno, "'mtllib' needs a file name")
             mtllibs.append(b" ".join(tokens[1:]).decode("utf-8", "replace"))
     if not verts:
         raise ObjError(f"{path}: no vertices ('v' lines) in the OBJ file")

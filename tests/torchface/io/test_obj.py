@@ -179,6 +179,12 @@ def test_face_mask_selects_polygons(tmp_path: Path) -> None:
         ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1/1/1/1 2 3\n", 4, "malformed face corner"),
         ("v 0 0 0\nv 1 0 0 \\\n 0\nv 0 1 0\n", 2, "continuations"),
         ("# header\n\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 3\nf 3 2 1 9\n", 8, "index 9"),
+        # found by bench/fuzz.py: statements the bulk scans skipped, a whitespace loadtxt splits on
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nv", 5, "needs 3 numbers"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf  # no corners\n", 4, "at least 3"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl\nf 1 2 3\n", 4, "needs a material name"),
+        ("mtllib \nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", 1, "needs a file name"),
+        ("v 0 0 0\nv 1\xa00 0\nv 0 1 0\nf 1 2 3\n", 2, "needs 3 numbers"),
     ],
     ids=[
         "bad-float",
@@ -194,6 +200,11 @@ def test_face_mask_selects_polygons(tmp_path: Path) -> None:
         "four-fields",
         "continuation",
         "line-count-with-blanks",
+        "bare-v-at-end",
+        "bare-f",
+        "usemtl-without-name",
+        "mtllib-without-name",
+        "no-break-space",
     ],
 )
 def test_malformed_names_file_and_line(tmp_path: Path, text: str, line: int, what: str) -> None:
