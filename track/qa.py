@@ -245,6 +245,12 @@ class FrameComposer:
         self._curves = ov.CurvesPanel((self.layout.size[0], L.curves_height), list(self.curves), cfg.window_s)
         self._residual = ov.ResidualPanel((pw, L.residual_height), cfg.residual_range_mm)
         self._curve_values = list(self.curves.values())
+        # the key to the image: what the blue shading, the yellow contour (and the edges) are
+        self._legend = [(f"tracked model ({cfg.alpha:.0%} opaque)", ov.TINT_RGB, "fill")]
+        if cfg.outline:
+            self._legend.append(("model silhouette", ov.OUTLINE_RGB, "line"))
+        if cfg.wireframe:
+            self._legend.append(("visible edges", ov.WIREFRAME_RGB, "line"))
         self._tri = rig.triangles
         self._tri_np = rig.triangles.numpy()
         self._Kmat = intrinsics.K().double().numpy()
@@ -290,6 +296,7 @@ class FrameComposer:
                 ov.draw_wireframe(image, verts, self._tri_np, self._Kmat, view.depth)
             if cfg.outline:
                 ov.draw_outline(image, view.mask)
+            ov.draw_legend(image, self._legend)
             r = ov.depth_residual(frame.depth, view.depth)
             stats = ov.residual_stats(r, view.mask)
             self.residual_median_mm[i], self.residual_rms_mm[i] = stats.median_abs_mm, stats.rms_mm
@@ -473,6 +480,7 @@ def write_summary(
     except ImportError as e:
         raise MissingExtraError("matplotlib", "plots", "the QA summary picture") from e
     from torchface.io.atomic import atomic_path
+    from torchface.render import overlay as ov
 
     t = result.times[:T]
     lost = ~result.has_pose[:T]
@@ -497,16 +505,26 @@ def write_summary(
         )  # fmt: skip
         ax.set_yticks(range(len(active)))
         ax.set_yticklabels([names[k] for k in active], fontsize=max(4, min(8, 400 // max(len(active), 1))))
+        # the subject's left and right shapes in the darker blue and vermillion of the same palette
+        side_rgb = {"left": (0.0, 0.45, 0.70), "right": (0.84, 0.37, 0.0)}
+        for label, k in zip(ax.get_yticklabels(), active):
+            label.set_color(side_rgb.get(ov.side_of(names[k])[0], "black"))
         # the bar spans all rows: stealing width from the heat map alone would misalign its time axis
         fig.colorbar(im, ax=list(axes), pad=0.01, fraction=0.025, aspect=40, label="weight")
-    ax.set_title(f"weights of the shapes that move (> 0.05), {len(active)} of {len(names)}; grey = no pose")
+    ax.set_title(
+        f"weights of the shapes that move (> 0.05), {len(active)} of {len(names)}; grey = no pose; "
+        "names: subject's left blue, right vermillion"
+    )
     ax = axes[1]
-    for name, values in curves.items():
-        ax.plot(t, values[:T], lw=1.2, label=name)
+    # the video's colours: a left/right pair cool and warm (colour-blind safe), the right dashed
+    for (name, values), style in zip(curves.items(), ov.series_styles(list(curves))):
+        colour = tuple(c / 255 for c in style.colour)
+        ax.plot(t, values[:T], lw=1.4, label=name, color=colour, ls="--" if style.dashed else "-")
+    ax.set_facecolor((0.12, 0.12, 0.13))  # the palette is chosen for a dark ground, as in the video
     ax.set_ylim(-0.02, 1.02)
     ax.set_ylabel("weight")
-    ax.legend(loc="upper right", fontsize=8, ncol=3)
-    ax.set_title("main shapes (ARKit names)")
+    ax.legend(loc="upper right", fontsize=8, ncol=3, facecolor=(0.2, 0.2, 0.22), labelcolor="white")
+    ax.set_title("main shapes (ARKit names; subject's left solid, right dashed)")
     ax = axes[2]
     tracker = np.array([(_residual_of(e) or np.nan) * 1000 for e in result.per_frame[:T]])
     tracker[lost] = np.nan

@@ -78,10 +78,18 @@ def test_overlay_is_aligned_with_the_true_face(take: Path) -> None:
     out = run(replace(cfg, source=f"tum:{take / 'take'}", out=take / "aligned.mp4"))
     with av.open(str(out.video)) as c:
         decoded = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    # the legend's box in the corner changes pixels too: leave it out of the comparison
+    from torchface.render.overlay import draw_legend
+
+    with FrameComposer(cfg, result, rig, K) as qa:
+        x0, y0, x1, y1 = draw_legend(np.zeros((K.height, K.width, 3), np.uint8), qa._legend)
     for i, truth in truths.items():
         image = decoded[i][: K.height, : K.width].astype(int)
         changed = np.abs(image - src[i].color.astype(int)).max(-1) > 25
         changed = cv2.morphologyEx(changed.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+        assert changed[y0:y1, x0:x1].mean() > 0.5  # the legend is there
+        changed[y0:y1, x0:x1] = False
+        assert not truth[y0:y1, x0:x1].any()  # and does not hide the face
         assert iou(changed, truth) >= 0.9
 
 

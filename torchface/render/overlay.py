@@ -29,6 +29,8 @@ from torchface.geometry.mesh import vertex_normals
 from torchface.render.offscreen import Renderer
 
 TINT_RGB = (110, 200, 255)  # a light blue no skin has: the overlay reads against the face
+OUTLINE_RGB = (255, 220, 60)  # yellow: stands out on skin, on the blue tint and on a dark room
+WIREFRAME_RGB = (255, 255, 255)
 GREY_INVALID = (128, 128, 128)  # model drawn, no valid data depth
 GREY_OUTSIDE = (45, 45, 50)  # no model
 # lights in the camera frame, pointing from the surface toward the light: a key light at the
@@ -129,7 +131,7 @@ def composite(
 
 
 def draw_outline(
-    image: np.ndarray, mask: np.ndarray, color: tuple[int, int, int] = (255, 220, 60)
+    image: np.ndarray, mask: np.ndarray, color: tuple[int, int, int] = OUTLINE_RGB
 ) -> np.ndarray:
     """Draw the outline of ``mask`` (H, W) bool, the model's silhouette, on ``image`` in place:
     the crispest check of alignment against the face's edges in the image."""
@@ -145,7 +147,7 @@ def draw_wireframe(
     triangles: np.ndarray,
     K: np.ndarray,
     depth: np.ndarray,
-    color: tuple[int, int, int] = (255, 255, 255),
+    color: tuple[int, int, int] = WIREFRAME_RGB,
     tolerance_m: float = 0.004,
     alpha: float = 0.35,
 ) -> np.ndarray:
@@ -287,7 +289,9 @@ class ResidualPanel:
         y0, x0, x1, bar_h = h - self.LEGEND_H + 4, 8, w - 8, 8
         ramp = _LUT[np.linspace(0, len(_LUT) - 1, max(x1 - x0, 1)).astype(np.int64)]
         self._base[y0 : y0 + bar_h, x0:x1] = ramp[None]
-        for frac, text in ((0.0, f"-{range_mm:g} mm"), (0.5, "0"), (1.0, f"+{range_mm:g} mm")):
+        # which way is which: data - model < 0 where the sensor saw the surface nearer than the model
+        ticks = ((0.0, f"-{range_mm:g} mm nearer"), (0.5, "0"), (1.0, f"farther +{range_mm:g} mm"))
+        for frac, text in ticks:
             (tw, _), _ = cv2.getTextSize(text, _FONT, scale, 1)
             x = int(np.clip(x0 + frac * (x1 - x0) - tw * frac, 0, w - tw))
             put_text(self._base, text, (x, h - 4), scale)
@@ -313,11 +317,98 @@ class ResidualPanel:
 
 # -- weights ------------------------------------------------------------------------------------
 
-CURVE_COLOURS = (
-    (255, 200, 60), (90, 200, 255), (60, 140, 255), (255, 110, 160), (230, 90, 230), (120, 230, 120),
-    (240, 240, 240), (255, 150, 60),
-)  # fmt: skip
-BAR_RGB = (90, 200, 255)
+# Colours of shapes, from Okabe and Ito's colour-blind-safe palette (as RGB; readable on the
+# panels' dark grey). The two shapes of a left/right pair must never look alike: the subject's
+# left side is always a cool colour and the right a warm one (sky blue / orange, bluish green /
+# vermillion, ...), the pair of hues that stays apart for red-green colour blindness too, and a
+# right-side curve is dashed as well, so a pair reads apart even in grey. Shapes of no side
+# (jawOpen, browInnerUp) take white, yellow, purple.
+LEFT_RGB = ((86, 180, 233), (0, 158, 115), (150, 205, 250), (70, 200, 170))
+RIGHT_RGB = ((230, 159, 0), (213, 94, 0), (240, 190, 100), (230, 130, 90))
+CENTRE_RGB = ((235, 235, 235), (240, 228, 66), (204, 121, 167), (160, 160, 160))
+# weight bars: coloured by side only (left / right / neither), the same hues as the first pair
+BAR_LEFT_RGB, BAR_RIGHT_RGB, BAR_RGB = LEFT_RGB[0], RIGHT_RGB[0], (190, 190, 195)
+
+
+def side_of(name: str) -> tuple[str, str]:
+    """The face side a shape name belongs to and the name without it: ``("left"|"right"|"", base)``.
+
+    Knows ARKit's ``eyeBlinkLeft`` and the ``_L``/``_R`` suffixes of ICT-FaceKit and most rigs.
+
+    >>> side_of("eyeBlinkLeft"), side_of("mouthSmile_R"), side_of("jawOpen")
+    (('left', 'eyeBlink'), ('right', 'mouthSmile'), ('', 'jawOpen'))
+    """
+    for side, suffixes in (("left", ("Left", "_L", "_l", ".L")), ("right", ("Right", "_R", "_r", ".R"))):
+        for suffix in suffixes:
+            if name.endswith(suffix) and len(name) > len(suffix):
+                return side, name[: -len(suffix)]
+    return "", name
+
+
+@dataclass(frozen=True)
+class SeriesStyle:
+    """How one named series is drawn: its RGB colour and whether its line is dashed."""
+
+    colour: tuple[int, int, int]
+    dashed: bool
+
+
+def series_styles(names: Sequence[str]) -> list[SeriesStyle]:
+    """A style per name: left/right partners share a slot of ``LEFT_RGB``/``RIGHT_RGB`` (cool vs
+    warm; the right one dashed), shapes of no side take ``CENTRE_RGB`` in turn."""
+    slots: dict[str, int] = {}
+    centre = 0
+    out = []
+    for name in names:
+        side, base = side_of(name)
+        if side:
+            k = slots.setdefault(base, len(slots))
+            palette = LEFT_RGB if side == "left" else RIGHT_RGB
+            out.append(SeriesStyle(palette[k % len(palette)], side == "right"))
+        else:
+            out.append(SeriesStyle(CENTRE_RGB[centre % len(CENTRE_RGB)], False))
+            centre += 1
+    return out
+
+
+def bar_colour(name: str) -> tuple[int, int, int]:
+    """The weight bar's colour of a shape: by its side (``BAR_LEFT_RGB``, ``BAR_RIGHT_RGB``, ``BAR_RGB``)."""
+    return {"left": BAR_LEFT_RGB, "right": BAR_RIGHT_RGB}.get(side_of(name)[0], BAR_RGB)
+
+
+def draw_legend(
+    image: np.ndarray,
+    entries: Sequence[tuple[str, tuple[int, int, int], str]],
+    origin: tuple[int, int] = (6, 6),
+) -> tuple[int, int, int, int]:
+    """A key in a dark box at ``origin`` (top left), one line per ``(text, colour, mark)``, in place.
+
+    mark: ``"fill"`` a filled swatch, ``"line"`` a short line, ``"dash"`` a dashed one. Returns
+    the box it covers, ``(x0, y0, x1, y1)`` (exclusive ends).
+    """
+    cv2 = import_cv2()
+    H, W = image.shape[:2]
+    scale = _font_scale(W) * 0.9
+    (tw, th), _ = cv2.getTextSize("Ag", _FONT, scale, 1)
+    line_h, swatch = th + 7, 16
+    width = 12 + swatch + max((cv2.getTextSize(t, _FONT, scale, 1)[0][0] for t, _, _ in entries), default=0)
+    x0, y0 = origin
+    x1, y1 = min(x0 + width + 6, W - 1), min(y0 + line_h * len(entries) + 6, H - 1)
+    box = image[y0:y1, x0:x1]
+    box[:] = (box.astype(np.float32) * 0.35 + 8).astype(np.uint8)  # darken: legible on any image
+    for k, (text, colour, mark) in enumerate(entries):
+        yb = y0 + 4 + (k + 1) * line_h - 4  # text baseline
+        ym = yb - th // 2
+        xa, xb = x0 + 5, x0 + 5 + swatch
+        if mark == "fill":
+            cv2.rectangle(image, (xa, ym - th // 2), (xb, ym + th // 2), colour, -1)
+        elif mark == "dash":
+            for xs in range(xa, xb, 6):
+                cv2.line(image, (xs, ym), (min(xs + 3, xb), ym), colour, 2, cv2.LINE_AA)
+        else:
+            cv2.line(image, (xa, ym), (xb, ym), colour, 2, cv2.LINE_AA)
+        put_text(image, text, (xb + 5, yb), scale, (235, 235, 235))
+    return x0, y0, x1, y1
 
 
 class WeightBars:
@@ -332,7 +423,16 @@ class WeightBars:
         self.size, self.names = size, list(names)
         self._base = np.full((h, w, 3), 20, np.uint8)
         scale = _font_scale(w)
-        put_text(self._base, title, (6, 13), scale)
+        self._colours = [bar_colour(x) for x in self.names]
+        key = [
+            (word, c) for word, c in (("left", BAR_LEFT_RGB), ("right", BAR_RIGHT_RGB)) if c in self._colours
+        ]
+        key_w = sum(cv2.getTextSize(word, _FONT, scale, 1)[0][0] + 8 for word, _ in key)
+        put_text(self._base, title, (6, 13), fit_scale(title, w - 16 - key_w, scale))
+        x = w - key_w - 2
+        for word, c in key:  # which colour is which side, at the right end of the title
+            put_text(self._base, word, (x, 13), scale, c)
+            x += cv2.getTextSize(word, _FONT, scale, 1)[0][0] + 8
         n = max(len(self.names), 1)
         top = 18
         self._row = max((h - top - 2) / n, 1.0)
@@ -359,9 +459,8 @@ class WeightBars:
             if not np.isfinite(values[k]):
                 continue
             val = float(np.clip(values[k], 0.0, 1.0))
-            cv2.rectangle(
-                panel, (self._x0, ya), (int(self._x0 + val * (self._x1 - self._x0)), yb), BAR_RGB, -1
-            )
+            x = int(self._x0 + val * (self._x1 - self._x0))
+            cv2.rectangle(panel, (self._x0, ya), (x, yb), self._colours[k], -1)
             if self._labels:
                 org = (self._x1 + 3, yb - max(int(self._row * 0.15), 1))
                 cv2.putText(panel, f"{val:.2f}", org, _FONT, self._scale, (235, 235, 235), 1, cv2.LINE_AA)
@@ -371,7 +470,8 @@ class WeightBars:
 class CurvesPanel:
     """Curves of a few series over the last ``window_s`` seconds; grid and legend drawn once.
 
-    size: (w, h) of the panel; names: the series, in their colour order
+    size: (w, h) of the panel; names: the series; their colours and dashes are ``series_styles``
+    (a left/right pair cool and warm, the right one dashed), keyed by a line sample before each name
     """
 
     def __init__(self, size: tuple[int, int], names: Sequence[str], window_s: float = 2.0) -> None:
@@ -386,18 +486,24 @@ class CurvesPanel:
         for level in (0.0, 0.5, 1.0):
             y = int(bottom - level * (bottom - top))
             cv2.line(self._base, (left, y), (right, y), (50, 50, 55), 1)
+        self.styles = series_styles(self.names)
         title = f"last {window_s:g} s"
-        scale = fit_scale("  ".join([title, *self.names]) + " " * 4 * len(self.names), w - 12, _font_scale(w))
+        sample = 18  # a line sample before each name: solid or dashed as its curve
+        scale = fit_scale(
+            "  ".join([title, *self.names]) + " " * 4 * len(self.names), w - 12 - sample * len(self.names),
+            _font_scale(w),
+        )  # fmt: skip
         put_text(self._base, title, (6, 13), scale)
         x = 12 + cv2.getTextSize(title, _FONT, scale, 1)[0][0]
-        for k, name in enumerate(self.names):
-            put_text(self._base, name, (x, 13), scale, CURVE_COLOURS[k % len(CURVE_COLOURS)])
+        for name, style in zip(self.names, self.styles):
+            _polyline(self._base, np.array([[x, 9], [x + sample - 4, 9]], np.float64), style, shift=0)
+            x += sample
+            put_text(self._base, name, (x, 13), scale, style.colour)
             x += cv2.getTextSize(name, _FONT, scale, 1)[0][0] + 12
 
     def draw(self, times: np.ndarray, series: Sequence[np.ndarray], now: float) -> np.ndarray:
         """times: (N,) seconds; series: per name (N,) values in [0, 1], NaN = no pose (the line
         breaks); the panel shows ``[now - window_s, now]``."""
-        cv2 = import_cv2()
         panel = self._base.copy()
         left, top, right, bottom = self._box
         sel = (times >= now - self.window_s) & (times <= now + 1e-9)
@@ -407,14 +513,29 @@ class CurvesPanel:
             good = np.isfinite(y)
             # one polyline per run of frames with a pose
             edges = np.flatnonzero(np.diff(np.concatenate(([0], good.astype(np.int8), [0]))))
-            runs = [
-                np.rint(np.stack((x[a:b], y[a:b]), 1) * 4).astype(np.int32)
-                for a, b in zip(edges[::2], edges[1::2])
-            ]
-            if runs:
-                colour = CURVE_COLOURS[k % len(CURVE_COLOURS)]
-                cv2.polylines(panel, runs, False, colour, 1, cv2.LINE_AA, shift=2)
+            for a, b in zip(edges[::2], edges[1::2]):
+                _polyline(panel, np.stack((x[a:b], y[a:b]), 1), self.styles[k])
         return panel
+
+
+def _polyline(
+    image: np.ndarray, points: np.ndarray, style: SeriesStyle, shift: int = 2, dash: float = 6.0
+) -> None:
+    """points: (N, 2) pixel coordinates; solid, or dashes of ``dash`` pixels and gaps as long, in place."""
+    cv2 = import_cv2()
+    if len(points) < 2:
+        return
+    pieces = [points]
+    if style.dashed:  # dashes measured along the line, so they keep their length at any frame rate
+        s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))))
+        starts = np.arange(0.0, s[-1], 2 * dash)
+        ends = np.minimum(starts + dash, s[-1])
+        pieces = [
+            np.stack([np.interp(u, s, points[:, 0]), np.interp(u, s, points[:, 1])], 1)
+            for u in (np.linspace(a, b, 3) for a, b in zip(starts, ends))
+        ]
+    scaled = [np.rint(p * (1 << shift)).astype(np.int32) for p in pieces]
+    cv2.polylines(image, scaled, False, style.colour, 2, cv2.LINE_AA, shift=shift)
 
 
 # -- text ---------------------------------------------------------------------------------------

@@ -181,10 +181,12 @@ def test_weight_bars_are_as_long_as_the_values() -> None:
     bars = ov.WeightBars((320, 120), names)
     values = np.array([1.0, 0.25, 0.5])
     panel = bars.draw(values)
-    filled = np.all(panel == ov.BAR_RGB, axis=-1)
-    lengths = np.array([filled[(ya + yb) // 2].sum() for ya, yb in bars._rows])
+    colours = [ov.BAR_RGB, ov.BAR_LEFT_RGB, ov.BAR_RIGHT_RGB]  # by side: none, left, right
+    rows = [(ya + yb) // 2 for ya, yb in bars._rows]
+    lengths = np.array([np.all(panel[y] == c, axis=-1).sum() for y, c in zip(rows, colours)])
     np.testing.assert_allclose(lengths / lengths[0], values, atol=0.02)
-    assert not np.all(bars.draw(None) == ov.BAR_RGB, axis=-1).any()
+    empty = bars.draw(None)
+    assert not any(np.all(empty[y] == c, axis=-1).any() for y, c in zip(rows, colours))
 
 
 def test_curves_break_where_there_is_no_pose() -> None:
@@ -196,7 +198,7 @@ def test_curves_break_where_there_is_no_pose() -> None:
     x = 6 + (t - (t[-1] - 1.0)) * (200 - 12)
     y = int(round(80 - 6 - 0.5 * (80 - 6 - 18)))
     # anti-aliased: a lit pixel is close to the curve's colour, the background is near black
-    near = np.abs(img.astype(int) - np.array(ov.CURVE_COLOURS[0])).max(-1) < 90
+    near = np.abs(img.astype(int) - np.array(ov.series_styles(["jawOpen"])[0].colour)).max(-1) < 90
     lit = [near[y - 1 : y + 2, int(round(xi))].any() for xi in x]
     lit_a = np.array(lit)
     assert lit_a[2:9].all() and lit_a[21:].all()
@@ -216,3 +218,68 @@ def test_outline_is_the_silhouette_boundary() -> None:
     # every pixel with a 4-neighbour outside is drawn; nothing away from the boundary is
     assert not (boundary(np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]])) & ~drawn).any()
     assert not (drawn & ~boundary(np.ones((3, 3)))).any()
+
+
+# Machado, Oliveira and Fernandes (2009), severity 1.0, on linear RGB: what a person with each
+# kind of dichromacy sees (an independent model of colour vision, not the palette's own claim)
+_DICHROMACY = {
+    "protanopia": [[0.152286, 1.052583, -0.204868], [0.114503, 0.786281, 0.099216],
+                   [-0.003882, -0.048116, 1.051998]],
+    "deuteranopia": [[0.367322, 0.860646, -0.227968], [0.280085, 0.672501, 0.047413],
+                     [-0.011820, 0.042940, 0.968881]],
+    "tritanopia": [[1.255528, -0.076749, -0.178779], [-0.078411, 0.930809, 0.147602],
+                   [0.004733, 0.691367, 0.303900]],
+    "normal": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+}  # fmt: skip
+
+
+def _seen(rgb: tuple[int, int, int], vision: str) -> np.ndarray:
+    c = np.asarray(rgb, np.float64) / 255
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    sim = np.clip(np.asarray(_DICHROMACY[vision]) @ lin, 0, 1)
+    return np.where(sim <= 0.0031308, sim * 12.92, 1.055 * sim ** (1 / 2.4) - 0.055) * 255
+
+
+@pytest.mark.parametrize("vision", sorted(_DICHROMACY))
+def test_left_right_partners_look_different_to_every_kind_of_colour_vision(vision: str) -> None:
+    names = ["jawOpen", "eyeBlinkLeft", "eyeBlinkRight", "mouthSmileLeft", "mouthSmileRight", "browInnerUp",
+             "cheekSquint_L", "cheekSquint_R", "noseSneerLeft", "noseSneerRight"]  # fmt: skip
+    styles = dict(zip(names, ov.series_styles(names)))
+    for left in (n for n in names if ov.side_of(n)[0] == "left"):
+        right = left.replace("Left", "Right").replace("_L", "_R")
+        a, b = styles[left], styles[right]
+        assert not a.dashed and b.dashed
+        assert np.linalg.norm(_seen(a.colour, vision) - _seen(b.colour, vision)) > 70, (left, right)
+    # and every curve stands out from the panel's dark background
+    for name, st in styles.items():
+        assert _seen(st.colour, vision).max() > 120, name
+    bars = [ov.BAR_LEFT_RGB, ov.BAR_RIGHT_RGB]
+    assert np.linalg.norm(_seen(bars[0], vision) - _seen(bars[1], vision)) > 70
+
+
+def test_a_right_side_curve_is_dashed() -> None:
+    names = ["eyeBlinkLeft", "eyeBlinkRight"]
+    panel = ov.CurvesPanel((400, 80), names, window_s=1.0)
+    t = np.arange(31) / 30
+    img = panel.draw(t, [np.full(31, 0.8), np.full(31, 0.2)], now=1.0)
+    left, top, right, bottom = panel._box
+    y_left, y_right = int(round(bottom - 0.8 * (bottom - top))), int(round(bottom - 0.2 * (bottom - top)))
+    styles = ov.series_styles(names)
+
+    def lit(y: int, colour: tuple[int, int, int]) -> np.ndarray:
+        near = np.abs(img[y - 1 : y + 2, left + 2 : right - 2].astype(int) - np.array(colour)).max(-1) < 90
+        return near.any(0)
+
+    assert lit(y_left, styles[0].colour).mean() > 0.95  # solid
+    assert 0.3 < lit(y_right, styles[1].colour).mean() < 0.8  # dashes and gaps
+
+
+def test_legend_draws_a_key_per_entry() -> None:
+    img = np.full((200, 320, 3), 200, np.uint8)
+    entries = [("tracked model", ov.TINT_RGB, "fill"), ("outline", ov.OUTLINE_RGB, "line")]
+    x0, y0, x1, y1 = ov.draw_legend(img, entries)
+    for _, colour, _ in entries:
+        assert np.all(img[y0:y1, x0:x1] == colour, axis=-1).sum() >= 10
+    outside = np.ones(img.shape[:2], bool)
+    outside[y0:y1, x0:x1] = False
+    assert (img[outside] == 200).all() and (img[y0:y1, x0:x1].mean() < 120)  # a dark box, nothing else
