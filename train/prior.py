@@ -317,7 +317,9 @@ def run(cfg: PriorConfig, progress: Callable[[int, int], None] | None = None) ->
     }
     with _stage(timings, "write"):
         save_prior(out, prior)
-        pic = _picture(picture_path, prior, train, held, hist.loglik, ev_train, ev_held, usage, cfg)
+        pic = _picture(
+            picture_path, prior, train, held, hist.loglik, ev_train, ev_held, usage, cfg, hist.converged
+        )
     report = PriorReport(
         prior_path=str(out),
         report_path=str(report_path),
@@ -358,14 +360,41 @@ def _picture(
     ev_held: dict[str, Any] | None,
     usage: dict[str, list[float]],
     cfg: PriorConfig,
+    converged: bool = False,
 ) -> Path | None:
-    """Report PNG: EM trace, ll per take, component usage, sampled vs real sequences."""
+    """Write the report PNG (``report_figure``); None, with a warning, without matplotlib."""
     try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
+        import matplotlib  # noqa: F401
     except ImportError:
         log.warning("matplotlib is not installed (pip install 'torchface[plots]'): no report picture")
         return None
+    fig = report_figure(prior, train, held, loglik, ev_train, ev_held, usage, cfg, converged)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+    return path
+
+
+def report_figure(
+    prior: Prior,
+    train: Corpus,
+    held: Corpus,
+    loglik: list[float],
+    ev_train: dict[str, Any],
+    ev_held: dict[str, Any] | None,
+    usage: dict[str, list[float]],
+    cfg: PriorConfig,
+    converged: bool = False,
+) -> Any:
+    """The report's matplotlib Figure: EM trace, ll per take, component usage, sampled vs real.
+
+    Each panel has to say something for any fit: the EM trace of a fit that stopped after two
+    iterations (or converged at once) states its gain in words, on an axis without an offset; a
+    single component (K=1) has no usage to compare, so its panel shows how that Gaussian spends
+    its variance (the q latent directions against the isotropic noise).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     names = list(prior.names)
     shapes = [s for s in cfg.plot_shapes if s in names][:3]
     source = held if held.takes else train
@@ -383,9 +412,7 @@ def _picture(
     fig = Figure(figsize=(13, 7.5), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(2, 3)
-    ax = axes[0, 0]
-    ax.plot(np.arange(len(loglik)), loglik, "-", color="C0")
-    ax.set(title="EM: mean log-likelihood (train)", xlabel="iteration", ylabel="nats / window")
+    _em_panel(axes[0, 0], loglik, cfg, converged)
     ax = axes[0, 1]
     labels, vals, colors = [], [], []
     for ev, c in ((ev_train, "C0"), (ev_held, "C3")):
@@ -399,20 +426,91 @@ def _picture(
     ax.barh(range(len(vals)), vals, color=colors)
     ax.set_yticks(range(len(vals)), labels, fontsize=8)
     ax.set(title="log p(x_t | history) per take (blue train, red held-out)", xlabel="nats / frame")
-    ax = axes[0, 2]
-    k = np.arange(prior.params.K)
-    ax.bar(k - 0.2, usage["pi"], 0.4, label="pi (train)")
-    ax.bar(k + 0.2, usage["responsibility"], 0.4, label="mean resp. (eval)")
-    ax.set(title=f"component usage (K={prior.params.K}, q={prior.params.q}, n={prior.n})", xlabel="component")
-    ax.legend(fontsize=8)
+    _components_panel(axes[0, 2], prior, usage, "held-out" if held.takes else "train")
     t = np.arange(T) / prior.fps
+    what = (
+        f"{'held-out' if held.takes else 'train'} take {source.takes[0].name}"
+        if len(source.takes) == 1
+        else ""
+    )
+    given = {0: "no frame", 1: "the first frame"}.get(prior.n, f"the first {prior.n} frames")
     for j, s in enumerate(shapes):
         ax = axes[1, j]
         i = names.index(s)
-        ax.plot(t, seg[:T, i], color="k", lw=1, label="real")
-        ax.plot(t, sampled[:, i], color="C1", lw=1, label="sampled from prior")
-        ax.set(title=s, xlabel="s", ylim=(-0.02, 1.02))
+        ax.plot(t, seg[:T, i], color="k", lw=1, label=f"real ({what or 'longest segment'})")
+        ax.plot(t, sampled[:, i], color="C1", lw=1, label=f"sampled ({given} given)")
+        ax.set(title=f"{s}: real vs sampled", xlabel="time (s)", ylabel="weight", ylim=(-0.02, 1.02))
         ax.legend(fontsize=8, loc="upper right")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=90)
-    return path
+    for ax in axes[1, len(shapes) :]:
+        ax.set_axis_off()
+    return fig
+
+
+def _em_panel(ax: Any, loglik: list[float], cfg: PriorConfig, converged: bool) -> None:
+    """The EM trace, its x axis in whole iterations, its y axis in plain nats (no 1e-7 offset),
+    at least one nat tall so that a converged fit reads as flat rather than as noise, and the
+    start, end and gain written out."""
+    from matplotlib.ticker import MaxNLocator, ScalarFormatter
+
+    its = np.arange(len(loglik))
+    ax.plot(its, loglik, "o-" if len(loglik) <= 20 else "-", color="C0", ms=4)
+    ax.set(title="EM: mean log-likelihood (train)", xlabel="EM iteration", ylabel="nats / window")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    fmt = ScalarFormatter(useOffset=False)
+    fmt.set_scientific(False)
+    ax.yaxis.set_major_formatter(fmt)
+    if not loglik:
+        ax.text(0.5, 0.5, "no EM iterations recorded", ha="center", va="center", transform=ax.transAxes)
+        return
+    lo, hi = min(loglik), max(loglik)
+    if hi - lo < 1.0:
+        mid = (hi + lo) / 2
+        ax.set_ylim(mid - 0.5, mid + 0.5)
+    gain = loglik[-1] - loglik[0]
+    steps = len(loglik) - 1
+    last = loglik[-1] - loglik[-2] if steps else 0.0
+    note = (
+        f"start {loglik[0]:.3f}, end {loglik[-1]:.3f} nats/window\n"
+        f"gain {gain:+.3g} over {steps} iteration{'s' * (steps != 1)} (max_iter {cfg.max_iter});\n"
+        f"last step {last:+.2g}; "
+        + ("converged (relative tol " + f"{cfg.tol:g})" if converged else "stopped at max_iter")
+    )
+    ax.text(0.97, 0.05, note, ha="right", va="bottom", fontsize=8, transform=ax.transAxes,
+            bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})  # fmt: skip
+
+
+def _components_panel(ax: Any, prior: Prior, usage: dict[str, list[float]], on: str) -> None:
+    """K > 1: each component's weight (pi) and its mean responsibility on the evaluated takes;
+    K = 1 (usage is 1 and 1, nothing to see): the variance of the latent directions (the
+    eigenvalues of W^T W) against the noise the model leaves to sigma^2 (D sigma^2 in all)."""
+    from matplotlib.ticker import MaxNLocator
+
+    p = prior.params
+    K, q, D = p.K, p.q, p.D
+    if K > 1:
+        k = np.arange(K)
+        ax.bar(k - 0.2, usage["pi"], 0.4, label="pi (fitted on train)")
+        ax.bar(k + 0.2, usage["responsibility"], 0.4, label=f"mean responsibility ({on})")
+        ax.set_xticks(k, [str(i + 1) for i in k])
+        ax.set(
+            title=f"component usage (K={K}, q={q}, n={prior.n})",
+            xlabel="component",
+            ylabel="share of windows",
+        )
+        ax.set_ylim(0, max(1.0, *usage["pi"], *usage["responsibility"]) * 1.05)
+        ax.legend(fontsize=8)
+        return
+    # lam[i] = i-th eigenvalue of W^T W: the variance the i-th latent direction adds
+    lam = np.sort(np.linalg.eigvalsh((p.W[0].T @ p.W[0]).double().numpy()))[::-1]
+    noise = float(p.sigma2[0]) * D
+    vals = [*lam.tolist(), noise]
+    labels = [f"latent {i + 1}" for i in range(q)] + [f"noise\nD σ² (D={D})"]
+    ax.bar(range(len(vals)), vals, color=["C0"] * q + ["0.6"])
+    ax.set_xticks(range(len(vals)), labels, fontsize=8 if q <= 8 else 6, rotation=0 if q <= 8 else 90)
+    if q > 8:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    share = float(lam.sum() / (lam.sum() + noise)) if lam.sum() + noise > 0 else 0.0
+    ax.set(
+        title=f"K=1 (q={q}, n={prior.n}): variance by direction", ylabel="variance (weight²)",
+        xlabel=f"the latent directions hold {share:.0%} of it",
+    )  # fmt: skip

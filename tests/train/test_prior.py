@@ -167,3 +167,58 @@ def test_missing_policies_are_the_corpus_readers() -> None:
     from train.corpus import MISSING_POLICIES
 
     assert typing.get_args(typing.get_type_hints(PriorConfig)["missing"]) == MISSING_POLICIES
+
+
+@pytest.fixture
+def figures(monkeypatch) -> list:
+    """The report figures ``run`` draws (it writes them as PNG; the test reads their panels)."""
+    import train.prior as prior_module
+
+    drawn: list = []
+    draw = prior_module.report_figure
+
+    def keep(*args, **kwargs):
+        drawn.append(draw(*args, **kwargs))
+        return drawn[-1]
+
+    monkeypatch.setattr(prior_module, "report_figure", keep)
+    return drawn
+
+
+def _texts(ax) -> str:
+    return " ".join(t.get_text() for t in ax.texts)
+
+
+def test_report_picture_of_a_two_iteration_single_component_fit(takes, tmp_path, figures) -> None:
+    rep = run(small_cfg(takes, tmp_path, K=1, q=2, max_iter=2))
+    assert Path(rep.picture_path).read_bytes()[:4] == b"\x89PNG"
+    (fig,) = figures  # drawn: run saved it as PNG
+    em, _, comp, *samples = fig.axes
+    # the EM trace: no offset axis (the "+1.6655e1" of a flat line), at least a nat tall, words
+    assert em.yaxis.get_major_formatter().get_offset() == ""
+    lo, hi = em.get_ylim()
+    assert hi - lo >= 1.0 - 1e-9
+    assert "gain" in _texts(em) and f"over {rep.em['iterations']} iteration" in _texts(em)
+    ticks = [t.get_text().replace("\u2212", "-") for t in em.get_xticklabels()]
+    assert ticks and all(float(t).is_integer() for t in ticks if t)
+    # K=1: not an empty usage chart but the one Gaussian's variance: q latent bars and the noise
+    assert len(comp.patches) == 2 + 1
+    labels = [t.get_text() for t in comp.get_xticklabels()]
+    assert labels[:2] == ["latent 1", "latent 2"] and labels[2].startswith("noise")
+    heights = [p.get_height() for p in comp.patches]
+    assert all(h > 0 for h in heights)
+    assert "%" in comp.get_xlabel()
+    for ax in samples:
+        assert ax.get_ylabel() == "weight" and ax.get_xlabel() == "time (s)"
+        assert ax.get_legend() is not None
+
+
+def test_report_picture_of_a_mixture(takes, tmp_path, figures) -> None:
+    rep = run(small_cfg(takes, tmp_path, K=3, q=2, max_iter=3))
+    (fig,) = figures  # drawn: run saved it as PNG
+    comp = fig.axes[2]
+    assert len(comp.patches) == 2 * 3  # pi and the mean responsibility of each component
+    assert [t.get_text() for t in comp.get_xticklabels()] == ["1", "2", "3"]
+    pis = [p.get_height() for p in comp.patches[:3]]
+    assert pis == pytest.approx(rep.em["component_usage"]["pi"])
+    assert comp.get_ylabel() and comp.get_legend() is not None
