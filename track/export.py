@@ -1,7 +1,9 @@
-"""Export a tracking result to animators' tools: Live Link Face CSV, glTF binary, USD, or VMC replay.
+"""Export a tracking result to animators' tools: Live Link Face CSV, glTF binary, USD, or a replay
+over VMC or Live Link Face.
 
-``torchface-track export --result OUTDIR --rig RIG --format csv|glb|usd|vmc --out FILE|HOST:PORT
-[--target-rig RIG2] [--report R.json] [--realtime]``; ``run(ExportConfig) -> ExportResult``.
+``torchface-track export --result OUTDIR --rig RIG --format csv|glb|usd|vmc|livelink
+--out FILE|HOST[:PORT] [--target-rig RIG2] [--report R.json] [--realtime] [--subject NAME]``;
+``run(ExportConfig) -> ExportResult``.
 
 The result is read through ``track.result.load_result`` (every frame of the take, in order);
 ``RIG`` must be the rig it was tracked with (its shape names are those of ``weights_rig.csv``).
@@ -35,8 +37,14 @@ target rig's mesh is exported (GLB/USD) and its names are mapped to ARKit (CSV/V
 source shapes and undriven target shapes are logged and in the report. The head pose is applied
 to the target rig's model frame unchanged (rigs share the model frame convention, not an origin).
 
-VMC (``--format vmc --out HOST:PORT``): replays the take through ``torchface.stream.VmcSender``,
+VMC (``--format vmc --out HOST[:PORT]``): replays the take through ``torchface.stream.VmcSender``,
 one bundle per frame, as fast as possible or at the take's own pace with ``--realtime``.
+Live Link Face (``--format livelink --out HOST[:PORT] [--subject NAME]``, Unreal's port 11111 by
+default): replays it through ``torchface.stream.LiveLinkSender``, one packet per frame, always at
+the take's own pace (Unreal shows the newest packet of each engine tick, so an unpaced burst
+would show one frame), frame times from the take's timestamps (the CSV's timecodes).
+A replay in which the kernel refused any frame (no route, a broadcast address) ends in an
+``ExportError`` saying how many: a refused frame is never reported as sent.
 """
 
 from __future__ import annotations
@@ -56,7 +64,8 @@ from torchface.errors import TorchfaceError
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("csv", "glb", "usd", "vmc")
+FORMATS = ("csv", "glb", "usd", "vmc", "livelink")
+REPLAYS = ("vmc", "livelink")
 C_CAMERA = np.diag([1.0, -1.0, -1.0])
 """OpenCV camera axes (y down, z forward) -> glTF / USD camera axes (y up, looking along -z)."""
 LOST_POLICY = "hold"
@@ -72,11 +81,12 @@ class ExportConfig:
     """What to export and where.
 
     result: tracking result folder; rig: the rig it was tracked with (file or ``default``)
-    format: ``csv | glb | usd | vmc``; out: output file, or ``HOST:PORT`` for vmc
+    format: ``csv | glb | usd | vmc | livelink``; out: output file, or ``HOST[:PORT]`` for a replay
     target_rig: rig to retarget onto (file or ``default``), or None
     report: JSON report path, or None
     realtime: vmc only: send at the take's pace
     vmc_names, vmc_head: ``VmcSender``'s ``names`` and ``head`` options
+    subject: livelink only: the Live Link subject name
     """
 
     result: Path
@@ -88,6 +98,7 @@ class ExportConfig:
     realtime: bool = False
     vmc_names: str = "arkit"
     vmc_head: str = "bone"
+    subject: str = "torchface"
 
 
 @dataclass
@@ -165,7 +176,7 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
     if cfg.format not in FORMATS:
         raise ExportError(f"format: expected one of {list(FORMATS)}, got {cfg.format!r}")
     suffix = Path(cfg.out).suffix.lower()
-    if cfg.format != "vmc" and suffix not in _SUFFIXES[cfg.format]:
+    if cfg.format not in REPLAYS and suffix not in _SUFFIXES[cfg.format]:
         ends = " or ".join(_SUFFIXES[cfg.format])
         raise ExportError(f"--out {cfg.out}: a {cfg.format} file must end in {ends}")
     res = load_result(cfg.result)
@@ -198,7 +209,7 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
             log.warning("retarget: target shapes left at 0: %s", list(rt.missing_target))
     weights = np.clip(weights, 0.0, 1.0)
     mapping = mapping_for(list(out_rig.names))
-    if cfg.format in ("csv", "vmc"):
+    if cfg.format in ("csv", *REPLAYS):
         report["arkit"] = {"unmatched": list(mapping.unmatched), "missing": list(mapping.missing)}
         if mapping.unmatched:
             log.info("shapes with no ARKit name, not in the %s output: %s", cfg.format, mapping.unmatched)
@@ -224,8 +235,8 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
         tr, q = head_trs(poses)
         export_usd(out_rig, cfg.out, animation=UsdAnimation(times, weights, res.fps, tr, q))
     else:
-        _replay_vmc(cfg, out_rig.names, res.times, weights, poses, progress)
-    if progress is not None and cfg.format != "vmc":
+        report.update(_replay(cfg, out_rig.names, res.times, weights, poses, progress))
+    if progress is not None and cfg.format not in REPLAYS:
         progress(res.frames, res.frames)
     report_path = None
     if cfg.report is not None:
@@ -235,42 +246,64 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
     return ExportResult(str(cfg.out), cfg.format, res.frames, held, report, report_path)
 
 
-def _replay_vmc(
+def _replay(
     cfg: ExportConfig,
     names: tuple[str, ...],
     times: np.ndarray,
     weights: np.ndarray,
     poses: np.ndarray,
     progress: Callable[[int, int], None] | None,
-) -> None:
-    from torchface.stream.vmc import VmcSender, parse_host_port
+) -> dict[str, Any]:
+    """Send the take to ``cfg.out`` (vmc or livelink); returns the send counts for the report."""
+    from torchface.stream.net import parse_host_port
 
-    host, port = parse_host_port(cfg.out)
+    sender: Any
+    if cfg.format == "vmc":
+        from torchface.stream.vmc import DEFAULT_PORT, VmcSender
+
+        host, port = parse_host_port(cfg.out, DEFAULT_PORT, "--out")
+        sender = VmcSender(host, port, names, names=cfg.vmc_names, head=cfg.vmc_head)
+    else:
+        from torchface.stream.livelink import DEFAULT_PORT, LiveLinkSender
+
+        host, port = parse_host_port(cfg.out, DEFAULT_PORT, "--out")
+        sender = LiveLinkSender(host, port, names, subject=cfg.subject)
+    paced = cfg.realtime or cfg.format == "livelink"
     t0, start = float(times[0]), time.monotonic()
-    with VmcSender(host, port, names, names=cfg.vmc_names, head=cfg.vmc_head) as sender:
+    with sender:
         for k in range(len(times)):
-            if cfg.realtime:
+            if paced:
                 wait = (float(times[k]) - t0) - (time.monotonic() - start)
                 if wait > 0:
                     time.sleep(wait)
             sender.send_frame(weights[k], poses[k], float(times[k]))
             if progress is not None:
                 progress(k + 1, len(times))
+    if sender.send_errors:
+        raise ExportError(
+            f"{cfg.format} replay to {sender.target.label}: the kernel refused {sender.send_errors} of "
+            f"{len(times)} frames (last: {sender.target.last_error}); those frames were not sent"
+        )
+    return {"frames_sent": sender.frames_sent, "destination": sender.target.label}
 
 
 # ------------------------------------------------------------------------------------ the CLI
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--result", required=True, help="tracking result folder (what batch/live wrote)")
     p.add_argument("--rig", required=True, help="the rig the take was tracked with (file or 'default')")
-    p.add_argument("--format", required=True, choices=FORMATS, help="output format (vmc: replay over UDP)")
+    p.add_argument("--format", required=True, choices=FORMATS,
+                   help="output format (vmc, livelink: replay over UDP)")  # fmt: skip
     p.add_argument(
-        "--out", required=True, help="output file (.csv, .glb, .usda/.usdc/.usd) or HOST:PORT for vmc"
-    )
+        "--out", required=True,
+        help="output file (.csv, .glb, .usda/.usdc/.usd) or HOST[:PORT] for vmc (39539) and livelink (11111)",
+    )  # fmt: skip
     p.add_argument(
         "--target-rig", default=None, help="retarget onto this rig by shape names (file or 'default')"
     )
     p.add_argument("--report", default=None, help="write a JSON report (held frames, retarget names)")
-    p.add_argument("--realtime", action="store_true", help="vmc: send at the take's own pace")
+    p.add_argument("--realtime", action="store_true",
+                   help="vmc: send at the take's own pace (livelink always does)")  # fmt: skip
+    p.add_argument("--subject", default="torchface", help="livelink: the Live Link subject name")
     p.add_argument("--vmc-names", choices=("arkit", "rig"), default="arkit",
                    help="vmc: ARKit Perfect Sync names or the rig's own")  # fmt: skip
     p.add_argument("--vmc-head", choices=("bone", "root", "both", "none"), default="bone",
@@ -283,11 +316,11 @@ def main(args: argparse.Namespace) -> None:
     cfg = ExportConfig(
         result=Path(args.result), rig=args.rig, format=args.format, out=args.out, target_rig=args.target_rig,
         report=None if args.report is None else Path(args.report), realtime=args.realtime,
-        vmc_names=args.vmc_names, vmc_head=args.vmc_head,
+        vmc_names=args.vmc_names, vmc_head=args.vmc_head, subject=args.subject,
     )  # fmt: skip
     with Progress("exporting") as bar:
         result = run(cfg, progress=bar)
-    verb = "sent" if result.format == "vmc" else "wrote"
+    verb = "sent" if result.format in REPLAYS else "wrote"
     held = f" ({len(result.held)} lost frames hold the last pose)" if result.held else ""
     print(f"{verb} {result.frames} frames as {result.format} -> {result.out}{held}")
     rt = result.report.get("retarget")

@@ -13,7 +13,8 @@ Threads:
   logged and counted (``record_dropped``);
 - the main thread tracks and hands each result to the per-frame sinks: the OUTDIR files
   (``track.outputs.ResultWriter``, the same files as ``batch``, growing frame by frame) and
-  ``--vmc HOST:PORT`` (``torchface.stream.vmc.VmcSender``); once a second a status line: fps,
+  ``--vmc HOST[:PORT]`` (``torchface.stream.vmc.VmcSender``), ``--livelink HOST[:PORT]
+  [--subject NAME]`` (``torchface.stream.livelink.LiveLinkSender``); once a second a status line: fps,
   capture->result latency (median over the last second), dropped frames, tracking state.
 
 Sources (``--source``): ``kinect`` / ``kinect:N`` (device N, ``torchface.sensors.kinect``);
@@ -65,7 +66,8 @@ class LiveConfig:
     """source: ``kinect[:N]``, ``fakenect:DIR`` or a recording URI; rig; prior; out: OUTDIR (the
     batch files) or None; record: ``rec:`` recording folder to write or None; seconds: stop
     after this long (None: at the source's end or Ctrl-C); realtime: pace a recording at its
-    timestamps; vmc: ``HOST:PORT`` to stream to; track: tracker config; threads: torch threads;
+    timestamps; vmc / livelink: ``HOST[:PORT]`` to stream VMC / Live Link Face to; subject: the
+    Live Link subject name; track: tracker config; threads: torch threads;
     record_queue: frames the recorder may fall behind before frames go unrecorded;
     record_fsync: fsync each recorded frame (crash safety against power loss, not just kills);
     timeout_s: a sensor must deliver a frame within this; status_every_s: status line period."""
@@ -78,6 +80,8 @@ class LiveConfig:
     seconds: float | None = None
     realtime: bool = False
     vmc: str | None = None
+    livelink: str | None = None
+    subject: str = "torchface"
     track: TrackConfig = field(default_factory=TrackConfig)
     threads: int = 1
     record_queue: int = 64
@@ -238,14 +242,27 @@ class Recorder:
         self.writer.close()
 
 
-class VmcSink:
-    """Streams each result's weights and head pose with ``torchface.stream.vmc.VmcSender``."""
+class StreamSink:
+    """Streams each result's weights and head pose through a sender (``VmcSender``,
+    ``LiveLinkSender``); a frame the kernel refused is counted by the sender and logged."""
 
-    def __init__(self, target: str, rig_names: list[str]) -> None:
-        from torchface.stream.vmc import VmcSender, parse_host_port
+    def __init__(self, sender: Any) -> None:
+        self.sender = sender
 
-        host, port = parse_host_port(target)
-        self.sender = VmcSender(host, port, rig_names)
+    @classmethod
+    def vmc(cls, target: str, rig_names: list[str]) -> StreamSink:
+        from torchface.stream.net import parse_host_port
+        from torchface.stream.vmc import DEFAULT_PORT, VmcSender
+
+        return cls(VmcSender(*parse_host_port(target, DEFAULT_PORT, "--vmc"), rig_names))
+
+    @classmethod
+    def livelink(cls, target: str, rig_names: list[str], subject: str) -> StreamSink:
+        from torchface.stream.livelink import DEFAULT_PORT, LiveLinkSender
+        from torchface.stream.net import parse_host_port
+
+        host, port = parse_host_port(target, DEFAULT_PORT, "--livelink")
+        return cls(LiveLinkSender(host, port, rig_names, subject=subject))
 
     def __call__(self, result: Any, frame: Frame) -> None:
         if result.weights is None:
@@ -258,7 +275,11 @@ class VmcSink:
         self.sender.send_frame(result.weights.double().numpy(), pose, result.timestamp)
 
     def close(self) -> None:
-        self.sender.close()
+        s = self.sender
+        if s.send_errors:
+            log.warning("%s: the kernel refused %d of %d frames (last: %s)", s.target.what, s.send_errors,
+                        s.send_errors + s.frames_sent, s.target.last_error)  # fmt: skip
+        s.close()
 
 
 class _WriterSink:
@@ -304,7 +325,9 @@ def run(
     src, is_live = open_live_source(cfg.source, cfg.timeout_s)
     try:  # outputs only once the source is open; a refused recording folder closes it again
         if cfg.vmc:
-            all_sinks.append(VmcSink(cfg.vmc, list(rig.names)))
+            all_sinks.append(StreamSink.vmc(cfg.vmc, list(rig.names)))
+        if cfg.livelink:
+            all_sinks.append(StreamSink.livelink(cfg.livelink, list(rig.names), cfg.subject))
         if cfg.record is not None:
             recorder = Recorder(
                 Path(cfg.record), src, cfg.record_queue, cfg.record_fsync, f"torchface live: {cfg.source}"
@@ -502,7 +525,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", default=None, help="also record every frame to this rec: folder")
     p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--realtime", action="store_true", help="pace a recording at its timestamps")
-    p.add_argument("--vmc", default=None, metavar="HOST:PORT", help="stream over OSC/VMC (receivers: 39539)")
+    p.add_argument(
+        "--vmc", default=None, metavar="HOST[:PORT]", help="stream VMC over OSC (default port 39539)"
+    )
+    p.add_argument("--livelink", default=None, metavar="HOST[:PORT]",
+                   help="stream Live Link Face to Unreal (default port 11111)")  # fmt: skip
+    p.add_argument("--subject", default="torchface", help="Live Link subject name (default torchface)")
     p.add_argument("--config", default=None, help="tracker config YAML (default values: configs/track.yaml)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key")
     p.add_argument("--threads", type=int, default=1, help="torch threads while tracking")
@@ -522,6 +550,8 @@ def main(args: argparse.Namespace) -> int:
         seconds=args.seconds,
         realtime=args.realtime,
         vmc=args.vmc,
+        livelink=args.livelink,
+        subject=args.subject,
         track=load_config(args.config, args.set or []),
         threads=args.threads,
         timeout_s=args.timeout,

@@ -4,6 +4,7 @@ server), lost frames held, retargeting with a report."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import os
@@ -444,3 +445,72 @@ def test_vmc_realtime_replay_keeps_the_takes_pace(setup: dict, monkeypatch: pyte
     )
     assert [d for d, _ in sent] == list(range(1, T + 1))
     np.testing.assert_allclose([t for _, t in sent], np.arange(T) / 30.0, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------ Live Link
+class FakeClock:
+    """Replaces export's ``time``: sleeping advances the clock, no wall time passes."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.now += s
+
+
+def test_livelink_replay_matches_the_csv_export(setup: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every packet, decoded by decoders that share nothing with the sender, carries the CSV
+    export's row of the same frame (the 61 values by name, its timecode as the frame time), sent
+    at the take's pace (a fake clock)."""
+    import track.export as export
+    from tests._livelink import EAR_FACE_BLEND_SHAPE, Receiver, decode_pylivelinkface, decode_unreal
+    from torchface.io.livelink import parse_timecode
+
+    clock = FakeClock()
+    monkeypatch.setattr(export, "time", clock)
+    csv_path = setup["root"] / "replay.csv"
+    run(cfg(setup, "csv", str(csv_path)))
+    rx = Receiver()
+    sent_at: list[float] = []
+    try:
+        res = run(
+            cfg(setup, "livelink", f"127.0.0.1:{rx.port}", subject="Replay"),
+            progress=lambda done, total: sent_at.append(clock.now),
+        )
+        data = rx.drain(T, timeout_s=2.0)
+    finally:
+        rx.close()
+    assert res.frames == T and len(data) == T and res.report["frames_sent"] == T
+    np.testing.assert_allclose(sent_at, np.arange(T) / 30.0, atol=1e-9)
+    rows = csv_path.read_text().splitlines()
+    header = rows[0].split(",")
+    decoders = [decode_unreal]
+    if importlib.util.find_spec("pylivelinkface") is not None:
+        decoders.append(decode_pylivelinkface)
+    for decode in decoders:
+        for k, d in enumerate(data):
+            p = decode(d)
+            assert (p.version, p.subject) == (6, "Replay") and list(p.values) == EAR_FACE_BLEND_SHAPE
+            cells = rows[k + 1].split(",")
+            h, m, s, f = parse_timecode(cells[0])
+            assert p.frame + p.sub_frame == pytest.approx(((h * 60 + m) * 60 + s) * 60 + f, abs=1.1e-3)
+            row = dict(zip(header[2:], map(float, cells[2:])))
+            np.testing.assert_allclose([p.values[n] for n in EAR_FACE_BLEND_SHAPE],
+                                       [row[n] for n in EAR_FACE_BLEND_SHAPE], atol=2e-6)  # fmt: skip
+
+
+@pytest.mark.parametrize("fmt", ["vmc", "livelink"])
+def test_a_refused_replay_is_an_error(setup: dict, fmt: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    import track.export as export
+    from torchface.stream.net import DestinationError
+
+    if fmt == "vmc":
+        pytest.importorskip("pythonosc", reason="VMC needs the 'stream' extra (python-osc)")
+    monkeypatch.setattr(export, "time", FakeClock())
+    with pytest.raises(ExportError, match=rf"refused {T} of {T} frames"):
+        run(cfg(setup, fmt, "255.255.255.255:9"))  # broadcast without SO_BROADCAST: EACCES
+    with pytest.raises(DestinationError, match="--out '127.0.0.1:3_9'"):
+        run(cfg(setup, fmt, "127.0.0.1:3_9"))

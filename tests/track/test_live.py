@@ -357,3 +357,47 @@ def test_existing_recording_is_refused_before_any_output(take: Path, tmp_path: P
     with pytest.raises(SourceError, match="already holds a recording"):
         run(LiveConfig(source=str(take), rig="default", out=tmp_path / "out", record=rec, track=CFG))
     assert not (tmp_path / "out").exists()
+
+
+def test_livelink_sink_streams_each_tracked_frame(take: Path, tmp_path: Path) -> None:
+    """The tracked take over Live Link Face UDP to 127.0.0.1: every packet decoded by decoders that
+    share nothing with the sender (one from Unreal's reader, pylivelinkface) carries the frame's
+    row of our own weights.csv — the 52 shapes and the eye columns by name, in Unreal's order — its
+    timecode as the frame time, and the head angles of the pose in poses.txt."""
+    from tests._livelink import EAR_FACE_BLEND_SHAPE, Receiver, decode_pylivelinkface, decode_unreal
+    from torchface.io.livelink import head_yaw_pitch_roll, parse_timecode, read_livelink_csv
+    from track.result import load_result
+
+    rx = Receiver()
+    out = tmp_path / "out"
+    try:
+        res = run(LiveConfig(source=str(take), rig="default", out=out, livelink=f"127.0.0.1:{rx.port}",
+                             subject="Kinect Face", track=CFG))  # fmt: skip
+        data = rx.drain(N, timeout_s=2.0)
+    finally:
+        rx.close()
+    csv_take = read_livelink_csv(out / "weights.csv")
+    tracked = load_result(out)
+    posed = np.nonzero(tracked.has_pose)[0]
+    assert res.stats["tracked"] == len(csv_take) == len(data) == len(posed) > N // 2
+    rows = (out / "weights.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    decoders = [decode_unreal]
+    if importlib.util.find_spec("pylivelinkface") is not None:
+        decoders.append(decode_pylivelinkface)
+    for decode in decoders:
+        for k, d in enumerate(data):
+            p = decode(d)
+            assert (p.version, p.subject, p.rate) == (6, "Kinect Face", (60, 1))
+            assert list(p.values) == EAR_FACE_BLEND_SHAPE
+            cells = rows[k + 1].split(",")
+            h, m, s, f = parse_timecode(cells[0])
+            assert p.frame + p.sub_frame == pytest.approx(((h * 60 + m) * 60 + s) * 60 + f, abs=1.1e-3)
+            row = dict(zip(header[2:], map(float, cells[2:])))
+            for name in EAR_FACE_BLEND_SHAPE[:52] + EAR_FACE_BLEND_SHAPE[55:]:
+                assert p.values[name] == pytest.approx(row[name], abs=2e-6), (k, name)
+            head = head_yaw_pitch_roll(tracked.cam_from_head[posed[k]])
+            np.testing.assert_allclose([p.values[n] for n in EAR_FACE_BLEND_SHAPE[52:55]], head, atol=1e-5)
+    jaw = [decode_unreal(d).values["JawOpen"] for d in data]
+    yaw = [decode_unreal(d).values["HeadYaw"] for d in data]
+    assert np.ptp(jaw) > 0 and np.ptp(yaw) > 1e-3  # the fitted expression and the head move

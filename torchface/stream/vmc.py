@@ -45,6 +45,10 @@ order VMC sends Unity's ``Quaternion`` in.
 Lost frames: ``cam_from_head=None`` (or a non-finite one) sends no pose message and non-finite
 weights send the last finite values again, so a receiver holds the last pose and expression —
 the same "hold the last" rule as the file exports (``track/export.py``).
+
+Send errors: ``send_frame`` returns False when the kernel refused any of the frame's datagrams
+(``torchface.stream.net.UdpTarget``); such a frame is counted in ``send_errors``, not in
+``frames_sent``. Destinations are parsed by ``torchface.stream.net.parse_host_port``.
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ import numpy as np
 
 from torchface.errors import MissingExtraError, ShapeError, TorchfaceError
 from torchface.models.names import ARKIT52, mapping_for
+from torchface.stream.net import UdpTarget
 
 log = logging.getLogger(__name__)
 
@@ -76,27 +81,7 @@ C_FACING = np.diag([1.0, -1.0, -1.0])  # rotation of a head facing the camera (l
 
 
 class VmcError(TorchfaceError):
-    """Bad VMC destination or sender option."""
-
-
-def parse_host_port(text: str, default_port: int = DEFAULT_PORT) -> tuple[str, int]:
-    """``"127.0.0.1:39539"`` -> ``("127.0.0.1", 39539)``; a bare host takes ``default_port``.
-
-    >>> parse_host_port("localhost:39540"), parse_host_port("10.0.0.2")
-    (('localhost', 39540), ('10.0.0.2', 39539))
-    """
-    host, sep, port_s = str(text).rpartition(":")
-    if not sep:
-        host, port_s = str(text), str(default_port)
-    if not host:
-        raise VmcError(f"VMC destination {text!r}: expected HOST:PORT, e.g. 127.0.0.1:{DEFAULT_PORT}")
-    try:
-        port = int(port_s)
-    except ValueError:
-        raise VmcError(f"VMC destination {text!r}: port {port_s!r} is not a number") from None
-    if not 0 < port < 65536:
-        raise VmcError(f"VMC destination {text!r}: port {port} outside 1..65535")
-    return host, port
+    """Bad VMC sender option (a bad destination is ``torchface.stream.net.DestinationError``)."""
 
 
 def vrm_presets(arkit: np.ndarray) -> dict[str, float]:
@@ -204,13 +189,10 @@ class VmcSender:
             raise VmcError(f"names: expected one of {NAME_MODES}, got {names!r}")
         if head not in HEAD_MODES:
             raise VmcError(f"head: expected one of {HEAD_MODES}, got {head!r}")
-        if not 0 < int(port) < 65536:
-            raise VmcError(f"port: expected 1..65535, got {port}")
         try:
             import pythonosc  # noqa: F401
         except ImportError:
             raise MissingExtraError("pythonosc", "stream", "VMC streaming") from None
-        import socket
 
         self.rig_names = tuple(str(n) for n in rig_names)
         self.names_mode = names
@@ -231,13 +213,7 @@ class VmcSender:
         self._bone = _osc_template("/VMC/Ext/Bone/Pos", "Head", *([0.0] * 7))[:-28]
         self._apply = _osc_template("/VMC/Ext/Blend/Apply")
         self._last = np.zeros(len(self.rig_names))
-        try:
-            infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_DGRAM)
-        except OSError as e:
-            raise VmcError(f"VMC destination {self.host}:{self.port}: cannot resolve ({e})") from None
-        family, _, _, _, addr = infos[0]
-        self._addr: Any = addr
-        self._sock: socket.socket | None = socket.socket(family, socket.SOCK_DGRAM)
+        self.target = UdpTarget(self.host, self.port, "VMC")
         self.frames_sent = 0
         self.send_errors = 0
 
@@ -278,38 +254,34 @@ class VmcSender:
         out.append(self._apply)
         return out
 
-    def send_frame(self, weights: np.ndarray, cam_from_head: np.ndarray | None, timestamp: float) -> None:
-        """Send one frame: weights (m,) in ``rig_names`` order, cam_from_head (4, 4) or None."""
-        if self._sock is None:
+    def send_frame(self, weights: np.ndarray, cam_from_head: np.ndarray | None, timestamp: float) -> bool:
+        """Send one frame: weights (m,) in ``rig_names`` order, cam_from_head (4, 4) or None.
+
+        Returns True if the kernel took every datagram of the frame; False (the frame counted in
+        ``send_errors``, the refusal logged by ``UdpTarget``) if it refused any.
+        """
+        if self.target.closed:
             raise VmcError("VMC sender is closed")
+        datagrams: list[bytes] = []
         chunk: list[bytes] = []
         size = len(_BUNDLE_HEAD)
         for m in self.messages(weights, cam_from_head, timestamp):
             n = 4 + len(m)
             if chunk and size + n > MAX_DATAGRAM:
-                self._send(b"".join(chunk))
+                datagrams.append(b"".join(chunk))
                 chunk, size = [], len(_BUNDLE_HEAD)
             if not chunk:
                 chunk.append(_BUNDLE_HEAD)
             chunk.append(len(m).to_bytes(4, "big") + m)
             size += n
-        self._send(b"".join(chunk))
-        self.frames_sent += 1
-
-    def _send(self, datagram: bytes) -> None:
-        # A network error (no route, interface down) loses this datagram, not the live loop: it is
-        # logged (the first and every 100th) and counted in ``send_errors``.
-        assert self._sock is not None  # send_frame checked
-        try:
-            self._sock.sendto(datagram, self._addr)
-        except OSError as e:
+        datagrams.append(b"".join(chunk))
+        ok = all([self.target.send(d) for d in datagrams])  # a list: every datagram is tried
+        if ok:
+            self.frames_sent += 1
+        else:
             self.send_errors += 1
-            if self.send_errors % 100 == 1:
-                log.warning("VMC: sending to %s:%d failed (%s); %d failures so far", self.host, self.port, e,
-                            self.send_errors)  # fmt: skip
+        return ok
 
     def close(self) -> None:
         """Close the socket (idempotent)."""
-        sock, self._sock = self._sock, None
-        if sock is not None:
-            sock.close()
+        self.target.close()

@@ -14,6 +14,7 @@ import pytest
 from tests._faces import head_pose
 from torchface.errors import MissingExtraError, ShapeError
 from torchface.models.names import ARKIT52, mapping_for
+from torchface.stream.net import DestinationError
 
 pytest.importorskip("pythonosc", reason="VMC needs the 'stream' extra (python-osc)")
 from pythonosc.dispatcher import Dispatcher  # noqa: E402
@@ -26,7 +27,6 @@ from torchface.stream.vmc import (  # noqa: E402
     VRM_PRESETS,
     VmcError,
     VmcSender,
-    parse_host_port,
     unity_head_rotation,
     unity_root_pose,
     vrm_presets,
@@ -209,15 +209,11 @@ def test_vrm_presets_formulas() -> None:
 
 
 def test_bad_options_and_destinations() -> None:
-    assert parse_host_port("127.0.0.1:9000") == ("127.0.0.1", 9000)
-    for bad in ("host:notaport", ":9000", "h:70000"):
-        with pytest.raises(VmcError):
-            parse_host_port(bad)
     with pytest.raises(VmcError, match="names"):
         VmcSender("127.0.0.1", 9, ["jawOpen"], names="vrm")
     with pytest.raises(VmcError, match="head"):
         VmcSender("127.0.0.1", 9, ["jawOpen"], head="neck")
-    with pytest.raises(VmcError, match="cannot resolve"):
+    with pytest.raises(DestinationError, match="cannot resolve"):
         VmcSender("no-such-host.invalid", 9, ["jawOpen"])
     s = VmcSender("127.0.0.1", 9, ["jawOpen"])
     with pytest.raises(ShapeError, match="weights"):
@@ -242,10 +238,15 @@ def test_missing_extra_names_it(monkeypatch: pytest.MonkeyPatch) -> None:
         VmcSender("127.0.0.1", 9, ["jawOpen"])
 
 
-def test_a_network_error_is_counted_not_raised(caplog: pytest.LogCaptureFixture) -> None:
-    with VmcSender("127.0.0.1", 9, ["jawOpen"]) as s:
-        s._addr = ("255.255.255.255", 9)  # broadcast without SO_BROADCAST: EACCES from sendto
-        s.send_frame(np.zeros(1), None, 0.0)
-        s.send_frame(np.zeros(1), None, 0.0)
-    assert s.send_errors == 2 and s.frames_sent == 2
-    assert sum("sending to 127.0.0.1:9 failed" in r.message for r in caplog.records) == 1
+def test_a_refused_frame_is_reported_not_counted_as_sent(caplog: pytest.LogCaptureFixture) -> None:
+    with VmcSender("255.255.255.255", 9, ["jawOpen"]) as s:  # broadcast without SO_BROADCAST: EACCES
+        assert s.send_frame(np.zeros(1), None, 0.0) is False
+        assert s.send_frame(np.zeros(1), None, 0.0) is False
+    assert s.send_errors == 2 and s.frames_sent == 0
+    assert sum("VMC: sending to 255.255.255.255:9 failed" in r.message for r in caplog.records) == 1
+
+
+def test_a_sent_frame_is_counted(receiver: Receiver) -> None:
+    with VmcSender("127.0.0.1", receiver.port, ["jawOpen"]) as s:
+        assert s.send_frame(np.zeros(1), None, 0.0) is True
+    assert (s.frames_sent, s.send_errors) == (1, 0)
