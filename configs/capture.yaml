@@ -5,21 +5,22 @@
 # a shape not listed is 0): calibration starts from them and re-estimates them per person.
 # Unknown keys, unknown ARKit names, weights outside [0, 1] and a first expression that is not
 # `neutral` are errors naming the key. Units: seconds, degrees.
+# [lo, hi] after a key: its allowed range ("(" or ")" leaves that end out); outside it: an error.
 
-countdown_s: 3.0          # countdown before each expression; its frames are recorded unlabelled
+countdown_s: 3.0          # [0, 60] countdown before each expression; its frames are recorded unlabelled
 head_turn:
   instruction: >-
     While holding the expression, slowly turn your head to the left and to the right (about 25
     degrees each way) and a little up and down, keeping your eyes on the screen.
-  yaw_deg: 25.0           # the turn asked for, each side
-  pitch_deg: 10.0
-  period_s: 4.0           # one left-right-left sweep
+  yaw_deg: 25.0           # [0, 60] the turn asked for, each side
+  pitch_deg: 10.0         # [0, 45]
+  period_s: 4.0           # (0, 120] one left-right-left sweep
 
 expressions:
   - name: neutral
     instruction: Relax your face completely, mouth closed, eyes open, looking ahead.
-    weights: {}
-    hold_s: 6.0
+    weights: {}             # [0, 1] each weight
+    hold_s: 6.0             # (0, 600] seconds
   - name: jaw_open
     instruction: Open your mouth as wide as you can.
     weights: {jawOpen: 1.0}

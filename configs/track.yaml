@@ -2,29 +2,30 @@
 # values below are the defaults. Unknown keys and bad values are errors naming the key.
 # Override from the command line with --set SECTION.KEY=VALUE, e.g. --set filter.window=7.
 # Units: metres, degrees, frames.
+# [lo, hi] after a key: its allowed range ("(" or ")" leaves that end out); outside it: an error.
 
 rigid:
-  max_points: 1500          # model vertices used by ICP (evenly strided over the weighted ones)
+  max_points: 1500          # [50, 200000] model vertices used by ICP (evenly strided over the weighted ones)
   weights:                  # per-region vertex weights: the skull dominates, moving parts count little
-    rigid: 1.0              # the rig's `rigid` region (its still upper face)
-    face: 0.5               # the rest of the face: cheeks, nose, jaw line
-    mouth: 0.05             # the `mouth` region (moves with expression)
-    eyes: 0.1               # `eye_left`, `eye_right`
+    rigid: 1.0              # [0, 100] the rig's `rigid` region (its still upper face)
+    face: 0.5               # [0, 100] the rest of the face: cheeks, nose, jaw line
+    mouth: 0.05             # [0, 100] the `mouth` region (moves with expression)
+    eyes: 0.1               # [0, 100] `eye_left`, `eye_right`
   icp:                      # projective point-to-plane ICP while tracking (from the previous pose)
-    max_iterations: 2          # the joint pose refinement follows: 3 measured no more accurate, 1.6 ms slower
-    initial_distance_m: 0.02   # pair distance gate of the first iteration ...
-    max_distance_m: 0.008      # ... shrinking by gate_decay per iteration down to this
-    gate_decay: 0.4            # (the final gate by the 2nd iteration: convergence is judged there)
-    edge_m: 0.02               # depth-edge threshold at 1 m (scaled by depth)
-    stencil_px: 2              # neighbour offset for data normals and the edge test
-    max_normal_angle_deg: 60.0 # model vs data normal
-    max_view_angle_deg: 80.0   # model normal vs ray to the camera (grazing / back-facing)
-    huber_m: 0.003             # Huber threshold of the residuals (0 = least squares)
+    max_iterations: 2          # [1, 1000] the joint pose refinement follows: 3 measured no more accurate, 1.6 ms slower
+    initial_distance_m: 0.02   # (0, 1] pair distance gate of the first iteration ...
+    max_distance_m: 0.008      # (0, 1] ... shrinking by gate_decay per iteration down to this
+    gate_decay: 0.4            # (0, 1] (the final gate by the 2nd iteration: convergence is judged there)
+    edge_m: 0.02               # (0, 1] depth-edge threshold at 1 m (scaled by depth)
+    stencil_px: 2              # [1, 8] neighbour offset for data normals and the edge test
+    max_normal_angle_deg: 60.0 # (0, 180] model vs data normal
+    max_view_angle_deg: 80.0   # (0, 90] model normal vs ray to the camera (grazing / back-facing)
+    huber_m: 0.003             # [0, 1] Huber threshold of the residuals (0 = least squares)
     normals: model             # model | data: whose normals define the point-to-plane distance
-    converge_rotation_rad: 0.001   # a step below both ends the iterations
-    converge_translation_m: 0.0002
-    min_inliers: 30
-    damping: 1.0e-06
+    converge_rotation_rad: 0.001   # [0, 1] a step below both ends the iterations
+    converge_translation_m: 0.0002 # [0, 1]
+    min_inliers: 30            # [6, 1e6]
+    damping: 1.0e-06           # [0, 1000]
   init_icp:                 # ICP after a detection (first frame, recovery): wider gate, more steps
     max_iterations: 30
     initial_distance_m: 0.06
@@ -32,60 +33,60 @@ rigid:
 
 filter:                     # temporal filter of the head pose: a constant-velocity fit over the last
                             # `window` poses, weights exp(-j s) j frames back (s: the window's top speed)
-  window: 8                 # poses fitted (1 = off; 2 = the newest pose); longer: less jitter, more
+  window: 8                 # [1, 60] poses fitted (1 = off; 2 = the newest pose); longer: less jitter, more
                             # error when the head speeds up or slows down
-  strength: 1.0             # > 1 smooths more, < 1 less (divides the speed s)
-  translation_scale_m: 0.00875  # per-frame translation that counts as speed 1 (weights fall by e a frame)
-  rotation_scale_deg: 3.5   # per-frame rotation that counts as speed 1 (both scales measured for this
+  strength: 1.0             # (0, 1000] > 1 smooths more, < 1 less (divides the speed s)
+  translation_scale_m: 0.00875  # (0, 1] per-frame translation that counts as speed 1 (weights fall by e a frame)
+  rotation_scale_deg: 3.5   # (0, 180] per-frame rotation that counts as speed 1 (both scales measured for this
                             # fit: the paper's weighted mean had 1 deg and 2.5 mm)
 
 detect:                     # finding the face at the start and after a loss
   method: auto              # auto (Haar cascade, then nearest head-sized depth blob) | haar | depth
-  haar_scale_factor: 1.1
-  haar_min_neighbors: 4
-  min_face_px: 24
-  min_depth_m: 0.3
-  max_depth_m: 2.5
-  slab_m: 0.15              # depth extent of the nearest blob
-  head_min_m: 0.08          # accepted blob width
-  head_max_m: 0.35
+  haar_scale_factor: 1.1    # (1, 4]
+  haar_min_neighbors: 4     # [0, 100]
+  min_face_px: 24           # [8, 4096]
+  min_depth_m: 0.3          # (0, 20]
+  max_depth_m: 2.5          # (0, 20]
+  slab_m: 0.15              # (0, 5] depth extent of the nearest blob
+  head_min_m: 0.08          # (0, 2] accepted blob width
+  head_max_m: 0.35          # (0, 2]
 
 loss:                       # when a frame counts as lost (then the tracker re-detects)
-  min_inlier_ratio: 0.3
-  max_rmse_m: 0.004
-  max_jump_deg: 15.0
-  max_jump_m: 0.04
+  min_inlier_ratio: 0.3     # [0, 1]
+  max_rmse_m: 0.004         # (0, 1]
+  max_jump_deg: 15.0        # (0, 180]
+  max_jump_m: 0.04          # (0, 10]
 
 expression:                 # the non-rigid stage: blendshape weights by a MAP fit, pose fixed
   fit: true                 # false: keep `weights` fixed (rigid tracking only)
-  weights: {}               # shape name -> weight in [0, 1]: the fixed expression, or the first start
+  weights: {}               # [0, 1] shape name -> weight: the fixed expression, or the first start
   texture_reference: rig    # rig (the rig's texture, shaded per frame; a rig without one: previous)
                             # | previous (frame-to-frame model-based optical flow) | first
   joint: true               # refine the head pose jointly with the weights (measured better) or keep it fixed
   solver:
-    sigma_geo_m: 0.001      # depth noise scale of the point-to-plane residuals
-    sigma_im: 0.05          # intensity noise scale of the photometric residuals (intensity in [0, 1]);
+    sigma_geo_m: 0.001      # (0, 1] depth noise scale of the point-to-plane residuals
+    sigma_im: 0.05          # (0, 10] intensity noise scale of the photometric residuals (intensity in [0, 1]);
                             # 0.05 beat 0.1 and 0.03 on a validation take (alex_rom_4 at 20 s and 95 s,
                             # prior on alex_rom_3 + jmtechart), not the benchmark's take
-    prior_weight: 1.0       # multiplies -log p of the animation prior
+    prior_weight: 1.0       # [0, 1e6] multiplies -log p of the animation prior
     use_texture: true
     use_prior: true         # needs --prior; from a track's first frame on (with fewer than the
                             # prior's n previous solutions: its exact marginal over those there are)
-    outer_iterations: 2     # re-association / re-linearisation rounds per frame
-    inner_iterations: 4     # box-constrained Gauss-Newton iterations per round
-    max_distance_m: 0.01    # correspondence gate
-    max_normal_angle_deg: 60.0
-    edge_rel: 0.02          # depth discontinuity: a neighbour differs by more than this x depth
-    texture_huber: 0.02     # Huber threshold of the photometric residuals
+    outer_iterations: 2     # [1, 100] re-association / re-linearisation rounds per frame
+    inner_iterations: 4     # [1, 100] box-constrained Gauss-Newton iterations per round
+    max_distance_m: 0.01    # (0, 1] correspondence gate
+    max_normal_angle_deg: 60.0  # (0, 90]
+    edge_rel: 0.02          # (0, 10] depth discontinuity: a neighbour differs by more than this x depth
+    texture_huber: 0.02     # (0, 10] Huber threshold of the photometric residuals
     texture_regions: [mouth, eye_left, eye_right, brow_left, brow_right]  # rig regions; missing ones skipped
-    texture_region_gain: 3.0  # texture weight in texture_regions vs elsewhere
+    texture_region_gain: 3.0  # [0, 1000] texture weight in texture_regions vs elsewhere
     texture_regions_only: true  # texture rows only there (measured: same accuracy, ~2.5 ms less)
     texture_free_space: true  # rows also where the depth sees through a vertex (an eyelid closed too far)
-    texture_footprint_px: 0.65  # the rig's texture is low-passed to a camera pixel (Gaussian std, px)
-    max_vertices: 4000      # vertices used by the fit (evenly strided)
-    init_outer_iterations: 8  # a first frame (start, recovery): more rounds ...
-    init_distance_m: 0.04   # ... the correspondence gate shrinking from this to max_distance_m
-    init_starts: 3          # extra starts: the shapes that move the face most set to init_start_weight
-    init_start_weight: 0.6
-    joint_pose_sigma_deg: 0.3  # joint refinement: Gaussian prior on the refined pose (0 = none)
-    joint_pose_sigma_m: 0.0005
+    texture_footprint_px: 0.65  # [0, 100] the rig's texture is low-passed to a camera pixel (Gaussian std, px)
+    max_vertices: 4000      # [1, 1e6] vertices used by the fit (evenly strided)
+    init_outer_iterations: 8  # [1, 200] a first frame (start, recovery): more rounds ...
+    init_distance_m: 0.04   # (0, 1] ... the correspondence gate shrinking from this to max_distance_m
+    init_starts: 3          # [0, 100] extra starts: the shapes that move the face most set to init_start_weight
+    init_start_weight: 0.6  # [0, 1]
+    joint_pose_sigma_deg: 0.3  # [0, 180] joint refinement: Gaussian prior on the refined pose (0 = none)
+    joint_pose_sigma_m: 0.0005 # [0, 1]

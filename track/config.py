@@ -17,7 +17,7 @@ from typing import Any
 
 from torchface.config import ConfigError as ConfigError  # re-exported: track's config errors
 from torchface.config import as_dict as as_dict
-from torchface.config import load
+from torchface.config import load, ranged, ranged_items
 from torchface.errors import TorchfaceError
 from torchface.registration.detect import DetectOptions
 from torchface.registration.expression import ExpressionOptions
@@ -34,10 +34,10 @@ class LossOptions:
     max_jump_deg, max_jump_m: pose change from the previous frame above this (implausible)
     """
 
-    min_inlier_ratio: float = 0.3
-    max_rmse_m: float = 0.004
-    max_jump_deg: float = 15.0
-    max_jump_m: float = 0.04
+    min_inlier_ratio: float = ranged(0.3, 0, 1)
+    max_rmse_m: float = ranged(0.004, 0, 1, lo_open=True)
+    max_jump_deg: float = ranged(15.0, 0, 180, lo_open=True)
+    max_jump_m: float = ranged(0.04, 0, 10, lo_open=True)
 
     def __post_init__(self) -> None:
         if not 0 <= self.min_inlier_ratio <= 1:
@@ -65,7 +65,7 @@ class RigidConfig:
     weights: per-region vertex weights
     """
 
-    max_points: int = 1500
+    max_points: int = ranged(1500, 50, 200_000)
     icp: IcpOptions = field(
         default_factory=lambda: IcpOptions(
             max_iterations=2, gate_decay=0.4, converge_rotation_rad=1e-3, converge_translation_m=2e-4
@@ -93,7 +93,7 @@ class ExpressionConfig:
     fixed."""
 
     fit: bool = True
-    weights: dict[str, float] = field(default_factory=dict)
+    weights: dict[str, float] = ranged_items(dict, 0, 1)
     texture_reference: typing.Literal["rig", "previous", "first"] = "rig"
     joint: bool = True
     solver: ExpressionOptions = field(default_factory=ExpressionOptions)

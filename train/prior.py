@@ -28,7 +28,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from torchface.config import ConfigError, load
+from torchface.config import ConfigError, load, ranged, ranged_items
 from torchface.errors import TorchfaceError
 from torchface.io.atomic import atomic_path, atomic_write_text
 from torchface.models.names import ARKIT52
@@ -46,9 +46,9 @@ class SearchConfig:
     """Grid searched by held-out conditional log-likelihood per frame when ``enabled``."""
 
     enabled: bool = False
-    K: list[int] = field(default_factory=lambda: [1, 2, 4])
-    q: list[int] = field(default_factory=lambda: [32, 64, 96])
-    n: list[int] = field(default_factory=lambda: [1, 2, 3])
+    K: list[int] = ranged_items(lambda: [1, 2, 4], 1, 256, max_items=16)
+    q: list[int] = ranged_items(lambda: [32, 64, 96], 1, 4096, max_items=16)
+    n: list[int] = ranged_items(lambda: [1, 2, 3], 0, 30, max_items=16)
 
     def __post_init__(self) -> None:
         for name, low in (("K", 1), ("q", 1), ("n", 0)):
@@ -66,18 +66,18 @@ class PriorConfig:
     report: str | None = None
     rig: str | None = None
     missing: Literal["error", "zero"] = "error"
-    fps: float = 30.0
-    max_gap_s: float = 0.5
+    fps: float = ranged(30.0, 0, 1000, lo_open=True)
+    max_gap_s: float = ranged(0.5, 0, 3600, lo_open=True)
     holdout: str | list[str] = "auto"
-    n: int = 2
-    K: int = 1
-    q: int = 96
-    max_iter: int = 200
-    tol: float = 1e-5
-    sigma2_floor_rel: float = 1e-3
-    pi_floor: float = 1e-4
-    seed: int = 0
-    chunk_size: int = 4096
+    n: int = ranged(2, 0, 30)
+    K: int = ranged(1, 1, 256)
+    q: int = ranged(96, 1, 4096)
+    max_iter: int = ranged(200, 1, 100_000)
+    tol: float = ranged(1e-5, 0, 1, lo_open=True)
+    sigma2_floor_rel: float = ranged(1e-3, 0, 1, lo_open=True)
+    pi_floor: float = ranged(1e-4, 0, 1, hi_open=True)
+    seed: int = ranged(0, 0, 4_294_967_295)
+    chunk_size: int = ranged(4096, 1, 10_000_000)
     dask: str | None = None
     plot_shapes: list[str] = field(default_factory=lambda: ["jawOpen", "eyeBlinkLeft", "mouthSmileLeft"])
     search: SearchConfig = field(default_factory=SearchConfig)
@@ -89,6 +89,8 @@ class PriorConfig:
         for name in ("fps", "max_gap_s", "tol"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name}: expected > 0, got {getattr(self, name)!r}")
+        if not self.K * self.pi_floor < 1:  # K weights at the floor would leave no mass to share
+            raise ConfigError(f"pi_floor: expected < 1/K = {1 / self.K:.4g}, got {self.pi_floor!r}")
 
 
 def load_config(

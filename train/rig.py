@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchface.config import ConfigError, load
+from torchface.config import ConfigError, load, ranged
 from torchface.errors import TorchfaceError
 from torchface.io.atomic import atomic_path, atomic_write_text
 from torchface.models.rig import Rig, save_rig
@@ -70,8 +70,8 @@ class RigConfig:
     protocol: str | None = None
     reaggregate: bool = True  # fuse the capture a second time against the identity-fitted template
     texture: bool = True
-    texture_size: int = 512
-    min_expressions: int = 8  # expression scans (besides the neutral) needed to build a rig
+    texture_size: int = ranged(512, 16, 8192)
+    min_expressions: int = ranged(8, 0, 1000)  # expression scans (besides the neutral) needed to build a rig
     picture_shapes: list[str] = field(default_factory=lambda: ["jawOpen", "mouthSmileLeft", "eyeBlinkLeft"])
     identity: IdentityConfig = field(default_factory=IdentityConfig)
     nonrigid: NonrigidConfig = field(default_factory=NonrigidConfig)

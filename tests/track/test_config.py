@@ -32,7 +32,7 @@ def test_overrides_and_partial_sections(tmp_path: Path) -> None:
     [
         ("filter.windw=3", ["filter.windw", "window"]),
         ("rigid.icp.normals=foo", ["rigid.icp.normals", "model", "data"]),
-        ("loss.max_rmse_m=-1", ["max_rmse_m", "> 0"]),
+        ("loss.max_rmse_m=-1", ["loss.max_rmse_m", "a number in (0, 1], got -1"]),
         ("rigid.max_points=abc", ["rigid.max_points", "integer"]),
         ("detect.method=yolo", ["detect.method", "haar"]),
         ("nonsense", ["KEY=VALUE"]),

@@ -129,11 +129,12 @@ def test_fit_for_a_rig_uses_its_names(takes, tmp_path, capsys) -> None:
         ({"Kay": 3}, r"Kay: unknown key; allowed here: \['corpus'"),
         ({"K": "eight"}, "K: expected an integer"),
         ({"missing": "skip"}, r"missing: expected one of \['error', 'zero'\]"),
-        ({"search.K": [0]}, r"search.K: expected a non-empty list of integers >= 1"),
+        ({"search.K": [0]}, r"search.K\[0\]: expected an integer in \[1, 256\], got 0"),
+        ({"search.K": []}, r"search.K: expected a non-empty list of integers >= 1"),
         ({"search.depth": 2}, r"search.depth: unknown key; allowed here: \['enabled'"),
         ({"tol": True}, "tol: expected a number"),
     ],
-    ids=["unknown", "type", "choice", "grid", "nested-unknown", "bool"],
+    ids=["unknown", "type", "choice", "grid", "empty-grid", "nested-unknown", "bool"],
 )
 def test_config_errors_name_key_and_allowed(overrides, expect) -> None:
     with pytest.raises(ConfigError, match=expect):

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchface.config import ranged
 from torchface.errors import MissingExtraError, TorchfaceError
 from torchface.geometry.camera import Intrinsics
 from torchface.geometry.transforms import Rigid, look_at_head
@@ -42,14 +43,14 @@ class DetectOptions:
     """
 
     method: DetectMethod = "auto"
-    haar_scale_factor: float = 1.1
-    haar_min_neighbors: int = 4
-    min_face_px: int = 24
-    min_depth_m: float = 0.3
-    max_depth_m: float = 2.5
-    slab_m: float = 0.15
-    head_min_m: float = 0.08
-    head_max_m: float = 0.35
+    haar_scale_factor: float = ranged(1.1, 1, 4, lo_open=True)
+    haar_min_neighbors: int = ranged(4, 0, 100)
+    min_face_px: int = ranged(24, 8, 4096)
+    min_depth_m: float = ranged(0.3, 0, 20, lo_open=True)
+    max_depth_m: float = ranged(2.5, 0, 20, lo_open=True)
+    slab_m: float = ranged(0.15, 0, 5, lo_open=True)
+    head_min_m: float = ranged(0.08, 0, 2, lo_open=True)
+    head_max_m: float = ranged(0.35, 0, 2, lo_open=True)
 
     def __post_init__(self) -> None:
         if self.method not in DETECT_METHODS:

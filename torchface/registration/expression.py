@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from torchface.config import ranged
 from torchface.errors import TorchfaceError
 from torchface.geometry.transforms import Rigid, axis_angle_to_matrix
 from torchface.models.rig import Rig
@@ -53,43 +54,46 @@ class ExpressionError(TorchfaceError):
 class ExpressionOptions:
     """Weights and limits of the expression fit (see the module docstring for the energy)."""
 
-    sigma_geo_m: float = 1e-3
-    sigma_im: float = 0.05  # chosen on a validation take, not the benchmark's (see configs/track.yaml)
-    prior_weight: float = 1.0
+    sigma_geo_m: float = ranged(1e-3, 0, 1, lo_open=True)
+    # chosen on a validation take, not the benchmark's (see configs/track.yaml)
+    sigma_im: float = ranged(0.05, 0, 10, lo_open=True)
+    prior_weight: float = ranged(1.0, 0, 1e6)
     use_texture: bool = True
     use_prior: bool = True
-    outer_iterations: int = 2  # re-association / re-linearisation rounds
-    inner_iterations: int = 4  # solver iterations per round
-    max_distance_m: float = 0.01  # correspondence gate
-    max_normal_angle_deg: float = 60.0  # model vs data normal
-    edge_rel: float = 0.02  # depth discontinuity: neighbour differs by more than this x depth
-    texture_huber: float = 0.02  # intensity residual beyond which texture weights fall off (Huber)
+    outer_iterations: int = ranged(2, 1, 100)  # re-association / re-linearisation rounds
+    inner_iterations: int = ranged(4, 1, 100)  # solver iterations per round
+    max_distance_m: float = ranged(0.01, 0, 1, lo_open=True)  # correspondence gate
+    max_normal_angle_deg: float = ranged(60.0, 0, 90, lo_open=True)  # model vs data normal
+    # depth discontinuity: neighbour differs by more than this x depth
+    edge_rel: float = ranged(0.02, 0, 10, lo_open=True)
+    # intensity residual beyond which texture weights fall off (Huber)
     # the rig regions where texture matters most (depth sees little of lids and brows sliding
     # along the surface); regions a rig lacks are skipped
+    texture_huber: float = ranged(0.02, 0, 10, lo_open=True)
     texture_regions: tuple[str, ...] = ("mouth", "eye_left", "eye_right", "brow_left", "brow_right")
-    texture_region_gain: float = 3.0  # texture weight in ``texture_regions`` vs elsewhere
+    texture_region_gain: float = ranged(3.0, 0, 1000)  # texture weight in ``texture_regions`` vs elsewhere
     texture_regions_only: bool = True  # texture rows only in ``texture_regions`` (faster)
     # texture rows also where the depth sees through the vertex (an eyelid the model closes too
     # far over an eye the data shows open): only a nearer surface hides a vertex
     texture_free_space: bool = True
     # the rig's texture is filtered to what one camera pixel sees: a Gaussian of this std in
     # pixels (pixel footprint and lens blur; measured on our renders: 0.65)
-    texture_footprint_px: float = 0.65
-    max_vertices: int = 4000  # subsample the face for speed (every k-th vertex)
+    texture_footprint_px: float = ranged(0.65, 0, 100)
+    max_vertices: int = ranged(4000, 1, 1_000_000)  # subsample the face for speed (every k-th vertex)
     # a first frame (no previous solution near it): more rounds, the gate shrinking from wide
-    init_outer_iterations: int = 8
-    init_distance_m: float = 0.04
+    init_outer_iterations: int = ranged(8, 1, 200)
+    init_distance_m: float = ranged(0.04, 0, 1, lo_open=True)
     # ... and several starts solved as one batch: x0, and x0 with each of the ``init_starts``
     # shapes that move the face most set to ``init_start_weight``; the start whose solution
     # explains the depth best (truncated point-to-plane) wins. Expressions far from the neutral
     # (a wide-open jaw slides the chin along itself) have no local path from x0.
-    init_starts: int = 3
-    init_start_weight: float = 0.6
+    init_starts: int = ranged(3, 0, 100)
+    init_start_weight: float = ranged(0.6, 0, 1)
     # joint refinement: the start pose (ICP, then the temporal filter) is a Gaussian prior on
     # the refined pose, so the refinement moves it only as far as the data insist and the
     # filter's smoothing survives; 0 = no pose prior
-    joint_pose_sigma_deg: float = 0.3
-    joint_pose_sigma_m: float = 0.0005
+    joint_pose_sigma_deg: float = ranged(0.3, 0, 180)
+    joint_pose_sigma_m: float = ranged(0.0005, 0, 1)
 
     def __post_init__(self) -> None:
         for name in ("sigma_geo_m", "sigma_im", "max_distance_m", "edge_rel", "texture_huber"):

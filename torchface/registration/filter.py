@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchface.config import ranged
 from torchface.errors import TorchfaceError
 from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -46,10 +47,10 @@ class FilterOptions:
     translation_scale_m, rotation_scale_deg: per-frame motion that counts as one unit of speed
     (older poses' weights fall by a factor e per frame back at one unit)."""
 
-    window: int = 8
-    strength: float = 1.0
-    translation_scale_m: float = 0.00875
-    rotation_scale_deg: float = 3.5
+    window: int = ranged(8, 1, 60)
+    strength: float = ranged(1.0, 0, 1000, lo_open=True)
+    translation_scale_m: float = ranged(0.00875, 0, 1, lo_open=True)
+    rotation_scale_deg: float = ranged(3.5, 0, 180, lo_open=True)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.window, int) and 1 <= self.window <= 60):

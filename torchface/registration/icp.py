@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchface.config import ranged
 from torchface.errors import ShapeError, TorchfaceError
 from torchface.geometry.transforms import Rigid, axis_angle_to_matrix
 
@@ -63,20 +64,20 @@ class IcpOptions:
     damping: Levenberg-style diagonal added to the normal equations (relative to its trace)
     """
 
-    max_iterations: int = 8
-    initial_distance_m: float = 0.02
-    max_distance_m: float = 0.008
-    gate_decay: float = 0.6
-    edge_m: float = 0.02
-    stencil_px: int = 2
-    max_normal_angle_deg: float = 60.0
-    max_view_angle_deg: float = 80.0
-    huber_m: float = 0.003
+    max_iterations: int = ranged(8, 1, 1000)
+    initial_distance_m: float = ranged(0.02, 0, 1, lo_open=True)
+    max_distance_m: float = ranged(0.008, 0, 1, lo_open=True)
+    gate_decay: float = ranged(0.6, 0, 1, lo_open=True)
+    edge_m: float = ranged(0.02, 0, 1, lo_open=True)
+    stencil_px: int = ranged(2, 1, 8)
+    max_normal_angle_deg: float = ranged(60.0, 0, 180, lo_open=True)
+    max_view_angle_deg: float = ranged(80.0, 0, 90, lo_open=True)
+    huber_m: float = ranged(0.003, 0, 1)
     normals: NormalMode = "model"
-    converge_rotation_rad: float = 5e-4
-    converge_translation_m: float = 1e-4
-    min_inliers: int = 30
-    damping: float = 1e-6
+    converge_rotation_rad: float = ranged(5e-4, 0, 1)
+    converge_translation_m: float = ranged(1e-4, 0, 1)
+    min_inliers: int = ranged(30, 6, 1_000_000)
+    damping: float = ranged(1e-6, 0, 1000)
 
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, want: str) -> None:
@@ -447,10 +448,10 @@ class RegionWeights:
     a ``tongue`` region gets weight 0
     """
 
-    rigid: float = 1.0
-    face: float = 0.5
-    mouth: float = 0.05
-    eyes: float = 0.1
+    rigid: float = ranged(1.0, 0, 100)
+    face: float = ranged(0.5, 0, 100)
+    mouth: float = ranged(0.05, 0, 100)
+    eyes: float = ranged(0.1, 0, 100)
 
     def __post_init__(self) -> None:
         for f in fields(self):

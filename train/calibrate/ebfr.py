@@ -42,6 +42,7 @@ import scipy.sparse as sp
 import torch
 from scipy.sparse.linalg import splu
 
+from torchface.config import ranged
 from torchface.errors import ShapeError
 from torchface.solvers import QuadraticTerm, solve_box
 from train.calibrate.nonrigid import block_cg
@@ -53,13 +54,15 @@ log = logging.getLogger(__name__)
 class EBFRConfig:
     """Settings of the blendshape reconstruction (``configs/rig.yaml``, section ``ebfr``)."""
 
-    beta: float = 1.0  # weight of the transferred-Laplacian regulariser
-    gamma: float = 1.0e-3  # weight of the anchor to the template deltas
-    mu: float = 1.0e-5  # m^2: weight of |alpha - alpha^0|^2 in the weight re-estimation
-    alternations: int = 4  # solve D, re-estimate alpha, ... (1 = no re-estimation)
+    beta: float = ranged(1.0, 0, 1e6)  # weight of the transferred-Laplacian regulariser
+    gamma: float = ranged(1.0e-3, 0, 1e6)  # weight of the anchor to the template deltas
+    mu: float = ranged(1.0e-5, 0, 1e6)  # m^2: weight of |alpha - alpha^0|^2 in the weight re-estimation
+    alternations: int = ranged(4, 1, 100)  # solve D, re-estimate alpha, ... (1 = no re-estimation)
     reestimate_neutral: bool = False  # also re-estimate the neutral example's weights
-    eig_tol: float = 1e-9  # eigenvalues of alpha^T alpha below this (relative) are the null space
-    cg_min_shift: float = 0.05  # shifts lambda + gamma above this * beta are solved by plain CG
+    # eigenvalues of alpha^T alpha below this (relative) are the null space
+    eig_tol: float = ranged(1e-9, 0, 1, lo_open=True, hi_open=True)
+    # shifts lambda + gamma above this * beta are solved by plain CG
+    cg_min_shift: float = ranged(0.05, 0, 1e6)
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from torchface.config import ranged
 from torchface.errors import RigError, TorchfaceError
 from torchface.models.rig import Rig
 from train.calibrate.nonrigid import _normals, _pairs, _rodrigues, unreliable_mask
@@ -35,16 +36,18 @@ log = logging.getLogger(__name__)
 class IdentityConfig:
     """Settings of the identity fit (``configs/rig.yaml``, section ``identity``)."""
 
-    iterations: int = 30
-    sigma_m: float = 0.002  # scan noise the data term is scaled by
-    reg: float = 1.0  # weight of |c|^2 (1 = the N(0, 1) prior of the modes)
+    iterations: int = ranged(30, 1, 1000)
+    sigma_m: float = ranged(0.002, 0, 1, lo_open=True)  # scan noise the data term is scaled by
+    reg: float = ranged(1.0, 0, 1e6)  # weight of |c|^2 (1 = the N(0, 1) prior of the modes)
     rigid: bool = True  # refine scan_from_model
-    translation_sigma_m: float = 0.003  # Gaussian prior on its translation (0 = none): the scale
+    # Gaussian prior on its translation (0 = none): the scale
     # mode and a translation along the view axis are nearly confounded on a frontal scan
-    max_distance_m: float = 0.02  # first iteration; shrinks to max_distance_final_m
-    max_distance_final_m: float = 0.004
-    max_normal_deg: float = 60.0
-    region_weight: float = 0.2
+    translation_sigma_m: float = ranged(0.003, 0, 1)
+    # first iteration; shrinks to max_distance_final_m
+    max_distance_m: float = ranged(0.02, 0, 1, lo_open=True)
+    max_distance_final_m: float = ranged(0.004, 0, 1, lo_open=True)
+    max_normal_deg: float = ranged(60.0, 0, 180, lo_open=True)
+    region_weight: float = ranged(0.2, 0, 100)
 
 
 @dataclass(frozen=True)

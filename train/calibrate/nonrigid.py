@@ -40,7 +40,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -49,6 +49,7 @@ import torch
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
+from torchface.config import ranged, ranged_items
 from torchface.errors import ShapeError, TorchfaceError
 from torchface.geometry.mesh import vertex_normals
 from torchface.solvers import QuadraticTerm, solve_box
@@ -64,20 +65,22 @@ class NonrigidConfig:
     """Settings of the non-rigid registration (``configs/rig.yaml``, section ``nonrigid``)."""
 
     mode: str = "normal"  # "normal": displacement along the source's vertex normals; "free": 3-D
-    stiffness: list[float] = field(default_factory=lambda: [30.0, 10.0, 3.0])
-    iterations: int = 3  # correspondence updates per stiffness level
-    point_to_point: float = 0.1  # eps: weight of the point-to-point part of the data term
-    max_distance_m: float = 0.008
-    max_normal_deg: float = 60.0
-    prior: float = 1.0  # weight of |x_v - x0_v|^2 outside the unreliable regions
-    region_data_weight: float = 0.2  # data weight in mouth/eyes (depth unreliable)
-    region_prior_gain: float = 20.0  # prior weight multiplier in mouth/eyes
-    sigma_m: float = 0.001  # depth noise of a fused scan: scales the weight fit's data term
-    weight_sigma: float = 0.3  # std of the weight fit's Gaussian prior around the generic weights
-    weight_iterations: int = 3  # correspondence updates of the weight fit
-    rigid_iterations: int = 5  # ICP iterations of the per-scan rigid correction (0: off)
-    cg_rtol: float = 1.0e-6  # conjugate-gradient relative residual
-    cg_max_iter: int = 400
+    stiffness: list[float] = ranged_items(lambda: [30.0, 10.0, 3.0], 0, 1e6, lo_open=True, max_items=16)
+    iterations: int = ranged(3, 1, 100)  # correspondence updates per stiffness level
+    point_to_point: float = ranged(0.1, 0, 1)  # eps: weight of the point-to-point part of the data term
+    max_distance_m: float = ranged(0.008, 0, 1, lo_open=True)
+    max_normal_deg: float = ranged(60.0, 0, 180, lo_open=True)
+    prior: float = ranged(1.0, 0, 1e6)  # weight of |x_v - x0_v|^2 outside the unreliable regions
+    region_data_weight: float = ranged(0.2, 0, 100)  # data weight in mouth/eyes (depth unreliable)
+    region_prior_gain: float = ranged(20.0, 0, 1e6)  # prior weight multiplier in mouth/eyes
+    # depth noise of a fused scan: scales the weight fit's data term
+    sigma_m: float = ranged(0.001, 0, 1, lo_open=True)
+    # std of the weight fit's Gaussian prior around the generic weights
+    weight_sigma: float = ranged(0.3, 0, 100, lo_open=True)
+    weight_iterations: int = ranged(3, 1, 100)  # correspondence updates of the weight fit
+    rigid_iterations: int = ranged(5, 0, 1000)  # ICP iterations of the per-scan rigid correction (0: off)
+    cg_rtol: float = ranged(1.0e-6, 0, 1, lo_open=True, hi_open=True)  # conjugate-gradient relative residual
+    cg_max_iter: int = ranged(400, 1, 100_000)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

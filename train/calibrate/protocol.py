@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchface.config import ConfigError, as_dict, fill, read_yaml
+from torchface.config import ConfigError, as_dict, fill, ranged, ranged_items, read_yaml
 from torchface.models.names import ARKIT52, mapping_for
 
 DEFAULT_PROTOCOL = Path(__file__).resolve().parents[2] / "configs" / "capture.yaml"
@@ -56,9 +56,9 @@ class HeadTurn:
     """How the head moves while an expression is held: the turn asked for of the person."""
 
     instruction: str = "Slowly turn your head left and right and a little up and down."
-    yaw_deg: float = 25.0
-    pitch_deg: float = 10.0
-    period_s: float = 4.0
+    yaw_deg: float = ranged(25.0, 0, 60)
+    pitch_deg: float = ranged(10.0, 0, 45)
+    period_s: float = ranged(4.0, 0, 120, lo_open=True)
 
     def __post_init__(self) -> None:
         _text(self.instruction, "instruction")
@@ -79,8 +79,8 @@ class ProtocolExpression:
 
     name: str
     instruction: str
-    weights: dict[str, float] = field(default_factory=dict)
-    hold_s: float = 3.0
+    weights: dict[str, float] = ranged_items(dict, 0, 1)
+    hold_s: float = ranged(3.0, 0, 600, lo_open=True)
 
     def __post_init__(self) -> None:
         # text stripped, as a person writes YAML (``instruction: |`` ends in a newline)
@@ -171,7 +171,7 @@ class _ProtocolFile:
     """The keys of a protocol file (``Protocol`` adds the file it came from)."""
 
     expressions: list[ProtocolExpression]
-    countdown_s: float = 3.0
+    countdown_s: float = ranged(3.0, 0, 60)
     head_turn: HeadTurn = field(default_factory=HeadTurn)
 
     def __post_init__(self) -> None:
