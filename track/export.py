@@ -175,6 +175,7 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
 
     if cfg.format not in FORMATS:
         raise ExportError(f"format: expected one of {list(FORMATS)}, got {cfg.format!r}")
+    dest = _destination(cfg) if cfg.format in REPLAYS else None  # a bad HOST[:PORT] fails first
     suffix = Path(cfg.out).suffix.lower()
     if cfg.format not in REPLAYS and suffix not in _SUFFIXES[cfg.format]:
         ends = " or ".join(_SUFFIXES[cfg.format])
@@ -235,7 +236,8 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
         tr, q = head_trs(poses)
         export_usd(out_rig, cfg.out, animation=UsdAnimation(times, weights, res.fps, tr, q))
     else:
-        report.update(_replay(cfg, out_rig.names, res.times, weights, poses, progress))
+        assert dest is not None  # parsed above for every replay format
+        report.update(_replay(cfg, dest, out_rig.names, res.times, weights, poses, progress))
     if progress is not None and cfg.format not in REPLAYS:
         progress(res.frames, res.frames)
     report_path = None
@@ -246,28 +248,34 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
     return ExportResult(str(cfg.out), cfg.format, res.frames, held, report, report_path)
 
 
+def _destination(cfg: ExportConfig) -> tuple[str, int]:
+    """``--out`` of a replay as (host, port); the protocol's default port when it has none."""
+    from torchface.stream import livelink, vmc
+    from torchface.stream.net import parse_host_port
+
+    default = vmc.DEFAULT_PORT if cfg.format == "vmc" else livelink.DEFAULT_PORT
+    return parse_host_port(cfg.out, default, "--out")
+
+
 def _replay(
     cfg: ExportConfig,
+    dest: tuple[str, int],
     names: tuple[str, ...],
     times: np.ndarray,
     weights: np.ndarray,
     poses: np.ndarray,
     progress: Callable[[int, int], None] | None,
 ) -> dict[str, Any]:
-    """Send the take to ``cfg.out`` (vmc or livelink); returns the send counts for the report."""
-    from torchface.stream.net import parse_host_port
-
+    """Send the take to ``dest`` (vmc or livelink); returns the send counts for the report."""
     sender: Any
     if cfg.format == "vmc":
-        from torchface.stream.vmc import DEFAULT_PORT, VmcSender
+        from torchface.stream.vmc import VmcSender
 
-        host, port = parse_host_port(cfg.out, DEFAULT_PORT, "--out")
-        sender = VmcSender(host, port, names, names=cfg.vmc_names, head=cfg.vmc_head)
+        sender = VmcSender(*dest, names, names=cfg.vmc_names, head=cfg.vmc_head)
     else:
-        from torchface.stream.livelink import DEFAULT_PORT, LiveLinkSender
+        from torchface.stream.livelink import LiveLinkSender
 
-        host, port = parse_host_port(cfg.out, DEFAULT_PORT, "--out")
-        sender = LiveLinkSender(host, port, names, subject=cfg.subject)
+        sender = LiveLinkSender(*dest, names, subject=cfg.subject)
     paced = cfg.realtime or cfg.format == "livelink"
     t0, start = float(times[0]), time.monotonic()
     with sender:

@@ -282,6 +282,17 @@ class StreamSink:
         s.close()
 
 
+def _check_streams(cfg: LiveConfig) -> None:
+    from torchface.stream import livelink, vmc
+    from torchface.stream.net import parse_host_port
+
+    if cfg.vmc:
+        parse_host_port(cfg.vmc, vmc.DEFAULT_PORT, "--vmc")
+    if cfg.livelink:
+        parse_host_port(cfg.livelink, livelink.DEFAULT_PORT, "--livelink")
+        livelink.check_subject(cfg.subject)
+
+
 class _WriterSink:
     def __init__(self, writer: Any) -> None:
         self.writer = writer
@@ -315,6 +326,7 @@ def run(
 
     t_wall0 = time.perf_counter()
     stop = stop or threading.Event()
+    _check_streams(cfg)  # a bad --vmc / --livelink / --subject fails before the tracker loads
     tracker = open_tracker(cfg.rig, cfg.prior, cfg.track)
     rig = tracker.rig
     all_sinks: list[Sink] = []

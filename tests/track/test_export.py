@@ -512,5 +512,5 @@ def test_a_refused_replay_is_an_error(setup: dict, fmt: str, monkeypatch: pytest
     monkeypatch.setattr(export, "time", FakeClock())
     with pytest.raises(ExportError, match=rf"refused {T} of {T} frames"):
         run(cfg(setup, fmt, "255.255.255.255:9"))  # broadcast without SO_BROADCAST: EACCES
-    with pytest.raises(DestinationError, match="--out '127.0.0.1:3_9'"):
-        run(cfg(setup, fmt, "127.0.0.1:3_9"))
+    with pytest.raises(DestinationError, match="--out '127.0.0.1:3_9'"):  # before reading the result
+        run(replace(cfg(setup, fmt, "127.0.0.1:3_9"), result=setup["root"] / "no-such-result"))

@@ -401,3 +401,15 @@ def test_livelink_sink_streams_each_tracked_frame(take: Path, tmp_path: Path) ->
     jaw = [decode_unreal(d).values["JawOpen"] for d in data]
     yaw = [decode_unreal(d).values["HeadYaw"] for d in data]
     assert np.ptp(jaw) > 0 and np.ptp(yaw) > 1e-3  # the fitted expression and the head move
+
+
+@pytest.mark.parametrize(
+    "kw, what",
+    [({"vmc": "::1:39539"}, "--vmc"), ({"livelink": "h:3_9"}, "--livelink"),
+     ({"livelink": "127.0.0.1", "subject": ""}, "--subject")],
+)  # fmt: skip
+def test_a_bad_stream_option_fails_before_anything_opens(tmp_path: Path, kw: dict, what: str) -> None:
+    from torchface.errors import TorchfaceError
+
+    with pytest.raises(TorchfaceError, match=what):
+        run(LiveConfig(source=str(tmp_path / "no-such-source"), rig=str(tmp_path / "no-rig.npz"), **kw))
