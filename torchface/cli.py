@@ -132,7 +132,10 @@ def _devices(args: argparse.Namespace) -> int:
     for a in done:
         print(f"sent {a['action']} ({a.get('degrees', a.get('mode'))}): wValue {a['wValue']}")
     if denied:
-        print("\nto fix access, install this udev rule:\n" + udev_rule())
+        print(
+            "\nto fix access, install this udev rule (the repository ships it as "
+            "configs/udev/51-torchface-kinect.rules; README: 'A real Kinect v1'):\n" + udev_rule()
+        )
     return 0
 
 
