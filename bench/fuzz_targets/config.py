@@ -165,8 +165,8 @@ def _fragment(d: Draw) -> str:
     if k == 6:
         return d.choice(["1e999", "-1e999", ".nan", ".inf", "-.inf", "0x1F", "0o17", "1_000", "190:20:30",
                          "0b101", "+1", "-0", "1.0e+12", "1e12", "~", "''", '""', "-"])  # fmt: skip
-    if k == 7:
-        return "x" * d.integer(100, 5000)
+    if k == 7:  # long: names pass the character check at any length
+        return d.choice(["x", "a b", "\u00e9"]) * d.integer(100, 5000)
     if k == 8:
         return "[" + ", ".join(str(d.integer(-5, 5000)) for _ in range(d.integer(0, 40))) + "]"
     if k == 9:
@@ -227,7 +227,7 @@ def _text(d: Draw, kind: str) -> str | None:
             return "".join("  " * i + "a:\n" for i in range(n)) + "  " * n + "1\n"
         return "key: " + "- " * (n * 10) + "1\n"
     data = _shipped(kind)
-    for _ in range(d.integer(1, 4)):
+    for _ in range(d.integer(0, 4)):  # 0: the shipped config, the overrides alone may break it
         _mutate(d, data)
     text = yaml.dump(data, Dumper=_DUMPER, sort_keys=False, allow_unicode=True)
     while _SLOT in text:

@@ -126,3 +126,27 @@ def test_text_is_stripped_and_empty_weights_are_none() -> None:
     assert p.expressions[0].name == "neutral"
     assert p.expressions[0].instruction == "Relax."
     assert p.expressions[0].weights == {}
+
+
+@pytest.mark.parametrize(
+    ("edit", "named"),
+    [
+        (
+            lambda d: d["expressions"][0].update(name="x" * 5000),
+            "the first expression must be 'neutral', got 'xxx",
+        ),
+        (lambda d: d["expressions"][1].update(name="a b" * 3000), "use letters, digits, '_' and '-' only"),
+        (lambda d: d["expressions"][1]["weights"].update({"y" * 5000: 1.0}), "not an ARKit blendshape name"),
+        (lambda d: [e.update(name="n" * 3000) for e in d["expressions"][1:3]], "appears twice"),
+        (lambda d: d["expressions"][1].update(hold_s=list(range(10_000))), "expected a number in (0, 600]"),
+    ],
+    ids=["neutral-first", "characters", "arkit-name", "duplicate", "range"],
+)
+def test_a_long_bad_value_gives_a_short_message(edit, named: str, tmp_path) -> None:
+    d = small()
+    edit(d)
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(d))
+    with pytest.raises(ProtocolError) as e:
+        load_protocol(path)
+    assert named in str(e.value) and len(str(e.value)) < len(str(path)) + 200, str(e.value)

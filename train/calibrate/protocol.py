@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchface.config import ConfigError, as_dict, fill, ranged, ranged_items, read_yaml
+from torchface.config import ConfigError, abbrev, as_dict, fill, ranged, ranged_items, read_yaml
 from torchface.models.names import ARKIT52, mapping_for
 
 DEFAULT_PROTOCOL = Path(__file__).resolve().parents[2] / "configs" / "capture.yaml"
@@ -41,13 +41,18 @@ def _number(value: Any, where: str, lo: float, hi: float, lo_open: bool = False)
         ok = (value > lo if lo_open else value >= lo) and value <= hi
     if not ok:
         low = f"({lo}" if lo_open else f"[{lo}"
-        raise ProtocolError(f"{where}: expected a number in {low}, {hi}], got {value!r}")
+        raise ProtocolError(f"{where}: expected a number in {low}, {hi}], got {abbrev(value)}")
     return float(value)
+
+
+def _short(name: str) -> str:
+    """A name as part of a key in a message (a name of any length passes the character check)."""
+    return name if len(name) <= 40 else name[:37] + "..."
 
 
 def _text(value: Any, where: str) -> str:
     if not isinstance(value, str) or not value.strip():
-        raise ProtocolError(f"{where}: expected a non-empty string, got {value!r}")
+        raise ProtocolError(f"{where}: expected a non-empty string, got {abbrev(value)}")
     return value
 
 
@@ -193,22 +198,23 @@ def protocol_from_dict(data: Any, source: str = "protocol") -> Protocol:
     known = set(ARKIT52)
     seen: set[str] = set()
     for i, e in enumerate(d.expressions):
-        where = f"{source}: expressions[{i}] ({e.name})"
+        where = f"{source}: expressions[{i}] ({_short(e.name)})"
         if not all(c.isalnum() or c in "_-" for c in e.name):
-            raise ProtocolError(f"{where}.name: use letters, digits, '_' and '-' only, got {e.name!r}")
+            raise ProtocolError(f"{where}.name: use letters, digits, '_' and '-' only, got {abbrev(e.name)}")
         if e.name in seen:
-            raise ProtocolError(f"{where}.name: {e.name!r} appears twice")
+            raise ProtocolError(f"{where}.name: {abbrev(e.name)} appears twice")
         seen.add(e.name)
         for k in e.weights:
             if k not in known:
                 raise ProtocolError(
-                    f"{where}.weights.{k}: not an ARKit blendshape name (ARKit's 52, camelCase, "
-                    f"e.g. jawOpen, mouthSmileLeft)"
+                    f"{where}.weights.{_short(k)}: not an ARKit blendshape name (ARKit's 52, "
+                    f"camelCase, e.g. jawOpen, mouthSmileLeft)"
                 )
     exprs = d.expressions
     if exprs[0].name != NEUTRAL:
         raise ProtocolError(
-            f"{source}: expressions[0].name: the first expression must be {NEUTRAL!r}, got {exprs[0].name!r}"
+            f"{source}: expressions[0].name: the first expression must be {NEUTRAL!r}, "
+            f"got {abbrev(exprs[0].name)}"
         )
     if any(exprs[0].weights.values()):
         raise ProtocolError(f"{source}: expressions[0] (neutral).weights: neutral must have no weights")
