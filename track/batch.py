@@ -4,15 +4,20 @@ Artifacts in ``cfg.out`` (names fixed):
 - ``poses.txt``: TUM trajectory lines ``timestamp tx ty tz qx qy qz qw``, ``cam_from_head`` in
   the rig's model frame (OpenCV camera axes, metres); one line per frame with a pose (lost
   frames have none);
-- ``weights.csv``: Live Link Face layout, ARKit 52 names, values in [0, 1], mapped from the
-  rig's shapes by ``torchface.models.names``'s rules; one row per frame with a pose;
+- ``weights.csv``: Live Link Face CSV exactly as the app writes it (``torchface.io.livelink``):
+  the 52 ARKit shapes in [0, 1], mapped from the rig's shapes by ``torchface.models.names``'s
+  rules, head yaw/pitch/roll from the pose and eye yaw/pitch from the gaze shapes; timecode the
+  frame's timestamp as time of day; one row per frame with a pose;
 - ``weights_rig.csv``: the same frames in the rig's own shape names (``torchface.io.table``);
 - ``diagnostics.json``: the run (source, rig, config, status counts, stage timings) and one
   entry per frame (status, residual RMS, inlier ratio, iterations, timings, reason).
 
-While running, ``poses.txt.partial`` and ``diagnostics.partial.jsonl`` grow frame by frame (a
-killed run leaves what it tracked); at the end the two final files are written atomically and
-the partial files removed.
+While running, the folder holds an incomplete result: ``incomplete.json`` (the run's settings)
+and ``poses.txt.partial``, ``weights.csv.partial``, ``weights_rig.csv.partial`` and
+``diagnostics.partial.jsonl`` growing frame by frame (a killed run leaves every frame it wrote,
+readable with ``track.result.load_result``); at the end the streams are renamed onto the final
+names, ``diagnostics.json`` is written atomically and the marker removed (``track.outputs``).
+A run into a folder that holds an earlier result replaces it.
 
 Several recordings (``--source`` repeated, a folder of recordings, a list file): ``track/many.py``
 runs this function once per recording, isolated, resumable, on processes or Dask.

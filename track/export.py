@@ -87,6 +87,8 @@ class ExportConfig:
     realtime: vmc only: send at the take's pace
     vmc_names, vmc_head: ``VmcSender``'s ``names`` and ``head`` options
     subject: livelink only: the Live Link subject name
+    allow_incomplete: export an incomplete result (a killed or running tracking run: the frames
+        written so far) instead of refusing it
     """
 
     result: Path
@@ -99,6 +101,7 @@ class ExportConfig:
     vmc_names: str = "arkit"
     vmc_head: str = "bone"
     subject: str = "torchface"
+    allow_incomplete: bool = False
 
 
 @dataclass
@@ -181,6 +184,15 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
         ends = " or ".join(_SUFFIXES[cfg.format])
         raise ExportError(f"--out {cfg.out}: a {cfg.format} file must end in {ends}")
     res = load_result(cfg.result)
+    if not res.complete:
+        # an old result beside a killed re-run is never passed on: the reader gives the new
+        # run's frames only, and those are not the take unless the user says so
+        if not cfg.allow_incomplete:
+            raise ExportError(
+                f"{res.incomplete_reason()}; export needs a finished result: track the take again "
+                "(or pass --allow-incomplete to export the frames written so far)"
+            )
+        log.warning("exporting an incomplete result: %s", res.incomplete_reason())
     rig = _rig_for(res.names, cfg.rig)
     (weights, poses), held = hold_lost(res.has_pose, res.weights, res.cam_from_head)
     if held:
@@ -193,6 +205,7 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
         "rig": str(cfg.rig),
         "target_rig": cfg.target_rig,
         "frames": res.frames,
+        "complete": res.complete,
         "fps": res.fps,
         "lost_frames": LOST_POLICY,
         "held_frames": held,
@@ -312,6 +325,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", action="store_true",
                    help="vmc: send at the take's own pace (livelink always does)")  # fmt: skip
     p.add_argument("--subject", default="torchface", help="livelink: the Live Link subject name")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="export a result whose run did not finish (the frames written so far)")  # fmt: skip
     p.add_argument("--vmc-names", choices=("arkit", "rig"), default="arkit",
                    help="vmc: ARKit Perfect Sync names or the rig's own")  # fmt: skip
     p.add_argument("--vmc-head", choices=("bone", "root", "both", "none"), default="bone",
@@ -325,6 +340,7 @@ def main(args: argparse.Namespace) -> None:
         result=Path(args.result), rig=args.rig, format=args.format, out=args.out, target_rig=args.target_rig,
         report=None if args.report is None else Path(args.report), realtime=args.realtime,
         vmc_names=args.vmc_names, vmc_head=args.vmc_head, subject=args.subject,
+        allow_incomplete=args.allow_incomplete,
     )  # fmt: skip
     with Progress("exporting") as bar:
         result = run(cfg, progress=bar)

@@ -11,9 +11,9 @@ the recording folder's name, made unique). What a user of an archive relies on:
   for a bad recording; the CLI exits non-zero when any job failed.
 - Resumable: a job whose output folder already holds a finished result for the same source,
   rig, prior, configuration, frame limit and tracker revision (``track.outputs.RESULTS_REVISION``;
-  ``diagnostics.json`` with no ``.partial`` file left beside it) is skipped; a result of
-  another configuration or revision, or one left half-written by a killed run, is
-  tracked again.
+  ``diagnostics.json`` and no ``incomplete.json`` marker) is skipped; a result of another
+  configuration or revision, or one left incomplete by a killed run, is tracked again from its
+  first frame (the tracker's state, its pose filter and prior window, is not on disk to resume).
 - Where: local worker processes by default (``workers``, spawned, one torch thread each:
   measured faster than one after another, see ``bench/batch.py``), or a Dask cluster
   (``dask="local"`` or ``"tcp://HOST:PORT"``, one task per recording, client setup shared with
@@ -47,7 +47,7 @@ from torchface.errors import TorchfaceError
 from torchface.sensors.sources import UnknownSourceError, detect_format, parse_uri
 from track.batch import BatchConfig
 from track.config import as_dict
-from track.outputs import DIAGNOSTICS, POSES, RESULTS_REVISION, WEIGHTS, WEIGHTS_RIG
+from track.outputs import DIAGNOSTICS, INCOMPLETE, POSES, RESULTS_REVISION, WEIGHTS, WEIGHTS_RIG
 
 log = logging.getLogger(__name__)
 
@@ -148,8 +148,8 @@ def finished(cfg: BatchConfig) -> bool:
     """Whether ``cfg.out`` holds a finished result of exactly this job."""
     out = Path(cfg.out)
     diag = out / DIAGNOSTICS
-    if not diag.is_file() or any(out.glob("*.partial*")):
-        return False
+    if not diag.is_file() or (out / INCOMPLETE).exists():
+        return False  # an incomplete result (a killed run) is tracked again from the start
     try:
         d = json.loads(diag.read_text())
     except (OSError, ValueError):

@@ -1,18 +1,37 @@
 """The tracking outputs of a run, written frame by frame: used by ``batch`` and ``live``.
 
 Artifacts in ``out`` (names fixed; see ``track.batch`` for their layout): ``poses.txt``,
-``weights.csv``, ``weights_rig.csv``, ``diagnostics.json``.
+``weights.csv`` (Live Link Face, exactly the app's layout: ``torchface.io.livelink``),
+``weights_rig.csv``, ``diagnostics.json``.
 
-``ResultWriter(out, ...)`` opens ``poses.txt.partial`` and ``diagnostics.partial.jsonl`` and
-appends one line per result as it comes (flushed, so a killed run leaves what it tracked);
-``finish()`` writes the four final files atomically and removes the partial ones. A writer that
-is closed without ``finish()`` (an exception) leaves the partial files in place.
+What a kill (``kill -9``, a crash, a power cut after the last flush) leaves, and how:
+
+- ``ResultWriter(out, ...)`` first writes ``incomplete.json`` (atomically: the run's source, rig,
+  prior, configuration, process) and removes an earlier run's final files and leftovers, so a
+  folder never holds an old result beside a new, half-written one;
+- every frame is streamed as it comes to ``poses.txt.partial``, ``weights.csv.partial``,
+  ``weights_rig.csv.partial`` (a pose line and weight rows for a frame with a pose) and then
+  ``diagnostics.partial.jsonl`` (its diagnostics entry), each flushed: a frame's diagnostics line
+  is written only after its pose and weights, so a frame counts as written (``frames``) once its
+  diagnostics line is down, and every such frame is readable with its pose and weights;
+- ``finish()`` fsyncs the streams and renames them onto the final names (each appears whole),
+  writes ``diagnostics.json`` atomically, and only then removes ``incomplete.json``: the folder
+  is a whole result exactly when ``incomplete.json`` is absent and ``diagnostics.json`` there.
+
+``track.result.load_result`` reads either state; an incomplete result (marker present) is read
+from its streams, frames up to the last whole diagnostics line, and flagged ``complete=False``
+(``export`` refuses it unless asked, ``qa`` warns). A writer closed without ``finish()`` (an
+exception) leaves the incomplete result as it is.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
+import socket
+import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,10 +40,9 @@ from typing import IO, Any
 import numpy as np
 import torch
 
-from torchface.io.atomic import atomic_write_text
-from torchface.io.livelink import write_livelink_csv
-from torchface.io.table import write_weights_table
-from torchface.models.names import ARKIT52, mapping_for
+from torchface.io.atomic import atomic_write_text, remove_stale_temporaries
+from torchface.io.livelink import LIVELINK_HEADER, livelink_rotations, livelink_row
+from torchface.models.names import mapping_for
 from torchface.sensors.tum import matrix_to_quat_xyzw
 from track.config import TrackConfig, as_dict
 from track.tracker import FrameResult
@@ -35,11 +53,18 @@ POSES = "poses.txt"
 DIAGNOSTICS = "diagnostics.json"
 WEIGHTS = "weights.csv"
 WEIGHTS_RIG = "weights_rig.csv"
-PARTIAL_POSES = POSES + ".partial"
+INCOMPLETE = "incomplete.json"
+PARTIAL_SUFFIX = ".partial"
+PARTIAL_POSES = POSES + PARTIAL_SUFFIX
+PARTIAL_WEIGHTS = WEIGHTS + PARTIAL_SUFFIX
+PARTIAL_WEIGHTS_RIG = WEIGHTS_RIG + PARTIAL_SUFFIX
 PARTIAL_DIAGNOSTICS = "diagnostics.partial.jsonl"
+STREAMS = (POSES, WEIGHTS, WEIGHTS_RIG)
+"""The files streamed as ``<name>.partial`` and renamed onto ``<name>`` by ``finish``."""
 
 DIAGNOSTICS_FORMAT = "torchface-track-diagnostics"
 DIAGNOSTICS_VERSION = 1
+INCOMPLETE_FORMAT = "torchface-track-incomplete"
 # bumped whenever the tracker's results for one configuration change (a resumed batch run
 # tracks a recording again when its result is of another revision): 2 = the prior from a
 # track's first frame and the constant-velocity pose filter
@@ -60,11 +85,27 @@ def pose_line(r: FrameResult) -> str:
     return f"{r.timestamp:.6f} " + " ".join(f"{v:.9f}" for v in (*t, *q))
 
 
+def table_header(names: list[str]) -> str:
+    """The header of ``weights_rig.csv`` (``torchface.io.table``'s layout)."""
+    return ",".join(["time_s", *names])
+
+
+def table_row(t: float, w: np.ndarray) -> str:
+    """One row of ``weights_rig.csv``, as ``torchface.io.table.write_weights_table`` writes it."""
+    return ",".join([f"{t:.6f}", *(f"{v:.6f}" for v in w)])
+
+
 def timing_stats(values: list[float]) -> dict[str, float]:
     """median, p95, mean of ``values`` (milliseconds), rounded to 3 decimals."""
     a = np.asarray(values, dtype=np.float64)
     return {"median": round(float(np.median(a)), 3), "p95": round(float(np.percentile(a, 95)), 3),
             "mean": round(float(a.mean()), 3)}  # fmt: skip
+
+
+def leftovers(out: Path) -> list[Path]:
+    """The files of a result folder that a writer starting there replaces or removes."""
+    names = [*STREAMS, DIAGNOSTICS, *(n + PARTIAL_SUFFIX for n in STREAMS), PARTIAL_DIAGNOSTICS]
+    return [out / n for n in names if (out / n).exists()]
 
 
 @dataclass
@@ -82,15 +123,16 @@ class Outputs:
 
 
 class ResultWriter:
-    """Write a run's results per frame (partial files), then the final artifacts.
+    """Write a run's results frame by frame (streams), then make them the final artifacts.
 
-    out: output folder (created)
+    out: output folder (created; an earlier result there is replaced: module docstring)
     rig_names: (m,) the rig's shape names (weights are in this order)
     source, rig, prior: what diagnostics.json names as the run's inputs
     config: the tracker configuration stored in diagnostics.json
+    rig_identity: the rig's record (names, vertex count, content hash), kept in the diagnostics
 
-    Keeps per frame only what the final files need (a pose line, the (m,) weights and the
-    diagnostics entry), not the ``FrameResult`` objects.
+    Keeps per frame only the statuses, timings and diagnostics entries (for diagnostics.json);
+    poses and weights go to disk as they come.
     """
 
     def __init__(
@@ -101,48 +143,90 @@ class ResultWriter:
         rig: str,
         prior: str | None,
         config: TrackConfig,
+        rig_identity: dict[str, Any] | None = None,
     ) -> None:
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.rig_names = list(rig_names)
         self.source, self.rig, self.prior, self.config = str(source), str(rig), prior, config
+        self.rig_identity = rig_identity
+        self._mapping = mapping_for(self.rig_names)
         self._statuses: list[str] = []
         self._has_pose: list[bool] = []
         self._timings: list[dict[str, float]] = []
         self._per_frame: list[dict[str, Any]] = []
-        self._lines: list[str] = []
-        self._tracked: list[tuple[float, np.ndarray]] = []
-        self._fp: IO[str] = open(self.out / PARTIAL_POSES, "w")  # noqa: SIM115 -- held open while writing
-        self._fd: IO[str] = open(self.out / PARTIAL_DIAGNOSTICS, "w")  # noqa: SIM115
-        self._fp.write(POSES_HEADER)
+        self._posed = 0
         self.finished = False
+        # the marker goes down before anything of the old result is removed: at every moment
+        # the folder is the old whole result, an incomplete one, or the new whole result
+        atomic_write_text(self.out / INCOMPLETE, json.dumps(self.run_meta(), indent=1) + "\n")
+        for p in leftovers(self.out):
+            p.unlink()
+        for n in (*STREAMS, DIAGNOSTICS, INCOMPLETE):
+            remove_stale_temporaries(self.out / n)
+        self._streams: list[IO[str]] = []
+        self._fp = self._open(PARTIAL_POSES, POSES_HEADER)
+        self._fw = self._open(PARTIAL_WEIGHTS, LIVELINK_HEADER + "\n")
+        self._fr = self._open(PARTIAL_WEIGHTS_RIG, table_header(self.rig_names) + "\n")
+        self._fd = self._open(PARTIAL_DIAGNOSTICS, "")
+
+    def _open(self, name: str, header: str) -> IO[str]:
+        f = open(self.out / name, "w", encoding="utf-8", newline="")  # noqa: SIM115 -- held open while writing
+        self._streams.append(f)
+        if header:
+            f.write(header)
+            f.flush()
+        return f
+
+    def run_meta(self) -> dict[str, Any]:
+        """The run's inputs and settings (in ``incomplete.json`` and ``diagnostics.json``)."""
+        return {
+            "format": INCOMPLETE_FORMAT,
+            "results_revision": RESULTS_REVISION,
+            "source": self.source,
+            "rig": self.rig,
+            **({"rig_identity": self.rig_identity} if self.rig_identity is not None else {}),
+            "prior": self.prior,
+            "config": as_dict(self.config),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+        }
 
     @property
     def frames(self) -> int:
+        """Frames written: each is readable with its pose and weights from now on."""
         return len(self._statuses)
 
     def write(self, r: FrameResult) -> None:
-        """Append one frame's result to the partial files (flushed)."""
+        """Stream one frame's result (flushed; the diagnostics line last: module docstring)."""
+        d = r.as_dict()
+        if r.has_pose:
+            self._fp.write(pose_line(r) + "\n")
+            self._fp.flush()
+            if r.weights is not None:
+                w = r.weights.double().numpy()
+                arkit = self._mapping.rig_to_arkit(torch.from_numpy(w[None])).numpy()[0]
+                assert r.cam_from_head is not None  # has_pose
+                rot = livelink_rotations(r.cam_from_head.rotation.double().numpy(), arkit)
+                # Live Link timecodes are time of day: a frame's at its own timestamp
+                self._fw.write(livelink_row(r.timestamp % 86400.0, arkit, rot) + "\n")
+                self._fr.write(table_row(r.timestamp, w) + "\n")
+                self._fw.flush()
+                self._fr.flush()
+            self._posed += 1
+        self._fd.write(json.dumps(d) + "\n")
+        self._fd.flush()
         self._statuses.append(r.status)
         self._has_pose.append(r.has_pose)
         self._timings.append(dict(r.timings_ms))
-        d = r.as_dict()
         self._per_frame.append(d)
-        if r.has_pose:
-            line = pose_line(r)
-            self._lines.append(line)
-            self._fp.write(line + "\n")
-            self._fp.flush()
-            if r.weights is not None:
-                self._tracked.append((r.timestamp, r.weights.double().numpy().copy()))
-        self._fd.write(json.dumps(d) + "\n")
-        self._fd.flush()
         if r.status in ("lost", "recovered", "init"):
             log.info("frame %d (t=%.3f): %s %s", r.index, r.timestamp, r.status, r.reason)
 
     def close(self) -> None:
-        """Close the partial files (kept on disk unless ``finish`` ran)."""
-        for f in (self._fp, self._fd):
+        """Close the streams (the incomplete result stays on disk unless ``finish`` ran)."""
+        for f in self._streams:
             if not f.closed:
                 f.close()
 
@@ -153,12 +237,16 @@ class ResultWriter:
         skipped: list[str] | None = None,
         extra: dict[str, Any] | None = None,
     ) -> Outputs:
-        """Write poses.txt, diagnostics.json, weights.csv, weights_rig.csv; remove the partial files.
+        """Make the streams poses.txt, weights.csv and weights_rig.csv, write diagnostics.json,
+        then remove the incomplete marker (module docstring).
 
-        fps: the source's frame rate (Live Link CSV header; 0 -> 30); wall_s: the run's wall
-        time; skipped: the source's skipped-frame messages; extra: more diagnostics.json keys
-        (placed before ``config``).
+        fps: the source's frame rate (0 -> 30); wall_s: the run's wall time; skipped: the
+        source's skipped-frame messages; extra: more diagnostics.json keys (before ``config``).
         """
+        for f in self._streams:
+            if not f.closed:
+                f.flush()
+                os.fsync(f.fileno())
         self.close()
         counts = Counter(self._statuses)
         stages = sorted({k for t in self._timings for k in t})
@@ -169,48 +257,42 @@ class ResultWriter:
         lost_after_start = (
             sum(1 for p in self._has_pose[first or 0 :] if not p) if first is not None else self.frames
         )
-        poses_path = atomic_write_text(
-            self.out / POSES, POSES_HEADER + "".join(line + "\n" for line in self._lines)
-        )
+        for name in STREAMS:
+            os.replace(self.out / (name + PARTIAL_SUFFIX), self.out / name)
+        meta = self.run_meta()
         diag: dict[str, Any] = {
             "format": DIAGNOSTICS_FORMAT,
             "version": DIAGNOSTICS_VERSION,
             "results_revision": RESULTS_REVISION,
             "source": self.source,
             "rig": self.rig,
+            **({"rig_identity": self.rig_identity} if self.rig_identity is not None else {}),
             "prior": self.prior,
             "frames": self.frames,
-            "frames_with_pose": len(self._lines),
+            "frames_with_pose": self._posed,
             "lost_after_first_lock": lost_after_start,
             "status_counts": dict(counts),
             "timings_ms": timings,
+            "fps": float(fps) or 30.0,
             "wall_s": round(wall_s, 3),
+            "started": meta["started"],
             "source_skipped": list(skipped or []),
             **(extra or {}),
             "config": as_dict(self.config),
             "per_frame": self._per_frame,
         }
         diag_path = atomic_write_text(self.out / DIAGNOSTICS, json.dumps(diag, indent=1) + "\n")
-        times = np.array([t for t, _ in self._tracked], dtype=np.float64)
-        m = len(self.rig_names)
-        w_rig = np.stack([w for _, w in self._tracked]) if self._tracked else np.zeros((0, m))
-        w_arkit = mapping_for(self.rig_names).rig_to_arkit(torch.from_numpy(w_rig)).numpy()
-        fps = float(fps) or 30.0
-        t_first = float(times[0]) if len(times) else 0.0
-        # Live Link timecodes are time of day: the take starts at the first frame's clock time
-        weights_path = write_livelink_csv(
-            self.out / WEIGHTS, times - t_first, w_arkit, ARKIT52, fps=fps, start_s=t_first % 86400.0
-        )
-        weights_rig_path = write_weights_table(self.out / WEIGHTS_RIG, times, w_rig, self.rig_names)
-        (self.out / PARTIAL_POSES).unlink(missing_ok=True)
+        _fsync_dir(self.out)  # the renames are down before the marker goes
+        (self.out / INCOMPLETE).unlink()
         (self.out / PARTIAL_DIAGNOSTICS).unlink(missing_ok=True)
+        _fsync_dir(self.out)
         self.finished = True
         return Outputs(
             self.out,
-            poses_path,
+            self.out / POSES,
             diag_path,
-            weights_path,
-            weights_rig_path,
+            self.out / WEIGHTS,
+            self.out / WEIGHTS_RIG,
             self.frames,
             dict(counts),
             timings,
@@ -221,3 +303,12 @@ class ResultWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _fsync_dir(d: Path) -> None:
+    with contextlib.suppress(OSError):  # not every file system lets a directory be opened
+        fd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)

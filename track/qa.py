@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -113,6 +114,7 @@ class QAResult:
     wall_s: float = 0.0
     loop_s: float = 0.0  # wall time of the frame loop (render, composite, encode; no set-up)
     loop_cpu_s: float = 0.0  # CPU time of this process (all threads) over the frame loop
+    incomplete: str = ""  # why the result is not whole (a killed or running run), or ""
 
 
 @dataclass(frozen=True)
@@ -356,6 +358,8 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
     result = load_result(cfg.result)
     if result.frames == 0:
         raise QAError(f"{cfg.result}: the result has no frames")
+    if not result.complete:  # QA of the frames so far is what one looks at while a run goes wrong
+        log.warning("QA of an incomplete result: %s", result.incomplete_reason())
     rig = open_rig(cfg.rig)
     source = open_source(cfg.source)
     T = result.frames if cfg.max_frames is None else min(result.frames, cfg.max_frames)
@@ -431,7 +435,7 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
         )
     return QAResult(
         Path(cfg.out), summary, T, size, result.fps, placeholders, source_only, med, rms, timings,
-        time.perf_counter() - t_start, loop_s, loop_cpu_s,
+        time.perf_counter() - t_start, loop_s, loop_cpu_s, result.incomplete_reason(),
     )  # fmt: skip
 
 
@@ -596,3 +600,5 @@ def main(args: argparse.Namespace) -> None:
         )
     if r.summary is not None:
         print(f"wrote {r.summary}")
+    if r.incomplete:
+        print(f"warning: {r.incomplete}", file=sys.stderr)

@@ -514,3 +514,30 @@ def test_a_refused_replay_is_an_error(setup: dict, fmt: str, monkeypatch: pytest
         run(cfg(setup, fmt, "255.255.255.255:9"))  # broadcast without SO_BROADCAST: EACCES
     with pytest.raises(DestinationError, match="--out '127.0.0.1:3_9'"):  # before reading the result
         run(replace(cfg(setup, fmt, "127.0.0.1:3_9"), result=setup["root"] / "no-such-result"))
+
+
+# ------------------------------------------------------------------------------- incomplete results
+def test_an_incomplete_result_is_refused_unless_allowed(setup: dict) -> None:
+    from track.config import TrackConfig
+    from track.outputs import ResultWriter
+    from track.tracker import FrameResult
+
+    folder = setup["root"] / "killed"
+    names = list(setup["rig"].names)
+    w = ResultWriter(folder, names, "tum:x", setup["rig_path"], None, TrackConfig())
+    for k in range(3):  # a run killed after three frames: never finished
+        pose = head_pose(5.0 * k)
+        w.write(FrameResult(index=k, timestamp=10.0 + k / 30, status="tracking", cam_from_head=pose,
+                            cam_from_head_raw=pose, weights=torch.full((len(names),), 0.1 * k),
+                            rmse_m=0.001, inlier_ratio=0.9, iterations=2, converged=True))  # fmt: skip
+    w.close()
+    out = setup["root"] / "killed.csv"
+    c = ExportConfig(result=folder, rig=setup["rig_path"], format="csv", out=str(out))
+    with pytest.raises(ExportError, match=r"killed: an incomplete result.*3 frame\(s\).*--allow-incomplete"):
+        run(c)
+    assert not out.exists()
+    res = run(replace(c, allow_incomplete=True, report=setup["root"] / "killed.json"))
+    assert res.frames == 3 and res.report["complete"] is False
+    from torchface.io.livelink import read_livelink_csv
+
+    assert len(read_livelink_csv(out)) == 3

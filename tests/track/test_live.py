@@ -257,6 +257,11 @@ def test_kill_9_leaves_the_recording_readable(slow_take: Path, tmp_path: Path) -
     assert _count_lines(out / "poses.txt.partial") >= 1
     for line in (out / "diagnostics.partial.jsonl").read_text().splitlines()[:-1]:
         json.loads(line)
+    from track.result import load_result
+
+    res = load_result(out)  # an incomplete result: every frame written, with its pose and weights
+    assert not res.complete and res.frames >= 1
+    assert np.isfinite(res.weights[res.posed()]).all() and np.isfinite(res.cam_from_head[res.posed()]).all()
     # the fakenect reader child does not outlive its parent (its next write meets a closed pipe)
     deadline = time.monotonic() + 10
     while _readers_of(slow_take) and time.monotonic() < deadline:

@@ -103,7 +103,7 @@ def test_a_corrupt_recording_fails_alone_and_a_rerun_resumes(
     assert again["take_broken"].status == "failed"
     assert (out / "take_a" / "weights.csv").stat().st_mtime_ns == stamp
     # a half-written result (a killed run) or other settings are tracked again
-    (out / "take_b" / "poses.txt.partial").write_text("")
+    (out / "take_b" / "incomplete.json").write_text("{}")  # the marker of a run that did not finish
     assert not finished(BatchConfig(str(takes / "take_b"), str(rig_path), out / "take_b", track=cfg.track))
     # a run cut short by --max-frames is not the finished take
     short = run_many(replace(cfg, max_frames=2), [str(takes / "take_a")], workers=1)

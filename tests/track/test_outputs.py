@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,12 +13,13 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from torchface.geometry.transforms import Rigid
-from torchface.io.livelink import read_livelink_csv
+from torchface.io.livelink import LIVELINK_EXTRA, LIVELINK_HEADER, head_yaw_pitch_roll, read_livelink_csv
 from torchface.io.table import read_weights_table
 from torchface.models.names import mapping_for
 from torchface.sensors.tum import read_tum_trajectory
 from track.config import TrackConfig
-from track.outputs import PARTIAL_DIAGNOSTICS, PARTIAL_POSES, ResultWriter
+from track.outputs import INCOMPLETE, PARTIAL_DIAGNOSTICS, PARTIAL_POSES, PARTIAL_WEIGHTS, ResultWriter
+from track.result import load_result
 from track.tracker import FrameResult
 
 NAMES = ["jawOpen", "eyeBlinkLeft", "eyeBlinkRight"]
@@ -47,8 +49,11 @@ def test_writer_round_trip(tmp_path: Path) -> None:
     partial = (tmp_path / PARTIAL_POSES).read_text().splitlines()
     assert len([x for x in partial if not x.startswith("#")]) == 4
     assert len((tmp_path / PARTIAL_DIAGNOSTICS).read_text().splitlines()) == 5
+    assert len(read_livelink_csv(tmp_path / PARTIAL_WEIGHTS)) == 4  # weights stream like poses
     out = w.finish(fps=30.0, wall_s=1.5, skipped=["a: b"], extra={"live": {"dropped": 3}})
-    assert not (tmp_path / PARTIAL_POSES).exists() and not (tmp_path / PARTIAL_DIAGNOSTICS).exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "diagnostics.json", "poses.txt", "weights.csv", "weights_rig.csv"
+    ]  # fmt: skip
     times, P = read_tum_trajectory(out.poses)
     kept = [r for r in results if r.has_pose]
     assert np.allclose(times, [r.timestamp for r in kept], atol=1e-6)
@@ -62,6 +67,12 @@ def test_writer_round_trip(tmp_path: Path) -> None:
     take = read_livelink_csv(out.weights)
     expected = mapping_for(NAMES).rig_to_arkit(torch.from_numpy(W)).numpy()
     assert np.allclose(take.weights, expected, atol=1e-4)
+    # the app's layout, with the head's rotation from the tracked pose
+    assert out.weights.read_text().splitlines()[0] == LIVELINK_HEADER
+    head = np.stack([take.extra[n] for n in LIVELINK_EXTRA[:3]], axis=1)
+    R = np.stack([r.cam_from_head.rotation.numpy() for r in kept if r.cam_from_head is not None])
+    np.testing.assert_allclose(head, head_yaw_pitch_roll(R), atol=1e-9)
+    assert take.start_s == pytest.approx(100.0, abs=1e-4)  # timecode: the frames' own times
     diag = json.loads(out.diagnostics.read_text())
     assert diag["frames"] == 5 and diag["frames_with_pose"] == 4 and diag["lost_after_first_lock"] == 1
     assert diag["status_counts"] == {"init": 1, "tracking": 3, "lost": 1}
@@ -77,3 +88,51 @@ def test_closed_without_finish_keeps_the_partial_files(tmp_path: Path) -> None:
     lines = (tmp_path / PARTIAL_DIAGNOSTICS).read_text().splitlines()
     assert [json.loads(x)["index"] for x in lines] == [0, 1]
     assert not (tmp_path / "poses.txt").exists()
+    assert (tmp_path / INCOMPLETE).is_file()
+
+
+def _same_frames(res, results: list[FrameResult]) -> None:  # type: ignore[no-untyped-def]
+    assert [int(i) for i in res.indices] == [r.index for r in results]
+    for k, r in enumerate(results):
+        assert res.has_pose[k] == r.has_pose
+        if r.cam_from_head is not None and r.weights is not None:
+            R = r.cam_from_head.rotation.numpy()
+            np.testing.assert_allclose(res.cam_from_head[k, :3, :3], R, atol=1e-7)
+            np.testing.assert_allclose(res.weights[k], r.weights.numpy(), atol=1e-6)
+
+
+def test_an_unfinished_result_reads_as_incomplete_with_every_written_frame(tmp_path: Path) -> None:
+    results = [_result(i, lost=(i == 1)) for i in range(4)]
+    w = ResultWriter(tmp_path, NAMES, "s", "r", None, TrackConfig())
+    for r in results:
+        w.write(r)
+    res = load_result(tmp_path)  # while running, or after a kill: the frames so far
+    assert not res.complete and "incomplete" in res.incomplete_reason()
+    assert res.meta["source"] == "s" and res.meta["pid"] > 0
+    _same_frames(res, results)
+    # a kill inside a write: a pose and weights streamed, their diagnostics line torn
+    with open(tmp_path / PARTIAL_POSES, "a") as f:
+        f.write("100.2 0.1 0.2 0.7 0 0 0 1\n")
+    with open(tmp_path / PARTIAL_DIAGNOSTICS, "a") as f:
+        f.write('{"index": 4, "timest')
+    res = load_result(tmp_path)
+    _same_frames(res, results)  # frame 4 is not counted: nothing of it is read
+    w.close()
+
+
+def test_a_rerun_replaces_the_old_result_before_writing(tmp_path: Path) -> None:
+    old = ResultWriter(tmp_path, NAMES, "old", "r", None, TrackConfig())
+    for i in range(5):
+        old.write(_result(i))
+    old.finish(fps=30.0, wall_s=1.0)
+    assert load_result(tmp_path).complete
+    leftover = tmp_path / ".weights_rig.000000.1.abcd1234.tmp.csv"  # a temporary of a killed write
+    leftover.write_text("half")
+    os.utime(leftover, (0, 0))
+    new = ResultWriter(tmp_path, NAMES, "new", "r", None, TrackConfig())
+    new.write(_result(0))
+    new.close()  # killed: never finished
+    res = load_result(tmp_path)
+    assert not res.complete and res.meta["source"] == "new" and res.frames == 1
+    assert not (tmp_path / "poses.txt").exists() and not (tmp_path / "diagnostics.json").exists()
+    assert not leftover.exists()
