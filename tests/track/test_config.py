@@ -40,7 +40,10 @@ def test_overrides_and_partial_sections(tmp_path: Path) -> None:
             "expression.solver.outer_iterations=100000000",
             ["expression.solver.outer_iterations: expected an integer in [1, 100], got 100000000"],
         ),
-        ("filter.window=" + "[" * 100 + "]" * 100, ["override filter.window: nested deeper than 32 levels"]),
+        (
+            "filter.window=" + "[" * 100 + "]" * 100,
+            ["override 'filter.window': nested deeper than 32 levels"],
+        ),
         ("expression.solver.texture_regions=mouth", ["texture_regions", "expected a list"]),
         ("expression.solver.texture_regions=[mouth, 3]", ["texture_regions[1]", "string"]),
     ],
