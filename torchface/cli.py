@@ -169,7 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cols", type=int, default=8, help="pictures per row")
     p.set_defaults(handler=_model_render_sheet)
 
-    p = sub.add_parser("synth", help="render a synthetic RGB-D sequence of a rig with ground truth")
+    p = sub.add_parser(
+        "synth", help="render a synthetic RGB-D take of a rig with ground truth (tum, fakenect or rec layout)"
+    )
     p.add_argument("--rig", required=True, help="rig file or 'default'")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument(

@@ -123,12 +123,13 @@ def _batch_many(cfg: Any, sources: list[str], args: argparse.Namespace) -> None:
 # stays cheap.
 _MODULE_COMMANDS = (
     ("capture", "track.capture", "record the calibration protocol (prompts, countdown, labelled segments)"),
-    ("live", "track.live", "track live from a Kinect (or a replay) in realtime, optionally recording"),
+    ("live", "track.live", "track a Kinect (or a replay) in realtime; record it, stream VMC or Live Link"),
     ("qa", "track.qa", "QA overlay video (MP4) and summary picture of a tracking result"),
     (
         "export",
         "track.export",
-        "export a tracking result: Live Link Face CSV, glTF (.glb), USD, or a VMC replay",
+        "export a tracking result: csv (Live Link Face), glb (glTF), usd, "
+        "or replay it: vmc, livelink (Unreal)",
     ),
 )
 

@@ -63,8 +63,14 @@ def test_help(tool: str, path: tuple[str, ...], capsys: pytest.CaptureFixture[st
     flat = _flat(out)
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
-            for name in action.choices:  # every subcommand has a line of its own in its parent's help
-                assert re.search(rf"^\s+{re.escape(name)}\s+\S", out, re.M), f"{name} not listed"
+            for name, child in action.choices.items():  # a line of its own in its parent's help
+                line = re.search(rf"^\s+{re.escape(name)}\s+(\S.*(?:\n\s{{8,}}\S.*)*)", out, re.M)
+                assert line, f"{name} not listed"
+                # a command with --format: its line in the list names every format
+                for fmt in (
+                    next((a.choices for a in child._actions if "--format" in a.option_strings), None) or ()
+                ):
+                    assert fmt.lower() in line.group(1).lower(), f"{name}: the list leaves out {fmt}"
             continue
         what = "/".join(action.option_strings) or action.dest
         assert action.help and action.help is not argparse.SUPPRESS, f"{what}: no help"
