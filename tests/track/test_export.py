@@ -541,3 +541,33 @@ def test_an_incomplete_result_is_refused_unless_allowed(setup: dict) -> None:
     from torchface.io.livelink import read_livelink_csv
 
     assert len(read_livelink_csv(out)) == 3
+
+
+def test_the_trackers_weights_csv_and_exports_csv_are_one_format(setup: dict) -> None:
+    # the same frames, written by the tracker's ResultWriter and by export --format csv
+    from torchface.io.livelink import LIVELINK_EXTRA, read_livelink_csv
+    from track.config import TrackConfig
+    from track.outputs import ResultWriter
+    from track.tracker import FrameResult
+
+    folder = setup["root"] / "both"
+    names = list(setup["rig"].names)
+    rng = np.random.default_rng(5)
+    w = ResultWriter(folder, names, "tum:x", setup["rig_path"], None, TrackConfig())
+    for k in range(6):
+        pose = head_pose(8.0 * k - 20, 3.0 * k, -2.0 * k)
+        weights = torch.from_numpy(np.round(rng.uniform(0, 1, len(names)), 6))
+        w.write(FrameResult(index=k, timestamp=3600.5 + k / 30, status="tracking", cam_from_head=pose,
+                            cam_from_head_raw=pose, weights=weights, rmse_m=0.001, inlier_ratio=0.9,
+                            iterations=2, converged=True))  # fmt: skip
+    outputs = w.finish(fps=30.0, wall_s=1.0)
+    exported = setup["root"] / "both.csv"
+    run(ExportConfig(result=folder, rig=setup["rig_path"], format="csv", out=str(exported)))
+    ours, theirs = outputs.weights.read_text().splitlines(), exported.read_text().splitlines()
+    assert ours[0] == theirs[0] and len(ours) == len(theirs) == 7
+    assert [x.split(",")[:2] for x in ours] == [x.split(",")[:2] for x in theirs]  # timecodes, counts
+    a, b = read_livelink_csv(outputs.weights), read_livelink_csv(exported)
+    np.testing.assert_allclose(a.weights, b.weights, atol=1e-9)
+    for n in LIVELINK_EXTRA:  # head from the pose (9 decimals on disk), eyes from the weights
+        np.testing.assert_allclose(a.extra[n], b.extra[n], atol=1e-7)
+    assert np.ptp(a.extra["HeadYaw"]) > 0.5 and np.ptp(a.extra["LeftEyeYaw"]) > 0.1
