@@ -333,7 +333,42 @@ def run_case(case: Case, workdir: Path) -> tuple[str, str]:
         return "failure", f"{type(e).__name__}: {abbrev(str(e), 200)} <- {case.describe()}"
     if not dataclasses.is_dataclass(cfg):
         return "failure", f"returned a {type(cfg).__name__} <- {case.describe()}"
+    wrong = _out_of_range(cfg)
+    if wrong is not None:  # loaded, but a setting outside its documented range: silently wrong
+        return "failure", f"{wrong} <- {case.describe()}"
     return "handled", type(cfg).__name__
+
+
+def _out_of_range(cfg: Any, where: str = "") -> str | None:
+    """The first setting of a loaded config outside its field's range (or not finite), else None."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        key = f"{where}{f.name}"
+        if dataclasses.is_dataclass(value):
+            found = _out_of_range(value, key + ".")
+            if found is not None:
+                return found
+            continue
+        if isinstance(value, list | tuple) and value and all(dataclasses.is_dataclass(v) for v in value):
+            for i, v in enumerate(value):
+                found = _out_of_range(v, f"{key}[{i}].")
+                if found is not None:
+                    return found
+            continue
+        items = (
+            value.values()
+            if isinstance(value, dict)
+            else value
+            if isinstance(value, list | tuple)
+            else [value]
+        )
+        rng = f.metadata.get("range")
+        for v in items:
+            if isinstance(v, float) and not math.isfinite(v):
+                return f"{key} = {v!r} loaded"
+            if rng is not None and isinstance(v, int | float) and v not in rng:
+                return f"{key} = {abbrev(v)} loaded, outside {rng}"
+    return None
 
 
 def fuzz_config(n: int, seed: int) -> dict[str, Any]:

@@ -764,3 +764,13 @@ def test_the_fuzz_target_for_the_long_run() -> None:
         and counts["handled"] > 0
     )
     assert fuzz_config(5, seed=7) == fuzz_config(5, seed=7)  # reproducible per seed
+
+
+def test_the_fuzz_target_counts_a_loaded_setting_outside_its_range_as_a_failure() -> None:
+    from bench.fuzz_targets.config import _out_of_range
+    from track.config import TrackConfig
+
+    good = TrackConfig()
+    assert _out_of_range(good) is None
+    bad = dataclasses.replace(good, filter=dataclasses.replace(good.filter, strength=1e9))  # no range check
+    assert _out_of_range(bad) == "filter.strength = 1000000000.0 loaded, outside (0, 1000]"
