@@ -7,6 +7,15 @@ the local cluster's shape and the error messages are the same everywhere.
 Dask is an optional extra, imported lazily; its absence raises an error naming
 ``pip install 'torchface[dask]'``. A remote scheduler's workers must have torchface installed
 and see the same paths (a shared filesystem): tasks carry paths, not data.
+
+Network: a local cluster is reachable from this machine only. Every Dask node starts an HTTP
+server (health, metrics, an HTML page of its workers, logs and paths) whether a dashboard is
+asked for or not, and left to itself binds it to every interface (8787 for the scheduler, a
+random port per worker; an in-process cluster's nodes have no TCP address to bind beside). So
+the scheduler, nannies and workers listen on 127.0.0.1 only (threads talk ``inproc://``, with
+no listener of their own), their HTTP servers on 127.0.0.1 with no routes (no dashboard, no
+pages). ``tcp://HOST:PORT`` connects to a scheduler the user runs, on the network they chose;
+this client opens no listener.
 """
 
 from __future__ import annotations
@@ -48,28 +57,74 @@ _QUIET_WORKERS = {
 }
 
 
+LOOPBACK = "127.0.0.1"
+
+# No HTTP routes on a local cluster's nodes: their servers still listen (on LOOPBACK), serving 404
+_NO_HTTP: dict[str, list[str]] = {
+    "distributed.scheduler.http.routes": [],
+    "distributed.worker.http.routes": [],
+}
+
+
+def local_cluster(n_workers: int = 2, processes: bool = False) -> Any:
+    """A ``SpecCluster`` of ``n_workers`` single-threaded workers on this machine, every listener
+    on 127.0.0.1 (module docstring); threads in this process unless ``processes``. Close it."""
+    import dask
+
+    dd = import_distributed()
+    # the spec LocalCluster would build, with every address given: LocalCluster binds each
+    # node's HTTP server to all interfaces and has no way to pass a worker's HTTP address
+    # without turning its dashboard on
+    protocol = "tcp://" if processes else "inproc://"
+    host = LOOPBACK if processes else None
+    http = f"{LOOPBACK}:0"
+    scheduler = {
+        "cls": dd.Scheduler,
+        "options": {
+            "host": host,
+            "port": 0,
+            "protocol": protocol,
+            "dashboard": False,
+            "dashboard_address": http,
+        },
+    }
+    worker = {
+        "cls": dd.Nanny if processes else dd.Worker,
+        "options": {
+            "host": host,
+            "protocol": protocol,
+            "nthreads": 1,
+            "dashboard": False,
+            "dashboard_address": http,
+        },
+    }
+    with dask.config.set({**_QUIET_WORKERS, **_NO_HTTP}):
+        cluster = dd.SpecCluster(
+            scheduler=scheduler, workers={i: worker for i in range(n_workers)}, silence_logs=logging.WARN
+        )
+    log.info("dask: local cluster with %d worker(s)%s on %s", n_workers, " (processes)" if processes else "",
+             LOOPBACK)  # fmt: skip
+    return cluster
+
+
 @contextlib.contextmanager
 def dask_client(address: str, n_workers: int = 2, processes: bool = False) -> Iterator[Any]:
     """A ``dask.distributed.Client``, closed (with its cluster) on exit.
 
-    address: "local" starts a LocalCluster on this machine (``n_workers`` single-threaded
-        workers, threads in this process unless ``processes``); "tcp://HOST:PORT" connects to
-        a running scheduler.
+    address: "local" starts a cluster on this machine (``local_cluster``: ``n_workers``
+        single-threaded workers, threads in this process unless ``processes``, reachable from
+        127.0.0.1 only); "tcp://HOST:PORT" connects to a running scheduler (the user's choice
+        of network).
     """
     check_address(address)
     dd = import_distributed()
     if address == "local":
-        import dask
-
-        with dask.config.set(_QUIET_WORKERS):
-            cluster = dd.LocalCluster(
-                n_workers=n_workers,
-                threads_per_worker=1,
-                processes=processes,
-                dashboard_address=None,
-            )
-        client = dd.Client(cluster)
-        log.info("dask: local cluster with %d worker(s)%s", n_workers, " (processes)" if processes else "")
+        cluster = local_cluster(n_workers, processes)
+        try:
+            client = dd.Client(cluster)
+        except BaseException:
+            cluster.close()
+            raise
         try:
             yield client
         finally:

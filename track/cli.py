@@ -171,7 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument(
         "--dask", default=None, metavar="ADDRESS",
-        help="run the recordings on Dask: 'local' (a LocalCluster of --workers processes) or tcp://HOST:PORT",
+        help="run the recordings on Dask: 'local' (--workers processes here, reachable from 127.0.0.1 "
+        "only) or tcp://HOST:PORT, a scheduler you run: it is reachable on whatever network you put it on",
     )  # fmt: skip
     p.add_argument("--no-resume", action="store_true", help="track again recordings whose results exist")
     p.set_defaults(handler=_batch)

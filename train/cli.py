@@ -117,7 +117,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="REPORT.json",
         help="report (default: PRIOR.report.json); a .png beside it",
     )
-    p.add_argument("--dask", default=None, metavar="ADDRESS|local", help="run the E-step on Dask")
+    p.add_argument(
+        "--dask", default=None, metavar="ADDRESS|local",
+        help="run the E-step on Dask: 'local' (two worker threads here, reachable from 127.0.0.1 "
+        "only) or tcp://HOST:PORT, a scheduler you run: it is reachable on whatever network you put it on",
+    )  # fmt: skip
     p.add_argument("--rig", default=None, help="fit for this rig's shape names (default: ARKit 52)")
     p.add_argument(
         "--missing",

@@ -129,6 +129,14 @@ class UdpTarget:
         family, _, _, _, addr = infos[0]
         self.addr: Any = addr
         self._sock: socket.socket | None = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            # connected: the kernel binds the socket to the address that reaches the receiver
+            # (127.0.0.1 for a local one) and drops datagrams from anyone else; a socket that
+            # only sendto()s is bound to every interface, open to the network
+            self._sock.connect(addr)
+        except OSError as e:
+            self._sock.close()
+            raise DestinationError(f"{what} destination {self.label}: cannot reach it ({e})") from None
         self.sent = 0
         self.errors = 0
         self.last_error: str | None = None
