@@ -129,14 +129,7 @@ class UdpTarget:
         family, _, _, _, addr = infos[0]
         self.addr: Any = addr
         self._sock: socket.socket | None = socket.socket(family, socket.SOCK_DGRAM)
-        try:
-            # connected: the kernel binds the socket to the address that reaches the receiver
-            # (127.0.0.1 for a local one) and drops datagrams from anyone else; a socket that
-            # only sendto()s is bound to every interface, open to the network
-            self._sock.connect(addr)
-        except OSError as e:
-            self._sock.close()
-            raise DestinationError(f"{what} destination {self.label}: cannot reach it ({e})") from None
+        self._connected = False
         self.sent = 0
         self.errors = 0
         self.last_error: str | None = None
@@ -155,7 +148,19 @@ class UdpTarget:
         if self._sock is None:
             raise DestinationError(f"{self.what} sender to {self.label} is closed")
         try:
-            n = self._sock.sendto(datagram, self.addr)
+            if not self._connected:
+                # connected, the kernel binds the socket to the address that reaches the receiver
+                # (127.0.0.1 for a local one) and drops datagrams from anyone else; a socket that
+                # only sendto()s is bound to every interface, open to the network. A destination
+                # refused now (no route yet) is tried again with the next datagram
+                self._sock.connect(self.addr)
+                self._connected = True
+            try:
+                n = self._sock.send(datagram)
+            except ConnectionRefusedError:
+                # an earlier datagram's "port unreachable" (no receiver listening then), reported
+                # on this send, which it cancelled: send again, as if unconnected (never told)
+                n = self._sock.send(datagram)
         except OSError as e:
             return self._refused(str(e))
         if n != len(datagram):  # UDP sends all or nothing; checked all the same, as Unreal does

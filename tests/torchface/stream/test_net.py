@@ -108,3 +108,18 @@ def test_a_datagram_reaches_a_local_ipv6_receiver() -> None:
 def test_an_unresolvable_host_is_a_destination_error() -> None:
     with pytest.raises(DestinationError, match="cannot resolve"):
         UdpTarget("no-such-host.invalid", 9, "Test")
+
+
+def test_the_socket_takes_datagrams_only_from_its_receiver() -> None:
+    """Bound to loopback for a local receiver, not every interface; no receiver is no error."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()  # nobody listens there now: each datagram draws a "port unreachable"
+    t = UdpTarget("127.0.0.1", port, "Test")
+    try:
+        assert all(t.send(b"x") for _ in range(4)) and (t.sent, t.errors) == (4, 0)
+        assert t._sock is not None and t._sock.getsockname()[0] == "127.0.0.1"
+        assert t._sock.getpeername() == ("127.0.0.1", port)
+    finally:
+        t.close()
