@@ -318,6 +318,10 @@ def run(cfg: PriorConfig, progress: Callable[[int, int], None] | None = None) ->
         "seed": cfg.seed,
     }
     with _stage(timings, "write"):
+        # an earlier run's report never sits beside this run's prior (a kill between the writes
+        # leaves the prior alone: whole, and its summary inside it); each file is atomic
+        for stale in (report_path, picture_path):
+            stale.unlink(missing_ok=True)
         save_prior(out, prior)
         pic = _picture(
             picture_path, prior, train, held, hist.loglik, ev_train, ev_held, usage, cfg, hist.converged

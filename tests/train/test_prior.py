@@ -223,3 +223,30 @@ def test_report_picture_of_a_mixture(takes, tmp_path, figures) -> None:
     pis = [p.get_height() for p in comp.patches[:3]]
     assert pis == pytest.approx(rep.em["component_usage"]["pi"])
     assert comp.get_ylabel() and comp.get_legend() is not None
+
+
+def test_a_rerun_after_a_kill_leaves_no_temporaries_and_no_old_report(takes, tmp_path, monkeypatch) -> None:
+    import os
+    import subprocess
+    import sys
+
+    from torchface.io import atomic
+
+    cfg = small_cfg(takes, tmp_path, report=str(tmp_path / "r.json"))
+    run(cfg)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    leftover = tmp_path / f".prior.{atomic._HOST}.{int(dead.stdout)}.abcd1234.tmp.npz"  # a killed save
+    leftover.write_bytes(b"PK half a zip")
+    # the second run dies between the prior and its report: the first run's report must not stay
+    import train.prior as stage
+
+    def boom(*a, **k):  # noqa: ANN002, ANN003
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(stage, "_picture", boom)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg)
+    assert load_prior(tmp_path / "prior.npz", rig_names=ARKIT52).params.K == 2
+    assert not (tmp_path / "r.json").exists() and not leftover.exists()
+    assert not [p for p in os.listdir(tmp_path) if ".tmp" in p]
