@@ -7,6 +7,7 @@ shapes unchanged (ICT's ``browInnerUp_L``, a user rig's own names), so nothing i
 from __future__ import annotations
 
 import csv
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,13 +39,31 @@ def write_weights_table(
     return Path(path)
 
 
+WEIGHT_TOLERANCE = 1e-6
+"""How far outside [0, 1] a stored weight may be (six decimals are written)."""
+
+
 def read_weights_table(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    """(times (T,), weights (T, m), names) of a table written by ``write_weights_table``."""
+    """(times (T,), weights (T, m), names) of a table written by ``write_weights_table``.
+
+    Raises ``WeightsTableError`` naming the file and line for text that is not UTF-8, a row of
+    the wrong length, a value that is not a number, a non-finite time or weight, or a weight
+    outside [0, 1].
+    """
     path = Path(path)
     try:
-        rows = list(csv.reader(path.read_text().splitlines()))
+        data_bytes = path.read_bytes()
     except OSError as e:
         raise WeightsTableError(f"{path}: cannot read ({e.strerror or e})") from None
+    try:
+        text = data_bytes.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data_bytes.count(b"\n", 0, e.start) + 1
+        raise WeightsTableError(f"{path}: line {line}: not UTF-8 text (byte {e.start})") from None
+    try:
+        rows = list(csv.reader(text.splitlines()))
+    except csv.Error as e:  # a field over the csv module's size limit, a NUL byte
+        raise WeightsTableError(f"{path}: not a CSV table ({e})") from None
     if not rows or rows[0][:1] != ["time_s"]:
         raise WeightsTableError(f"{path}: line 1: expected a header starting with 'time_s'")
     names = tuple(rows[0][1:])
@@ -53,8 +72,13 @@ def read_weights_table(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.nda
         if len(row) != len(names) + 1:
             raise WeightsTableError(f"{path}: line {i}: expected {len(names) + 1} fields, got {len(row)}")
         try:
-            data.append([float(v) for v in row])
+            values = [float(v) for v in row]
         except ValueError:
             raise WeightsTableError(f"{path}: line {i}: a value is not a number") from None
+        if not all(math.isfinite(v) for v in values):
+            raise WeightsTableError(f"{path}: line {i}: a time or weight is not finite")
+        if any(not -WEIGHT_TOLERANCE <= v <= 1.0 + WEIGHT_TOLERANCE for v in values[1:]):
+            raise WeightsTableError(f"{path}: line {i}: a weight outside [0, 1]")
+        data.append(values)
     arr = np.asarray(data, dtype=np.float64).reshape(-1, len(names) + 1)
     return arr[:, 0], arr[:, 1:], names
