@@ -34,6 +34,7 @@ from torch import Tensor
 from torchface.errors import TorchfaceError
 from torchface.geometry.transforms import Rigid
 from torchface.models.rig import Rig
+from torchface.priors.runtime import PriorNamesError, prior_for_rig
 from torchface.registration.detect import FaceDetection, coarse_pose, detect_face
 from torchface.registration.expression import (
     ExpressionModel,
@@ -121,9 +122,11 @@ class Tracker:
     ) -> None:
         self.rig = rig.to(dtype=torch.float32)
         self.config = config or TrackConfig()
-        self.prior = prior  # a WindowPrior (torchface.priors.runtime) or None
+        # a WindowPrior (torchface.priors.runtime) or None; a prior in other names (ARKit's)
+        # is carried onto the rig's shapes through the linear name mapping
+        self.prior = None if prior is None else prior_for_rig(prior, self.rig.names)
         # the prior for a history of k = 0..n previous solutions (index k)
-        self._priors = [] if prior is None else [prior.shorter(k) for k in range(prior.n + 1)]
+        self._priors = [] if self.prior is None else [self.prior.shorter(k) for k in range(self.prior.n + 1)]
         w = self.rig.zeros()
         for name, value in self.config.expression.weights.items():
             w[self.rig.index(name)] = float(value)
@@ -382,12 +385,16 @@ class Tracker:
 
 def open_tracker(rig_spec: str, prior_path: str | None, config: TrackConfig) -> Tracker:
     """A ``Tracker`` of the rig ``rig_spec`` (a rig file or ``default``) with the animation
-    prior file ``prior_path`` (None: no prior); errors name the file."""
+    prior file ``prior_path`` (None: no prior): fitted in the rig's shape names, or in others
+    that map onto them (ARKit's: ``torchface.priors.runtime.prior_for_rig``); errors name the file."""
     from torchface.models import open_rig
-    from torchface.priors.prior_file import load_prior
+    from torchface.priors.prior_file import PriorFileError, load_prior
 
     rig = open_rig(rig_spec)
     prior = None
     if prior_path is not None:
-        prior = load_prior(prior_path, rig_names=rig.names).window_prior(torch.float64)
+        try:
+            prior = prior_for_rig(load_prior(prior_path).window_prior(torch.float64), rig.names)
+        except PriorNamesError as e:
+            raise PriorFileError(f"{prior_path}: {e}") from None
     return Tracker(rig, config, prior=prior)

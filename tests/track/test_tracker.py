@@ -212,3 +212,57 @@ def test_a_rig_without_texture_aims_at_the_previous_frame(sequence: tuple[list, 
     assert "no texture" in caplog.text
     results = [tr.process(f) for f in sequence[1][:3]]
     assert math.isfinite(results[-1].expression["texture_rms"])
+
+
+def test_a_prior_in_arkit_names_tracks_the_ict_rig(tmp_path) -> None:
+    """A prior fitted on Live Link Face takes in ARKit's 52 names, with the ICT rig (53 shapes:
+    split brows and cheeks, ``_L``/``_R`` names, no tongue): accepted, carried through the name
+    mapping, and it helps: the shared ICT sample's ARKit error is well under the no-prior
+    run's (measured on 10 frames: 0.069 with the prior vs 0.152 without; rig-named 0.068)."""
+    from tests._shared import shared_data
+    from torchface.io.ict import import_ict
+    from torchface.io.livelink import read_livelink_csv
+    from torchface.models.rig import save_rig
+    from torchface.priors.prior_file import load_prior
+    from track.batch import BatchConfig
+    from track.batch import run as track
+    from train.prior import PriorConfig
+    from train.prior import run as fit_prior
+
+    sample = shared_data("sample-tum-ict")
+    kit = shared_data("ict-facekit")
+    take = shared_data("arkit-takes", "alex_rom_4.csv")
+    rig_path = save_rig(import_ict(kit), tmp_path / "ict.npz")
+    prior_path = tmp_path / "prior.npz"
+    fit_prior(PriorConfig(corpus=[str(take)], out=str(prior_path), holdout=[], q=8, max_iter=30))
+    assert len(load_prior(prior_path).names) == 52  # ARKit names, no rig given
+    truth = read_livelink_csv(sample / "weights_gt.csv").weights
+    mae = {}
+    for label, prior in (("arkit", str(prior_path)), ("none", None)):
+        out = tmp_path / label
+        cfg = BatchConfig(source=f"tum:{sample}", rig=str(rig_path), out=out, prior=prior, max_frames=10)
+        res = track(cfg)
+        assert res.status_counts == {"init": 1, "tracking": 9}
+        est = read_livelink_csv(out / "weights.csv").weights
+        mae[label] = float(np.abs(est - truth[: len(est)]).mean())
+    assert mae["arkit"] < 0.1 < mae["none"], mae
+
+
+def test_a_prior_whose_names_map_nowhere_is_refused_naming_the_file(tmp_path) -> None:
+    import torch
+
+    from torchface.models.rig import save_rig
+    from torchface.priors.mppca import MPPCAParams
+    from torchface.priors.prior_file import Prior, PriorFileError, save_prior
+    from track.tracker import open_tracker
+
+    params = MPPCAParams(
+        pi=torch.ones(1, dtype=torch.float64),
+        mu=torch.full((1, 2), 0.1, dtype=torch.float64),
+        W=torch.eye(2, 1, dtype=torch.float64)[None] * 0.1,
+        sigma2=torch.full((1,), 0.01, dtype=torch.float64),
+    )
+    path = save_prior(tmp_path / "other.npz", Prior(params, 0, ("cheekRaiser_L", "lipCornerPuller"), 30.0))
+    rig = save_rig(make_face_rig(), tmp_path / "face.npz")  # one shape: jawOpen
+    with pytest.raises(PriorFileError, match=r"other\.npz: the prior's 2 shapes do not map onto the rig's 1"):
+        open_tracker(str(rig), str(path), load_config(None))

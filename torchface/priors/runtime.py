@@ -15,18 +15,38 @@ restricted to the x-block: ``H = sum_k gamma_k (C_k^-1)_xx`` (PSD) and
 ``g = sum_k gamma_k (C_k^-1 (y0 - mu_k))_x``, which equals the gradient of ``-log p`` at y0 (the
 majorizer touches ``-log p`` there). The x-blocks ``(C_k^-1)_xx`` are precomputed with the
 Woodbury identity at construction; a call costs O(B K D q + B K m^2), no D x D inverse.
+
+A prior fitted in other shape names than the rig's (ARKit's, from Live Link Face takes) reaches
+the rig through a linear map ``a = A x`` of rig weights x (m) onto the prior's shapes (p):
+``prior_for_rig`` builds ``A`` with ``torchface.models.retarget.retarget_map`` (same names
+first, then through ARKit 52: ICT's ``browInnerUp_L``/``_R`` both feed ARKit's
+``browInnerUp`` as their mean, ``eyeBlink_L`` feeds ``eyeBlinkLeft``), and ``MappedWindowPrior``
+carries the terms through it, exactly since A is linear: ``-log p(A y)``, gradient ``A^T g_a``
+and majorizer Hessian ``A^T H_a A``. Where the two name sets differ:
+
+- a prior shape no rig shape reaches (ICT has no ``tongueOut``) is marginalised out of the
+  MPPCA (its rows of mu and W in every frame of the window, same sigma2): the exact prior of
+  the shapes the rig has;
+- rig weights the map does not see, its null space (a rig shape with no counterpart, such as a
+  ``cheekRaiser_L``; the difference of two split halves), get no prior term: the corpus says
+  nothing about them, and any Gaussian we put there (the halves equal, an unmatched shape at 0)
+  would be a bias no data supports. The depth and texture terms and the [0, 1] bounds decide
+  them; a prior fitted in the rig's own names remains the way to give them one.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
 
-from torchface.errors import ShapeError, check_shape
+from torchface.errors import ShapeError, TorchfaceError, check_shape
 from torchface.priors.mppca import MPPCAParams, component_log_prob, dense_covariances, factors
+
+log = logging.getLogger(__name__)
 
 
 class GaussNewtonTerms(NamedTuple):
@@ -193,3 +213,120 @@ class WindowPrior(nn.Module):
             if h:
                 hist = torch.cat([hist[self.m :], x])
         return torch.stack(out) if out else p.mu.new_zeros(0, self.m)
+
+
+# ----------------------------------------------------------------------- a prior in other names
+
+
+class PriorNamesError(TorchfaceError):
+    """A prior's shape names cannot be mapped onto a rig's (nothing in common, duplicates)."""
+
+
+class MappedWindowPrior(nn.Module):
+    """A ``WindowPrior`` over p shapes carried onto a rig's m shapes by ``a = x @ A.T``.
+
+    prior: the prior over the p mapped shapes (already marginalised to the ones A reaches)
+    A: (p, m) rig weights -> the prior's shapes; names: (m,) the rig's shape names
+    unconstrained: rig shapes A does not see (no prior term); marginalised: the prior's shapes
+        no rig shape reaches (integrated out of ``prior``)
+
+    Same interface as ``WindowPrior`` for the tracker: ``n``, ``m``, ``names``, ``shorter``,
+    ``neg_log_prior``, ``gauss_newton_terms`` and ``residual_terms``, all in rig weights.
+    """
+
+    A: Tensor
+
+    def __init__(
+        self,
+        prior: WindowPrior,
+        A: Tensor,
+        names: Sequence[str],
+        unconstrained: Sequence[str] = (),
+        marginalised: Sequence[str] = (),
+    ) -> None:
+        super().__init__()
+        check_shape("A", A, (prior.m, len(names)))
+        self.prior = prior
+        self.n, self.m, self.names, self.fps = prior.n, len(names), tuple(names), prior.fps
+        self.unconstrained, self.marginalised = tuple(unconstrained), tuple(marginalised)
+        self.register_buffer("A", A.to(prior.mu.dtype))
+
+    def shorter(self, k: int) -> MappedWindowPrior:
+        """The exact marginal over the last k+1 frames, mapped the same way."""
+        if k == self.n:
+            return self
+        short = self.prior.shorter(k)
+        return MappedWindowPrior(short, self.A, self.names, self.unconstrained, self.marginalised)
+
+    def to_prior(self, x: Tensor) -> Tensor:
+        """(..., m) rig weights -> (..., p) the prior's shapes."""
+        # a[..., i] = sum_j A[i, j] x[..., j]
+        return x @ self.A.to(x.dtype).T
+
+    def _check(self, x: Tensor, history: Tensor) -> None:
+        check_shape("x", x, (None, self.m))
+        check_shape("history", history, (x.shape[0], self.n, self.m))
+
+    def neg_log_prior(self, x: Tensor, history: Tensor) -> Tensor:
+        """Exact -log p(A [history; x]) in nats. x: (B, m), history: (B, n, m) -> (B,)."""
+        self._check(x, history)
+        return self.prior.neg_log_prior(self.to_prior(x), self.to_prior(history))
+
+    def gauss_newton_terms(self, x: Tensor, history: Tensor) -> GaussNewtonTerms:
+        """The prior's majorizer through A: ``H = A^T H_a A`` (B, m, m), ``g = A^T g_a``."""
+        self._check(x, history)
+        Ha, ga, value = self.prior.gauss_newton_terms(self.to_prior(x), self.to_prior(history))
+        A = self.A.to(Ha.dtype)
+        # H[b, i, j] = sum_pq A[p, i] Ha[b, p, q] A[q, j]; g[b, i] = sum_p ga[b, p] A[p, i]
+        H = torch.einsum("pi,bpq,qj->bij", A, Ha, A)
+        return GaussNewtonTerms(0.5 * (H + H.mT), ga @ A, value)
+
+    def residual_terms(self, x: Tensor, history: Tensor) -> ResidualTerms:
+        """Square-root form through A: ``L = L_a A`` is (B, p, m), not square nor triangular
+        (H is singular along the rig weights A does not see); ``L^T L = H``, ``L^T r = g``."""
+        self._check(x, history)
+        La, r, value = self.prior.residual_terms(self.to_prior(x), self.to_prior(history))
+        return ResidualTerms(La @ self.A.to(La.dtype), r, value)
+
+
+def prior_for_rig(
+    prior: WindowPrior | MappedWindowPrior, rig_names: Sequence[str]
+) -> WindowPrior | MappedWindowPrior:
+    """``prior`` as a prior on the weights of a rig with shapes ``rig_names`` (module docstring).
+
+    The prior itself when its names are the rig's, in order; otherwise a ``MappedWindowPrior``
+    through ``retarget_map(rig_names, prior.names)``, with the prior's shapes the rig cannot
+    drive marginalised out. Raises ``PriorNamesError`` when no shape of the prior maps.
+    """
+    from torchface.models.retarget import RetargetError, retarget_map
+
+    rig = tuple(str(n) for n in rig_names)
+    if tuple(prior.names) == rig:
+        return prior
+    if isinstance(prior, MappedWindowPrior):
+        raise PriorNamesError(
+            f"the prior was mapped onto a rig of {prior.m} other shapes; map the prior itself onto this rig"
+        )
+    try:
+        rt = retarget_map(rig, prior.names)
+    except RetargetError as e:
+        raise PriorNamesError(
+            f"the prior's {prior.m} shapes do not map onto the rig's {len(rig)} (neither by name nor "
+            f"through ARKit 52): {e}"
+        ) from None
+    p = prior.m
+    keep = [i for i, rule in enumerate(rt.rules) if rule != "missing"]
+    # the kept shapes' coordinates in every frame of the window (y[j * p + i]: frame j, shape i)
+    dims = [j * p + i for j in range(prior.n + 1) for i in keep]
+    kept = WindowPrior(
+        prior.params.marginal(dims), prior.n, [prior.names[i] for i in keep], prior.fps, dtype=prior.mu.dtype
+    )
+    A = torch.from_numpy(rt.matrix[keep])
+    mapped = MappedWindowPrior(kept, A, rig, rt.unmatched_source, rt.missing_target)
+    log.info(
+        "prior: %d of its %d shapes carried onto the rig's %d (%d by name, %d through ARKit); "
+        "marginalised (not in the rig): %s; rig shapes without a prior term: %s",
+        len(keep), p, len(rig), rt.rules.count("exact"), rt.rules.count("arkit"),
+        list(rt.missing_target) or "none", list(rt.unmatched_source) or "none",
+    )  # fmt: skip
+    return mapped

@@ -148,3 +148,118 @@ def test_shorter_window_is_the_dense_marginal(k) -> None:
     assert prior.shorter(3) is prior
     with pytest.raises(ShapeError, match="k = 4"):
         prior.shorter(4)
+
+
+# ------------------------------------------------------------- a prior in ARKit names on a rig
+PRIOR_NAMES = ["jawOpen", "browInnerUp", "tongueOut", "eyeBlinkLeft"]  # M = 4 ARKit shapes
+RIG_NAMES = ["eyeBlink_L", "browInnerUp_L", "browInnerUp_R", "jawOpen", "cheekRaiser_L"]
+# written out by hand (not by the mapping code): rows = the prior's shapes the rig reaches
+KEPT = [0, 1, 3]  # tongueOut: not in the rig, marginalised out
+A_REF = torch.tensor(
+    [
+        [0.0, 0.0, 0.0, 1.0, 0.0],  # jawOpen
+        [0.0, 0.5, 0.5, 0.0, 0.0],  # browInnerUp = mean of ICT's halves
+        [1.0, 0.0, 0.0, 0.0, 0.0],  # eyeBlinkLeft
+    ],
+    dtype=F64,
+)
+
+
+def arkit_prior(n: int, seed: int = 0) -> WindowPrior:
+    p = make_prior(n, seed=seed)
+    return WindowPrior(p.params, n, PRIOR_NAMES, fps=30.0)
+
+
+def dense_mapped_neg_log(prior: WindowPrior, x: torch.Tensor, h: torch.Tensor, k: int) -> torch.Tensor:
+    """-log of the mixture density of A [h_last_k; x] with dense marginal Gaussians (reference)."""
+    n = prior.n
+    frames = torch.cat([h[:, n - k :], x[:, None]], dim=1) @ A_REF.T  # (B, k+1, 3)
+    y = frames.reshape(x.shape[0], -1)
+    dims = [j * M + i for j in range(n - k, n + 1) for i in KEPT]
+    C = dense_covariances(prior.params)[:, dims][:, :, dims]
+    comps = [
+        torch.distributions.MultivariateNormal(prior.params.mu[c, dims], C[c]).log_prob(y)
+        + prior.params.pi[c].log()
+        for c in range(prior.K)
+    ]
+    return -torch.logsumexp(torch.stack(comps, dim=-1), dim=-1)
+
+
+@pytest.mark.parametrize(("n", "k"), [(0, 0), (2, 2), (2, 1), (3, 0)])
+def test_mapped_prior_is_the_dense_density_of_the_mapped_weights(n, k) -> None:
+    """A prior in ARKit names on a rig with split, aliased, unmatched and missing shapes: value
+    and gradient against the dense mixture density of A x (autograd), the Hessian against the
+    gamma-weighted dense x-block carried through A."""
+    from torchface.priors.runtime import MappedWindowPrior, prior_for_rig
+
+    prior = arkit_prior(n, seed=n + k)
+    mapped = prior_for_rig(prior, RIG_NAMES)
+    assert isinstance(mapped, MappedWindowPrior)
+    assert mapped.marginalised == ("tongueOut",) and mapped.unconstrained == ("cheekRaiser_L",)
+    torch.testing.assert_close(mapped.A, A_REF)
+    short = mapped.shorter(k)
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(6, len(RIG_NAMES), generator=g, dtype=F64)
+    h = torch.rand(6, n, len(RIG_NAMES), generator=g, dtype=F64)
+    hk = h[:, n - k :]
+    xr = x.clone().requires_grad_(True)
+    ref = dense_mapped_neg_log(prior, xr, h, k)
+    (gref,) = torch.autograd.grad(ref.sum(), xr)
+    H, grad, value = short.gauss_newton_terms(x, hk)
+    torch.testing.assert_close(value, ref.detach(), rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(short.neg_log_prior(x, hk), ref.detach(), rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(grad, gref, rtol=1e-8, atol=1e-10)
+    # majorizer Hessian: sum_c gamma_c A^T (C_c^-1)_xx A, gamma at the current point
+    dims = [j * M + i for j in range(n - k, n + 1) for i in KEPT]
+    C = dense_covariances(prior.params)[:, dims][:, :, dims]
+    y = (torch.cat([hk, x[:, None]], dim=1) @ A_REF.T).reshape(6, -1)
+    lp = torch.stack(
+        [
+            torch.distributions.MultivariateNormal(prior.params.mu[c, dims], C[c]).log_prob(y)
+            + prior.params.pi[c].log()
+            for c in range(prior.K)
+        ],
+        dim=-1,
+    )
+    Cxx = torch.linalg.inv(C)[:, k * len(KEPT) :, k * len(KEPT) :]
+    Href = torch.einsum("bc,pi,cpq,qj->bij", torch.softmax(lp, -1), A_REF, Cxx, A_REF)
+    torch.testing.assert_close(H, Href, rtol=1e-9, atol=1e-9)
+    L, r, _ = short.residual_terms(x, hk)
+    torch.testing.assert_close(L.mT @ L, H, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close((L.mT @ r[..., None])[..., 0], grad, rtol=1e-9, atol=1e-9)
+
+
+def test_rig_weights_the_map_does_not_see_get_no_prior_term() -> None:
+    """An unmatched rig shape and the difference of two split halves: no gradient, no curvature
+    (the ARKit corpus says nothing about them); every other direction is curved."""
+    from torchface.priors.runtime import prior_for_rig
+
+    mapped = prior_for_rig(arkit_prior(2), RIG_NAMES)
+    x, h = torch.full((3, 5), 0.3, dtype=F64), torch.rand(1, 2, 5, dtype=F64).expand(3, 2, 5)
+    x[1, 4] = 0.9  # moving cheekRaiser_L changes nothing
+    H, g, v = mapped.gauss_newton_terms(x, h)
+    unseen = torch.tensor([[0, 0, 0, 0, 1.0], [0, 1.0, -1.0, 0, 0]], dtype=F64)
+    torch.testing.assert_close(H @ unseen.T, torch.zeros(3, 5, 2, dtype=F64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(g @ unseen.T, torch.zeros(3, 2, dtype=F64), rtol=0, atol=1e-12)
+    assert float(v[0]) == pytest.approx(float(v[1]), abs=1e-12)
+    seen = torch.linalg.eigvalsh(H)[:, 2:]  # rank 3 = the prior's kept shapes
+    assert (seen > 1e-6).all()
+
+
+def test_prior_for_rig_keeps_a_rig_prior_and_maps_other_spellings() -> None:
+    from torchface.priors.runtime import PriorNamesError, prior_for_rig
+
+    prior = arkit_prior(1)
+    assert prior_for_rig(prior, PRIOR_NAMES) is prior  # a prior in the rig's own names
+    pascal = ["EyeBlinkLeft", "TongueOut", "JawOpen", "BrowInnerUp"]  # Live Link spelling, reordered
+    mapped = prior_for_rig(prior, pascal)
+    perm = torch.zeros(4, 4, dtype=F64)
+    for i, j in ((0, 2), (1, 3), (2, 1), (3, 0)):  # prior shape i <- rig shape j
+        perm[i, j] = 1.0
+    torch.testing.assert_close(mapped.A, perm)
+    x, h = inputs(make_prior(1), 4)
+    torch.testing.assert_close(
+        mapped.neg_log_prior(x, h), prior.neg_log_prior(x @ perm.T, h @ perm.T), rtol=1e-12, atol=0
+    )
+    with pytest.raises(PriorNamesError, match="do not map"):
+        prior_for_rig(prior, ["cheekRaiser_L", "lipCornerPuller"])
