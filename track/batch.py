@@ -39,6 +39,7 @@ import torch
 from torchface.sensors.sources import open_source
 from track.config import TrackConfig
 from track.outputs import Outputs, ResultWriter
+from track.rig_record import rig_identity
 from track.tracker import FrameResult, open_tracker
 
 log = logging.getLogger(__name__)
@@ -93,7 +94,7 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
             if cfg.max_frames is not None:
                 total = min(total, cfg.max_frames) if total else cfg.max_frames
             with ResultWriter(
-                out, list(rig.names), str(cfg.source), str(cfg.rig), cfg.prior, cfg.track
+                out, list(rig.names), str(cfg.source), str(cfg.rig), cfg.prior, cfg.track, rig_identity(rig)
             ) as writer:
                 for frame in src:
                     if cfg.max_frames is not None and len(results) >= cfg.max_frames:

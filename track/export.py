@@ -6,7 +6,10 @@ over VMC or Live Link Face.
 ``run(ExportConfig) -> ExportResult``.
 
 The result is read through ``track.result.load_result`` (every frame of the take, in order);
-``RIG`` must be the rig it was tracked with (its shape names are those of ``weights_rig.csv``).
+``RIG`` must be the rig it was tracked with: its shape names must be those of ``weights_rig.csv``
+and its identity (vertex count, content hash) the one ``diagnostics.json`` records
+(``track.rig_record``); another rig is refused (``--target-rig`` retargets onto one). A result
+written before the record existed is exported with a warning.
 
 Lost frames (status ``lost``: no pose, no weights) are **held**: every frame of the take gets a
 key, and a lost frame repeats the last tracked pose and weights (lost frames before the first
@@ -175,6 +178,7 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
     from torchface.models.names import ARKIT52, mapping_for
     from torchface.models.retarget import retarget_map
     from track.result import load_result
+    from track.rig_record import RigMismatchError, check_result_rig
 
     if cfg.format not in FORMATS:
         raise ExportError(f"format: expected one of {list(FORMATS)}, got {cfg.format!r}")
@@ -194,6 +198,13 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
             )
         log.warning("exporting an incomplete result: %s", res.incomplete_reason())
     rig = _rig_for(res.names, cfg.rig)
+    try:
+        checked = check_result_rig(
+            res.meta, rig, cfg.rig, res.dir,
+            hint="pass the rig it was tracked with as --rig; --target-rig RIG2 exports onto another rig",
+        )  # fmt: skip
+    except RigMismatchError as e:
+        raise ExportError(str(e)) from None
     (weights, poses), held = hold_lost(res.has_pose, res.weights, res.cam_from_head)
     if held:
         log.info("%d lost frame(s) hold the last tracked pose and weights: %s", len(held), held[:20])
@@ -203,6 +214,7 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
         "out": str(cfg.out),
         "result": str(res.dir),
         "rig": str(cfg.rig),
+        "rig_checked": checked,
         "target_rig": cfg.target_rig,
         "frames": res.frames,
         "complete": res.complete,

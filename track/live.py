@@ -322,6 +322,7 @@ def run(
     import torch
 
     from track.outputs import ResultWriter
+    from track.rig_record import rig_identity
     from track.tracker import open_tracker
 
     t_wall0 = time.perf_counter()
@@ -345,7 +346,9 @@ def run(
                 Path(cfg.record), src, cfg.record_queue, cfg.record_fsync, f"torchface live: {cfg.source}"
             )
         if cfg.out is not None:
-            writer = ResultWriter(cfg.out, list(rig.names), cfg.source, cfg.rig, cfg.prior, cfg.track)
+            writer = ResultWriter(
+                cfg.out, list(rig.names), cfg.source, cfg.rig, cfg.prior, cfg.track, rig_identity(rig)
+            )
             all_sinks.insert(0, _WriterSink(writer))
     except BaseException:
         src.close()

@@ -353,6 +353,7 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
     from torchface.models import open_rig
     from torchface.sensors.sources import open_source
     from track.result import load_result
+    from track.rig_record import RigMismatchError, check_result_rig
 
     t_start = time.perf_counter()
     result = load_result(cfg.result)
@@ -361,6 +362,10 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
     if not result.complete:  # QA of the frames so far is what one looks at while a run goes wrong
         log.warning("QA of an incomplete result: %s", result.incomplete_reason())
     rig = open_rig(cfg.rig)
+    try:
+        check_result_rig(result.meta, rig, cfg.rig, cfg.result, hint="pass the rig it was tracked with")
+    except RigMismatchError as e:
+        raise QAError(str(e)) from None
     source = open_source(cfg.source)
     T = result.frames if cfg.max_frames is None else min(result.frames, cfg.max_frames)
     placeholders: list[tuple[int, str]] = []

@@ -422,6 +422,42 @@ def test_exports_of_a_real_tracked_take(tracked: tuple[Path, Path], tmp_path: Pa
         np.testing.assert_allclose(usd.translations, p[:, :3, 3] @ C_CAMERA.T, atol=1e-6)
 
 
+def test_the_result_records_its_rig_and_refuses_another(
+    tracked: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A rig of the same shape names but another face (the template instead of a user's rig) is
+    refused, by the command line in one line saying what to do; the tracked rig loaded in
+    another dtype is the same rig; ``--target-rig`` still exports onto another rig."""
+    from track.cli import main
+    from track.rig_record import rig_identity
+
+    result, rig_path = tracked
+    rig = open_rig(str(rig_path))
+    recorded = load_result(result).meta["rig_identity"]
+    assert recorded == rig_identity(rig) == rig_identity(rig.to(torch.float64))
+    assert recorded["vertices"] == rig.num_vertices and recorded["shapes"] == rig.num_shapes
+    other = save_rig(replace(rig, neutral=rig.neutral * 1.05), tmp_path / "other.npz")
+    with pytest.raises(ExportError, match=r"not the rig .* was tracked with.*sha256.*--target-rig"):
+        run(ExportConfig(result=result, rig=str(other), format="csv", out=str(tmp_path / "x.csv")))
+    code = main(["export", "--result", str(result), "--rig", str(other), "--format", "csv",
+                 "--out", str(tmp_path / "x.csv")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "was tracked with" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "x.csv").exists()
+    ok = run(ExportConfig(result=result, rig=str(rig_path), format="csv", out=str(tmp_path / "y.csv"),
+                          target_rig=str(other)))  # fmt: skip
+    assert ok.report["rig_checked"] is True and ok.report["retarget"]["exact"] == rig.num_shapes
+
+
+def test_a_result_without_a_rig_record_exports_with_a_warning(setup: dict, caplog) -> None:
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="track.rig_record"):
+        res = run(cfg(setup, "csv", str(setup["root"] / "old.csv")))
+    assert res.report["rig_checked"] is False
+    assert "does not record its rig" in caplog.text
+
+
 def test_vmc_realtime_replay_keeps_the_takes_pace(setup: dict, monkeypatch: pytest.MonkeyPatch) -> None:
     """--realtime waits until each frame's time since the first (a fake clock: no wall time)."""
     import track.export as export

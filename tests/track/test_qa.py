@@ -149,6 +149,27 @@ def test_rig_and_result_must_match(take: Path, tmp_path: Path) -> None:
         QAConfig(source="", result=other, rig="default", out=tmp_path / "x.mp4", alpha=2.0)
 
 
+def test_a_rig_other_than_the_tracked_one_is_refused(take: Path, tmp_path: Path) -> None:
+    """Same shape names, another face: refused before any output, naming what differs."""
+    import json
+    import shutil
+
+    from torchface.models.rig import save_rig
+    from track.rig_record import rig_identity
+
+    rig = open_rig("default")
+    result = tmp_path / "gt"
+    shutil.copytree(take / "gt", result)
+    diag = json.loads((result / "diagnostics.json").read_text())
+    diag["rig_identity"] = rig_identity(rig)  # as the tracker records it
+    (result / "diagnostics.json").write_text(json.dumps(diag))
+    other = save_rig(replace(rig, neutral=rig.neutral + 0.001), tmp_path / "other.npz")
+    cfg = QAConfig(source=f"tum:{take / 'take'}", result=result, rig=str(other), out=tmp_path / "x.mp4")
+    with pytest.raises(QAError, match=r"not the rig .* was tracked with.*sha256 differ"):
+        run(cfg)
+    assert not (tmp_path / "x.mp4").exists()
+
+
 def test_a_source_that_is_not_the_results_is_refused(take: Path, tmp_path: Path) -> None:
     from torchface.sensors.recording import RecordingWriter
     from torchface.sensors.sources import open_source
