@@ -131,6 +131,7 @@ _MODULE_COMMANDS = (
         "export a tracking result: csv (Live Link Face), glb (glTF), usd, "
         "or replay it: vmc, livelink (Unreal)",
     ),
+    ("evaluate", "track.evaluate", "compare a tracking result with a synthetic take's ground truth"),
 )
 
 

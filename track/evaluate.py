@@ -16,10 +16,16 @@ Frames are matched by timestamp; a frame the tracker lost counts in ``lost`` and
 ``evaluate_many`` pools the figures over several takes (e.g. segments spread over a long
 performance). ``write_truth_result`` writes a take's ground truth as a result folder (what a
 perfect tracker would write: for checking the QA and export paths against the truth).
+
+``torchface-track evaluate --result DIR --truth SYNTH_DIR [--rig RIG] [--truth-rig RIG] [--json]``
+prints these figures as a table (or the dict as JSON); ``--result``/``--truth`` repeated pool
+several takes. The rig defaults to the one the result names in ``diagnostics.json``, and is
+checked against the result's rig record (``track.rig_record``).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 from collections.abc import Collection, Sequence
@@ -39,6 +45,14 @@ from torchface.models.rig import Rig
 from torchface.sensors.tum import read_tum_trajectory, write_tum_trajectory
 from track.outputs import DIAGNOSTICS, DIAGNOSTICS_FORMAT, DIAGNOSTICS_VERSION, POSES, WEIGHTS, WEIGHTS_RIG
 from track.result import match_times
+
+TRUTH_FILES = ("groundtruth.txt", "weights_gt_rig.csv", "weights_gt.csv")
+RESULT_FILES = (POSES, WEIGHTS_RIG, WEIGHTS)
+
+
+class EvaluateError(TorchfaceError):
+    """A result or ground-truth folder lacks a file, or no rig to evaluate them with."""
+
 
 KEY_SHAPES = ("jawOpen", "eyeBlinkLeft", "eyeBlinkRight", "mouthSmileLeft", "mouthSmileRight", "browInnerUp")
 
@@ -200,3 +214,85 @@ def write_truth_result(take: Path, out: Path, lost: Collection[int] = ()) -> Pat
     diag = {"format": DIAGNOSTICS_FORMAT, "version": DIAGNOSTICS_VERSION, "source": str(take)}
     atomic_write_text(out / DIAGNOSTICS, json.dumps({**diag, "per_frame": per_frame}))
     return out
+
+
+# ------------------------------------------------------------------------------------ the CLI
+def _check_folder(d: Path, files: Sequence[str], what: str) -> None:
+    if not d.is_dir():
+        raise EvaluateError(f"{d}: no such {what} folder")
+    for name in files:
+        if not (d / name).is_file():
+            raise EvaluateError(f"{d / name}: missing; is {d} a {what}?")
+
+
+def _rig_of(result: Path, meta: dict[str, Any], spec: str | None) -> tuple[Rig, str]:
+    """The rig to evaluate ``result`` with: ``spec``, else the one its diagnostics ``meta`` names."""
+    from torchface.models import open_rig
+
+    if spec is None:
+        spec = meta.get("rig")
+        if not isinstance(spec, str) or not spec or (spec != "default" and not Path(spec).is_file()):
+            why = "names none" if not spec else f"names {spec!r}, which is not a file here"
+            raise EvaluateError(f"{result / DIAGNOSTICS}: {why}; pass the tracked rig with --rig")
+    return open_rig(spec), spec
+
+
+def format_table(ev: dict[str, Any]) -> str:
+    """The figures of ``evaluate`` as an aligned text table (what the command prints)."""
+
+    def stats(d: dict[str, float], unit: str) -> str:
+        return "  ".join(f"{k} {d[k]:7.3f}" for k in ("median", "p95", "mean")) + f"  {unit}"
+
+    rows = [
+        ("takes / frames", f"{ev['takes']} / {ev['frames']} (tracked {ev['tracked']}, lost {ev['lost']})"),
+        ("rotation", stats(ev["rotation_deg"], "deg")),
+        ("translation", stats(ev["translation_mm"], "mm")),
+        ("face vertices", stats(ev["vertex_mm"], "mm (head frame)")),
+    ]
+    rows += [(f"  {k}", stats(v, "mm")) for k, v in ev["region_vertex_mm"].items()]
+    rows.append(("ARKit MAE", f"{ev['arkit_mae']:.4f}"))
+    jit = ev["jitter_mm_per_frame2"]
+    if jit:
+        rows.append(("jitter", f"tracked {jit['tracked']:.4f}, truth {jit['truth']:.4f} mm/frame^2"))
+    for name, c in ev["key_correlation"].items():
+        rows.append((f"corr {name}", "-" if c is None else f"{c:.3f}"))
+    moving = [c for c in ev["correlation"].values() if c is not None]
+    if moving:
+        rows.append(("corr, all moving", f"median {float(np.median(moving)):.3f} over {len(moving)} shapes"))
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--result", required=True, action="append", help="tracking result folder (repeat to pool)")
+    p.add_argument(
+        "--truth",
+        required=True,
+        action="append",
+        help="the synthetic take it tracked (torchface synth output)",
+    )
+    p.add_argument("--rig", default=None, help="the tracked rig (default: the one diagnostics.json names)")
+    p.add_argument("--truth-rig", default=None, help="the rig that rendered the take, if not the tracked one")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+
+
+def main(args: argparse.Namespace) -> None:
+    from torchface.models import open_rig
+    from track.result import load_result
+    from track.rig_record import check_result_rig
+
+    results, truths = [Path(r) for r in args.result], [Path(t) for t in args.truth]
+    if len(results) != len(truths):
+        raise EvaluateError(
+            f"--result given {len(results)} times, --truth {len(truths)}: one truth per result"
+        )
+    for r, t in zip(results, truths):
+        _check_folder(r, RESULT_FILES, "torchface-track result")
+        _check_folder(t, TRUTH_FILES, "synthetic take (torchface synth)")
+    metas = [load_result(r).meta for r in results]  # a broken result folder: an error naming its file
+    rig, spec = _rig_of(results[0], metas[0], args.rig)
+    for r, meta in zip(results, metas):
+        check_result_rig(meta, rig, spec, r, hint="pass the rig it was tracked with as --rig")
+    truth_rig = None if args.truth_rig is None else open_rig(args.truth_rig)
+    ev = evaluate_many(list(zip(results, truths)), rig, truth_rig)
+    print(json.dumps(ev, indent=1) if args.json else format_table(ev))

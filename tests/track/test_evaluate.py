@@ -96,3 +96,73 @@ def test_the_truth_as_a_result_evaluates_to_no_error(tmp_path: Path) -> None:
     assert ev["arkit_mae"] == pytest.approx(0.0, abs=1e-5)
     with pytest.raises(ValueError, match=r"frames \[9\] are not in"):
         write_truth_result(tmp_path / "take", tmp_path / "other", lost={9})
+
+
+# ------------------------------------------------------------------------------- the command
+@pytest.fixture(scope="module")
+def tracked_take(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A synthetic take of the test face, the tracker's result of it (the rig named in its
+    diagnostics.json), and the truth written as a result with one frame lost."""
+    from torchface.models.rig import save_rig
+    from track.batch import BatchConfig
+    from track.batch import run as track
+    from track.config import load_config
+
+    root = tmp_path_factory.mktemp("evaluate")
+    rig = make_face_rig()
+    rig_path = save_rig(rig, root / "face.npz")
+    synthesize(rig, root / "take", SynthConfig(frames=6, intrinsics=small_intrinsics(), seed=1))
+    track(BatchConfig(source=str(root / "take"), rig=str(rig_path), out=root / "tracked",
+                      track=load_config(None, ["expression.fit=false"])))  # fmt: skip
+    truth = write_truth_result(root / "take", root / "truth", lost={2})
+    names = {"take": root / "take", "tracked": root / "tracked", "truth": truth}
+    return {"root": root, "rig": rig, "rig_path": rig_path, **names}
+
+
+def test_the_command_prints_the_figures_of_evaluate(
+    tracked_take: dict, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """JSON: exactly ``evaluate``'s figures; the table: the same numbers, one row each; the rig
+    comes from the result's diagnostics.json when not given."""
+    import json
+
+    from track.cli import main
+
+    t = tracked_take
+    assert main(["evaluate", "--result", str(t["tracked"]), "--truth", str(t["take"]), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    ref = evaluate(t["tracked"], t["take"], t["rig"])
+    assert printed["frames"] == ref["frames"] == 6 and printed["tracked"] == ref["tracked"]
+    for key in ("rotation_deg", "translation_mm", "vertex_mm"):
+        assert printed[key] == pytest.approx(ref[key], nan_ok=True)
+    assert printed["arkit_mae"] == pytest.approx(ref["arkit_mae"])
+    assert main(["evaluate", "--result", str(t["truth"]), "--truth", str(t["take"]),
+                 "--rig", str(t["rig_path"])]) == 0  # fmt: skip
+    table = capsys.readouterr().out
+    rows = {line.split("  ")[0]: line for line in table.splitlines()}
+    assert "tracked 5, lost 1" in rows["takes / frames"]
+    assert "median   0.000" in rows["translation"] and "ARKit MAE" in rows
+    assert rows["corr jawOpen"].split()[-1] in ("-", "1.000")
+
+
+def test_the_command_refuses_what_it_cannot_evaluate(
+    tracked_take: dict, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from dataclasses import replace
+
+    from torchface.models.rig import save_rig
+    from track.cli import main
+
+    t = tracked_take
+    # the truth written as a result names no rig: --rig is needed
+    assert main(["evaluate", "--result", str(t["truth"]), "--truth", str(t["take"])]) == 2
+    assert "pass the tracked rig with --rig" in capsys.readouterr().err
+    other = save_rig(replace(t["rig"], neutral=t["rig"].neutral * 1.1), t["root"] / "other.npz")
+    assert (
+        main(["evaluate", "--result", str(t["tracked"]), "--truth", str(t["take"]), "--rig", str(other)]) == 2
+    )
+    assert "was tracked with" in capsys.readouterr().err
+    assert main(["evaluate", "--result", str(t["tracked"]), "--truth", str(t["root"])]) == 2
+    assert "groundtruth.txt: missing" in capsys.readouterr().err
+    assert main(["evaluate", "--result", str(t["tracked"]), "--truth", str(t["take"]), "--truth", "x"]) == 2
+    assert "one truth per result" in capsys.readouterr().err
