@@ -22,8 +22,10 @@ A run into a folder that holds an earlier result replaces it.
 Several recordings (``--source`` repeated, a folder of recordings, a list file): ``track/many.py``
 runs this function once per recording, isolated, resumable, on processes or Dask.
 
-The animation prior (``--prior``) must carry the rig's shape names (fit it with ``torchface-train
-prior --rig RIG``); a mismatch is an error naming the differences.
+The animation prior (``--prior``) is fitted in the rig's shape names (``torchface-train prior
+--rig RIG``) or in others that map onto them, such as ARKit's 52 (``torchface-train prior``
+without ``--rig``): the tracker carries it through the name mapping
+(``torchface.priors.runtime.prior_for_rig``); a prior whose names map nowhere is an error.
 """
 
 from __future__ import annotations
