@@ -29,6 +29,7 @@ tracked with the exact rig that rendered it:
 Sequences, priors and results are cached under ``--work`` (not the repo).
 
     .venv/bin/python bench/track.py [--quick] [--rigs default,ict] [--frames 150] [--work DIR]
+        [--prior-names rig|arkit]
 """
 
 from __future__ import annotations
@@ -98,12 +99,15 @@ def painted(spec: str, rig: Rig, work: Path) -> str | None:
     return str(path)
 
 
-def prior_for(spec: str, name: str, work: Path) -> Path:
+def prior_for(spec: str, name: str, work: Path, names: str = "rig") -> Path:
+    """The prior fitted on PRIOR_TAKES in the rig's shape names, or (``names="arkit"``) in ARKit's
+    52, which the tracker carries onto the rig through the name mapping."""
     from train.prior import PriorConfig, run
 
-    out = work / f"prior_{name}.npz"
+    out = work / (f"prior_{name}.npz" if names == "rig" else "prior_arkit.npz")
     if not out.is_file():
-        run(PriorConfig(corpus=[str(p) for p in PRIOR_TAKES], out=str(out), rig=spec, holdout=[]))
+        rig = spec if names == "rig" else None
+        run(PriorConfig(corpus=[str(p) for p in PRIOR_TAKES], out=str(out), rig=rig, holdout=[]))
     return out
 
 
@@ -250,6 +254,8 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/torchface-bench-track", help="cache of sequences and priors")
     ap.add_argument("--no-throughput", action="store_true")
     ap.add_argument("--variants", default=None, help="comma-separated subset, e.g. full (speed re-runs)")
+    ap.add_argument("--prior-names", choices=("rig", "arkit"), default="rig",
+                    help="fit the prior in the rig's shape names (default) or in ARKit's 52")  # fmt: skip
     ap.add_argument(
         "--user", action="store_true",
         help="only the calibration comparison: a synthetic user's held-out take tracked with the user rig "
@@ -291,7 +297,7 @@ def main() -> None:
             continue
         spec, rig = got
         t0 = time.perf_counter()
-        prior = prior_for(spec, rig_name, work)
+        prior = prior_for(spec, rig_name, work, args.prior_names)
         seqs = {n: [sequence(rig, rig_name, work, frames, n, start_s=t) for t in starts] for n in NOISES}
         print(f"{rig_name}: prior and sequences ready in {time.perf_counter() - t0:.0f} s", flush=True)
         paint = painted(spec, rig, work) if not args.variants or "painted" in args.variants else None
@@ -321,6 +327,8 @@ def main() -> None:
     name = "track_quick" if args.quick else "track"
     if args.variants:
         name += "_" + args.variants.replace(",", "_")
+    if args.prior_names != "rig":
+        name += f"_prior_{args.prior_names}"
     report(name, columns, rows, extra)
     if tp_rows:
         print()
