@@ -48,6 +48,7 @@ import dataclasses
 import functools
 import math
 import os
+import re
 import reprlib
 import types
 import typing
@@ -568,10 +569,10 @@ def _coerce(tp: Any, value: Any, where: str, default: Any, ctx: _Ctx, meta: Mapp
         return value
     if tp is float:
         if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
-            try:
-                value = float(value)
-            except ValueError:
-                raise ctx.fail(where, f"expected {_describe(tp, meta)}, {got}") from None
+            # only a plain decimal number: float() would also take " 1", "1_0", "nan", "infinity"
+            if not _DECIMAL.fullmatch(value):
+                raise ctx.fail(where, f"expected {_describe(tp, meta)}, {got}")
+            value = float(value)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ctx.fail(where, f"expected {_describe(tp, meta)}, {got}")
         if isinstance(value, int) and rng is not None and value not in rng:  # before float(): 10**400
@@ -599,6 +600,8 @@ def _coerce(tp: Any, value: Any, where: str, default: Any, ctx: _Ctx, meta: Mapp
         return None
     raise TypeError(f"{where}: torchface.config cannot fill a field annotated {tp!r}")
 
+
+_DECIMAL = re.compile(r"[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?")
 
 _PLURAL = {bool: "booleans", int: "integers", float: "numbers", str: "strings", Path: "paths"}
 

@@ -774,3 +774,17 @@ def test_the_fuzz_target_counts_a_loaded_setting_outside_its_range_as_a_failure(
     assert _out_of_range(good) is None
     bad = dataclasses.replace(good, filter=dataclasses.replace(good.filter, strength=1e9))  # no range check
     assert _out_of_range(bad) == "filter.strength = 1000000000.0 loaded, outside (0, 1000]"
+
+
+@pytest.mark.parametrize(
+    ("text", "value"),
+    [("1e-3", 1e-3), ("2E1", 20.0), ("+.5e1", 5.0), ("5.", 5.0), ("-3", -3.0)]
+    + [(t, None) for t in (" 1", "1_0", "nan", "NaN", "infinity", "-inf", "0x10", "1e", "", "one")],
+)
+def test_a_string_is_a_number_only_when_written_as_a_decimal(text: str, value: float | None) -> None:
+    # YAML 1.1 leaves 1e-3 (no dot) a string; float() would take far more than that
+    if value is None:
+        with pytest.raises(ConfigError, match=r"^leaf\.scale: expected a (finite )?number"):
+            fill(Top, {"leaf": {"scale": text}})
+    else:
+        assert fill(Top, {"leaf": {"scale": text}}).leaf.scale == value
