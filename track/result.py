@@ -185,7 +185,11 @@ def _assemble(
 
 
 def _whole_lines(path: Path) -> list[str]:
-    """The lines of a stream up to its last newline (a kill may tear the last one)."""
+    """The lines of a stream up to its last newline (a kill may tear the last one); none for a
+    stream not there (the writer was killed before it opened it: it opens the diagnostics
+    stream last, so no frame was written)."""
+    if not path.exists():
+        return []
     try:
         text = path.read_text(encoding="utf-8", errors="replace")
     except OSError as e:
@@ -210,8 +214,6 @@ def _load_incomplete(d: Path) -> TrackingResult:
     if not isinstance(meta, dict) or meta.get("format") != INCOMPLETE_FORMAT:
         raise ResultError(f"{d / INCOMPLETE}: not a torchface-track run marker")
     diag_file = d / PARTIAL_DIAGNOSTICS
-    if not diag_file.is_file():
-        raise ResultError(f"{diag_file}: missing; {d} holds an incomplete result without its frames")
     per_frame = []
     for n, line in enumerate(_whole_lines(diag_file), start=1):
         try:
@@ -234,8 +236,8 @@ def _load_incomplete(d: Path) -> TrackingResult:
     P[:, :3, :3] = quat_xyzw_to_matrix(a[:, 4:]) if len(a) else P[:, :3, :3]
     P[:, :3, 3] = a[:, 1:4]
     table = _stream(d, WEIGHTS_RIG)
-    lines = _whole_lines(table)
-    if not lines or not lines[0].startswith("time_s"):
+    lines = _whole_lines(table) or ["time_s"]  # not opened yet: no frame has weights
+    if not lines[0].startswith("time_s"):
         raise ResultError(f"{table}: line 1: expected a header starting with 'time_s'")
     names = tuple(lines[0].split(",")[1:])
     try:

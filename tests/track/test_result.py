@@ -76,3 +76,17 @@ def test_broken_results_name_the_file(tracked: Path, tmp_path: Path) -> None:
     (bad / "diagnostics.json").write_text("{")
     with pytest.raises(ResultError, match="diagnostics.json: not readable JSON"):
         load_result(bad)
+
+
+def test_a_run_killed_before_its_first_frame_is_an_empty_incomplete_result(tmp_path: Path) -> None:
+    from track.config import TrackConfig
+    from track.outputs import PARTIAL_DIAGNOSTICS, ResultWriter
+
+    ResultWriter(tmp_path, ["jawOpen"], "s", "r", None, TrackConfig()).close()
+    (tmp_path / PARTIAL_DIAGNOSTICS).unlink()  # killed before it opened its last stream
+    (tmp_path / "weights_rig.csv.partial").unlink()
+    r = load_result(tmp_path)
+    assert not r.complete and r.frames == 0 and "0 frame(s) written" in r.incomplete_reason()
+    (tmp_path / "incomplete.json").write_text("{")
+    with pytest.raises(ResultError, match="incomplete.json: not readable JSON"):
+        load_result(tmp_path)
