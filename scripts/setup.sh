@@ -10,7 +10,8 @@ cd "$(dirname "$0")/.."
 # (kinect), USD export (usd) and VMC streaming (stream) as well as rendering, video, plots and
 # OpenCV. Measured on this machine (2 cores): the three extra ones add 75 s to a fresh install
 # (68 s of it building the freenect binding from source; 8.6 s with pip's cache warm) and 157 MB
-# (usd-core); libfreenect-dev adds 2 s of apt (12 s more where gcc is not installed yet).
+# (usd-core); libfreenect-dev adds 2 s of apt (12 s more where gcc is not installed yet). The
+# whole set-up of a fresh clone, pip's cache warm: 5 min 30 s before, 6 min 33 s with them.
 extras="render,video,plots,detect,usd,stream,kinect"
 # System libraries: OSMesa for offscreen rendering without a GPU; libfreenect (the Kinect driver,
 # and the fakenect replay library) with its headers, gcc and Python's headers (python3-dev, for
