@@ -36,7 +36,6 @@ format by suffix (``.csv``, ``.npz``, ``.json``). Every writer is atomic (temp f
 from __future__ import annotations
 
 import csv
-import io
 import json
 import logging
 import math
@@ -50,6 +49,8 @@ import numpy as np
 
 from torchface.errors import ShapeError, TorchfaceError
 from torchface.io.atomic import atomic_path
+from torchface.io.npz import NpzLimits, NpzReader
+from torchface.io.safe_json import read_json_file
 from torchface.models.names import ARKIT52, to_arkit
 from torchface.sensors.frame import Skipped
 
@@ -70,7 +71,8 @@ TIMECODE_RATES: tuple[int, ...] = (24, 25, 30, 48, 50, 60, 120)
 
 _BASE_PREFERENCE: tuple[int, ...] = (60, 30, 25, 24, 50, 48, 120)  # tie-break order, app's first
 
-_TIMECODE = re.compile(r"^(\d+):(\d{1,2}):(\d{1,2})[:;.](\d+)(?:\.(\d+))?$")
+# bounded digit counts: a 400-digit hour or frame number would overflow the float64 time axis
+_TIMECODE = re.compile(r"^(\d{1,4}):(\d{1,2}):(\d{1,2})[:;.](\d{1,6})(?:\.(\d{1,12}))?$")
 
 
 class WeightsFileError(TorchfaceError):
@@ -321,6 +323,38 @@ def _map_header(header: Sequence[str], file: str) -> tuple[int, dict[int, int], 
     return tc_col, shapes, extra
 
 
+MAX_CSV_BYTES = 1 << 30
+"""Largest CSV take read (an hour at 60 rows/s is about 150 MB)."""
+
+MAX_LINE_CHARS = 64 << 10
+"""A longer line is skipped as damaged (a row of 61 values is under 1 KiB); it also keeps every
+field below the ``csv`` module's 128 KiB field limit, whose error would stop the whole reader."""
+
+
+def _csv_lines(path: str | os.PathLike[str], file: str) -> list[str]:
+    """The file's lines (UTF-8, BOM dropped, ``\\r\\n`` or ``\\n``); ``WeightsFileError`` if unreadable."""
+    try:
+        size = os.stat(path).st_size
+        if size > MAX_CSV_BYTES:
+            raise WeightsFileError(f"{file}: {size} bytes, more than the {MAX_CSV_BYTES} a take may have")
+        text = Path(path).read_text(encoding="utf-8-sig", errors="strict")
+    except (OSError, UnicodeDecodeError) as e:
+        raise WeightsFileError(f"{file}: cannot read: {e}") from None
+    # split on \n only: str.splitlines also splits on form feeds, U+2028 etc., which would shift
+    # the reported line numbers away from what an editor shows
+    lines = text.split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()
+    return [ln[:-1] if ln.endswith("\r") else ln for ln in lines]
+
+
+def _csv_row(line: str) -> list[str]:
+    """One CSV line as fields (raises ``csv.Error`` or ``ValueError`` on a damaged one)."""
+    if len(line) > MAX_LINE_CHARS:
+        raise ValueError(f"line of {len(line)} characters, longer than the {MAX_LINE_CHARS} allowed")
+    return next(csv.reader([line]), [])
+
+
 def read_livelink_csv(path: str | os.PathLike[str]) -> Take:
     """Read a Live Link Face CSV take (layout in the module docstring).
 
@@ -329,15 +363,13 @@ def read_livelink_csv(path: str | os.PathLike[str]) -> Take:
     Timecode column, or no readable row.
     """
     file = str(path)
+    lines = _csv_lines(path, file)
+    if not lines:
+        raise WeightsFileError(f"{file}: empty file")
     try:
-        text = Path(path).read_text(encoding="utf-8-sig", errors="strict")
-    except (OSError, UnicodeDecodeError) as e:
-        raise WeightsFileError(f"{file}: cannot read: {e}") from None
-    rows = csv.reader(io.StringIO(text))
-    try:
-        header = next(rows)
-    except StopIteration:
-        raise WeightsFileError(f"{file}: empty file") from None
+        header = _csv_row(lines[0])
+    except (csv.Error, ValueError) as e:
+        raise WeightsFileError(f"{file}: line 1 (the header): {e}") from None
     tc_col, shape_cols, extra_cols = _map_header(header, file)
     n_fields = len(header)
     shape_idx = np.fromiter(shape_cols.keys(), dtype=np.int64)
@@ -349,8 +381,12 @@ def read_livelink_csv(path: str | os.PathLike[str]) -> Take:
     tc: list[tuple[int, int, int, float]] = []
     values: list[list[float]] = []
     skipped: list[Skipped] = []
-    for row in rows:
-        line = rows.line_num
+    for line, text in enumerate(lines[1:], start=2):
+        try:
+            row = _csv_row(text)
+        except (csv.Error, ValueError) as e:
+            skipped.append(Skipped(file, str(e), line))
+            continue
         if not row or all(not c.strip() for c in row):
             continue  # blank line: not a row
         if len(row) != n_fields:
@@ -532,16 +568,27 @@ def write_livelink_csv(
 # ----------------------------------------------------------------------------------------- NPZ / JSON
 
 
+TAKE_LIMITS = NpzLimits(max_array_bytes=1 << 30, max_total_bytes=2 << 30)
+"""Bounds on an NPZ take's archive."""
+
+MAX_JSON_TAKE_BYTES = 512 << 20
+"""Largest JSON take read (parsed, a JSON number takes ~3x its text in memory)."""
+
+
 def _take_from_arrays(names, times, weights, fps, file: str) -> Take:
     try:
         w = np.asarray(weights, dtype=np.float64)
         t = np.asarray(times, dtype=np.float64)
         names = [str(n) for n in names]
         fps = float(fps)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, OverflowError) as e:
         raise WeightsFileError(f"{file}: bad field: {e}") from None
     if t.ndim != 1 or w.ndim != 2 or w.shape[0] != t.shape[0]:
         raise WeightsFileError(f"{file}: expected times (T,) and weights (T, m), got {t.shape} and {w.shape}")
+    if t.shape[0] == 0:
+        raise WeightsFileError(f"{file}: the take has no frames")
+    if not (math.isfinite(fps) and fps > 0):
+        raise WeightsFileError(f"{file}: fps must be a finite number > 0, got {fps}")
     if not np.all(np.isfinite(w)) or not np.all(np.isfinite(t)):
         bad = int(np.nonzero(~np.isfinite(w).all(axis=1) | ~np.isfinite(t))[0][0])
         raise WeightsFileError(f"{file}: frame {bad} has a NaN or inf")
@@ -559,34 +606,50 @@ def _take_from_arrays(names, times, weights, fps, file: str) -> Take:
     )
 
 
+def _read_npz_take(path: str | os.PathLike[str], file: str) -> Take:
+    with NpzReader(path, WeightsFileError, TAKE_LIMITS, "weights file") as z:
+        missing = [k for k in ("names", "times", "weights", "fps") if k not in z]
+        if missing:
+            z.fail(f"lacks the arrays {missing} (has {list(z.files)})")
+        m = z.check("names", "U", ndim=1).shape[0]
+        T = z.check("times", "iuf", ndim=1).shape[0]
+        z.check("weights", "iuf", shape=(T, m))
+        return _take_from_arrays(
+            z.strings("names"), z.array("times"), z.array("weights"), z.number("fps"), file
+        )
+
+
+def _read_json_take(path: str | os.PathLike[str], file: str) -> Take:
+    d = read_json_file(path, WeightsFileError, max_bytes=MAX_JSON_TAKE_BYTES, max_depth=8)
+    if not isinstance(d, dict):
+        raise WeightsFileError(f"{file}: expected a JSON object with names, times, weights, fps")
+    missing = [k for k in ("names", "times", "weights", "fps") if k not in d]
+    if missing:
+        raise WeightsFileError(f"{file}: lacks the fields {missing} (has {sorted(d)})")
+    names, fps = d["names"], d["fps"]
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise WeightsFileError(f"{file}: names must be a list of strings")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)):
+        raise WeightsFileError(f"{file}: fps must be a number, got {fps!r}")
+    if not isinstance(d["times"], list) or not isinstance(d["weights"], list):
+        raise WeightsFileError(f"{file}: times and weights must be lists")
+    return _take_from_arrays(names, d["times"], d["weights"], fps, file)
+
+
 def read_weights(path: str | os.PathLike[str]) -> Take:
-    """Read a take of weights, by suffix: ``.csv`` (Live Link Face), ``.npz`` or ``.json``."""
+    """Read a take of weights, by suffix: ``.csv`` (Live Link Face), ``.npz`` or ``.json``.
+
+    Any damage gives ``WeightsFileError`` naming the file (NPZ: ``torchface.io.npz`` checks;
+    JSON: ``torchface.io.safe_json`` bounds); NaN/inf values, no frames or fps <= 0 are refused.
+    """
     file = str(path)
     suffix = Path(path).suffix.lower()
     if suffix == ".csv":
         return read_livelink_csv(path)
     if suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                missing = [k for k in ("names", "times", "weights", "fps") if k not in z.files]
-                if missing:
-                    raise WeightsFileError(f"{file}: lacks the arrays {missing} (has {z.files})")
-                return _take_from_arrays(z["names"], z["times"], z["weights"], z["fps"], file)
-        except (OSError, ValueError) as e:
-            if isinstance(e, WeightsFileError):
-                raise
-            raise WeightsFileError(f"{file}: cannot read: {e}") from None
+        return _read_npz_take(path, file)
     if suffix == ".json":
-        try:
-            d = json.loads(Path(path).read_text(encoding="utf-8"))
-        except (OSError, ValueError) as e:
-            raise WeightsFileError(f"{file}: cannot read: {e}") from None
-        if not isinstance(d, dict):
-            raise WeightsFileError(f"{file}: expected a JSON object with names, times, weights, fps")
-        missing = [k for k in ("names", "times", "weights", "fps") if k not in d]
-        if missing:
-            raise WeightsFileError(f"{file}: lacks the fields {missing} (has {sorted(d)})")
-        return _take_from_arrays(d["names"], d["times"], d["weights"], d["fps"], file)
+        return _read_json_take(path, file)
     raise WeightsFileError(f"{file}: unknown weights format {suffix!r} (expected .csv, .npz or .json)")
 
 

@@ -33,6 +33,8 @@ from torch import Tensor
 from torchface.errors import RigError, check_trailing
 from torchface.geometry.mesh import vertex_normals
 from torchface.io.atomic import atomic_path
+from torchface.io.npz import NpzLimits, NpzReader, finite_or_fail
+from torchface.io.safe_json import loads_bounded
 
 RIG_FORMAT = "torchface-rig"
 RIG_VERSION = 1
@@ -236,51 +238,144 @@ def save_rig(rig: Rig, path: str | os.PathLike[str]) -> Path:
     return path
 
 
+RIG_LIMITS = NpzLimits(max_array_bytes=1 << 30, max_total_bytes=3 << 30)
+"""Bounds on a rig file's archive: 1 GiB per array, 3 GiB in all."""
+
+MAX_VERTICES = 2_000_000
+MAX_SHAPES = 1024
+MAX_TRIANGLES = 8_000_000
+MAX_TEXTURE_SIDE = 8192
+MAX_IDENTITY_MODES = 1024
+MAX_JSON_CHARS = 16 << 20  # names, landmarks, meta, region names
+
+HEAD_SIZE_M = (0.001, 2.0)
+"""A rig's largest bounding-box side must lie in this range (metres): a head is 0.05-0.5 m; a rig
+bigger than 2 m is in other units (millimetres or centimetres), smaller than 1 mm is degenerate."""
+
+
+def _units_problem(extent: float) -> str | None:
+    """Why a rig whose largest bounding-box side is ``extent`` is not in metres, or None."""
+    lo, hi = HEAD_SIZE_M
+    if lo <= extent <= hi:
+        return None
+    if extent > hi:
+        for unit, scale in (("millimetres", 0.001), ("centimetres", 0.01)):
+            if lo * 10 <= extent * scale <= hi:
+                return (
+                    f"the neutral is {extent:.4g} units across, too big for a head in metres: "
+                    f"looks like {unit}: scale by {scale} (torchface rigs are in metres)"
+                )
+        return (
+            f"the neutral is {extent:.4g} units across: a head is 0.05-0.5 m (torchface rigs are in metres)"
+        )
+    return f"the neutral is only {extent:.3g} m across: its vertices (nearly) coincide"
+
+
 def load_rig(path: str | os.PathLike[str], dtype: torch.dtype = torch.float32) -> Rig:
-    """Read a rig written by ``save_rig``; ``RigError`` naming the file on any problem."""
+    """Read a rig written by ``save_rig``; ``RigError`` naming the file on any problem.
+
+    Sizes are checked from the arrays' headers before any data is read (``torchface.io.npz``);
+    then the values: finite, triangle indices in range, at least one triangle, metres.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise RigError(f"{path}: no such rig file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as e:  # zipfile, ValueError on pickles, truncated files
-        raise RigError(f"{path}: not a readable torchface rig file ({e})") from None
-    fmt = str(data.get("format", ""))
-    if fmt != RIG_FORMAT:
-        raise RigError(f"{path}: not a torchface rig file (format field is {fmt!r}, expected {RIG_FORMAT!r})")
-    version = int(data["version"]) if "version" in data else -1
-    if version != RIG_VERSION:
-        raise RigError(
-            f"{path}: rig file version {version} is not supported "
-            f"(this torchface reads version {RIG_VERSION})"
-        )
-    try:
-        names = tuple(json.loads(str(data["names"])))
-        regions = {
-            n: torch.from_numpy(data[f"region/{n}"].astype(bool))
-            for n in json.loads(str(data["region_names"]))
-        }
+    with NpzReader(path, RigError, RIG_LIMITS, "rig file") as z:
+        if "format" not in z:
+            z.fail(f"not a torchface rig file (no 'format' array; expected {RIG_FORMAT!r})")
+        fmt = z.string("format", max_chars=256)
+        if fmt != RIG_FORMAT:
+            z.fail(f"not a torchface rig file (format field is {fmt!r}, expected {RIG_FORMAT!r})")
+        if "version" not in z:
+            z.fail("rig file lacks the field 'version'")
+        version = z.integer("version")
+        if version != RIG_VERSION:
+            z.fail(
+                f"rig file version {version} is not supported (this torchface reads version {RIG_VERSION})"
+            )
+        for key in ("neutral", "deltas", "triangles", "names", "landmarks", "meta", "region_names"):
+            if key not in z:
+                z.fail(f"rig file lacks the field {key!r}")
 
-        def opt(name: str, floating: bool = True) -> Tensor | None:
-            if name not in data:
-                return None
-            t = torch.from_numpy(np.ascontiguousarray(data[name]))
-            return t.to(dtype) if floating else t
+        # shapes from the headers first: nothing large is read before they agree
+        V = z.check("neutral", "iuf", shape=(None, 3)).shape[0]
+        if V > MAX_VERTICES:
+            z.fail(f"{V} vertices, more than the {MAX_VERTICES} allowed", "neutral")
+        m = z.check("deltas", "iuf", ndim=3).shape[0]
+        if m > MAX_SHAPES:
+            z.fail(f"{m} shapes, more than the {MAX_SHAPES} allowed", "deltas")
+        z.check("deltas", shape=(m, V, 3))
+        F = z.check("triangles", "iu", shape=(None, 3)).shape[0]
+        if F == 0:
+            z.fail("the rig has no triangles: the tracker needs a surface", "triangles")
+        if F > MAX_TRIANGLES:
+            z.fail(f"{F} triangles, more than the {MAX_TRIANGLES} allowed", "triangles")
+        if "uvs" in z:
+            z.check("uvs", "iuf", shape=(V, 2))
+        if "texture" in z:
+            H, W, _ = z.check("texture", "u", shape=(None, None, 3)).shape
+            if z.header("texture").dtype != np.uint8:
+                z.fail(f"expected uint8 texels, got {z.header('texture').describe()}", "texture")
+            if max(H, W) > MAX_TEXTURE_SIDE:
+                z.fail(f"texture {W} x {H} is larger than {MAX_TEXTURE_SIDE} on a side", "texture")
+        if "identity" in z:
+            k = z.check("identity", "iuf", ndim=3).shape[0]
+            if k > MAX_IDENTITY_MODES:
+                z.fail(f"{k} identity modes, more than the {MAX_IDENTITY_MODES} allowed", "identity")
+            z.check("identity", shape=(k, V, 3))
 
-        meta = dict(json.loads(str(data["meta"])))
-        meta["source_file"] = str(path)
-        return Rig(
-            neutral=torch.from_numpy(data["neutral"]).to(dtype),
-            deltas=torch.from_numpy(data["deltas"]).to(dtype),
-            triangles=torch.from_numpy(data["triangles"]).long(),
-            names=names,
-            regions=regions,
-            landmarks={k: int(v) for k, v in json.loads(str(data["landmarks"])).items()},
-            uvs=opt("uvs"),
-            texture=opt("texture", floating=False),
-            identity=opt("identity"),
-            meta=meta,
-        )
-    except KeyError as e:
-        raise RigError(f"{path}: rig file lacks the field {e.args[0]!r}") from None
+        names = _json_field(z, "names", list)
+        if not all(isinstance(n, str) and n for n in names):
+            z.fail("expected a JSON list of non-empty strings", "names")
+        region_names = _json_field(z, "region_names", list)
+        if not all(isinstance(n, str) and n for n in region_names):
+            z.fail("expected a JSON list of non-empty strings", "region_names")
+        landmarks_raw = _json_field(z, "landmarks", dict)
+        landmarks: dict[str, int] = {}
+        for k_, v_ in landmarks_raw.items():
+            if isinstance(v_, bool) or not isinstance(v_, int):
+                z.fail(f"landmark {k_!r} is {v_!r}, not a vertex index", "landmarks")
+            landmarks[k_] = v_
+        meta = _json_field(z, "meta", dict)
+        regions: dict[str, Tensor] = {}
+        for n in region_names:
+            key = f"region/{n}"
+            if key not in z:
+                z.fail(f"rig file lacks the field {key!r} (listed in region_names)")
+            regions[n] = torch.from_numpy(z.array(key, "b", shape=(V,)))
+
+        def floats(name: str) -> Tensor:
+            return torch.from_numpy(finite_or_fail(z, name, z.array(name))).to(dtype)
+
+        neutral = floats("neutral")
+        deltas = floats("deltas")
+        triangles = torch.from_numpy(z.array("triangles").astype(np.int64, copy=False))
+        uvs = floats("uvs") if "uvs" in z else None
+        texture = torch.from_numpy(z.array("texture")) if "texture" in z else None
+        identity = floats("identity") if "identity" in z else None
+
+    problem = _units_problem(float((neutral.max(dim=0).values - neutral.min(dim=0).values).max()))
+    if problem:
+        raise RigError(f"{path}: {problem}")
+    meta = dict(meta)
+    meta["source_file"] = str(path)
+    return Rig(
+        neutral=neutral,
+        deltas=deltas,
+        triangles=triangles,
+        names=tuple(names),
+        regions=regions,
+        landmarks=landmarks,
+        uvs=uvs,
+        texture=texture,
+        identity=identity,
+        meta=meta,
+    )
+
+
+def _json_field(z: NpzReader, name: str, kind: type) -> Any:
+    if z.header(name).dtype.kind != "U" or z.header(name).shape != ():
+        z.fail(f"expected a JSON string, got {z.header(name).describe()}", name)
+    value = loads_bounded(z.string(name), f"{z.path}: member {name!r}", RigError, max_bytes=MAX_JSON_CHARS)
+    if not isinstance(value, kind):
+        want = "a JSON list" if kind is list else "a JSON object"
+        z.fail(f"expected {want}, got {type(value).__name__}", name)
+    return value

@@ -20,6 +20,7 @@ import torch
 
 from torchface.errors import TorchfaceError
 from torchface.io.atomic import atomic_path
+from torchface.io.npz import NpzLimits, NpzReader, finite_or_fail
 from torchface.priors.mppca import MPPCAParams
 from torchface.priors.runtime import WindowPrior
 
@@ -94,49 +95,80 @@ def name_differences(prior_names: Sequence[str], rig_names: Sequence[str]) -> st
     return "; ".join(parts)
 
 
+PRIOR_LIMITS = NpzLimits(max_array_bytes=1 << 30, max_total_bytes=2 << 30)
+"""Bounds on a prior file's archive: 1 GiB per array, 2 GiB in all."""
+
+MAX_COMPONENTS = 4096
+MAX_DIMS = 1 << 20  # D = (n + 1) m
+MAX_SHAPES = 1024
+PI_SUM_TOLERANCE = 1e-6
+
+
 def load_prior(path: str | os.PathLike[str], rig_names: Sequence[str] | None = None) -> Prior:
-    """Read a prior file; with ``rig_names``, refuse it unless its names equal them (in order)."""
+    """Read a prior file; with ``rig_names``, refuse it unless its names equal them (in order).
+
+    Everything is checked before use (``PriorFileError`` naming the file and the array): the
+    archive and the arrays' headers (``torchface.io.npz``), the header integers against the
+    arrays' shapes, then the values: finite, sigma2 > 0, pi >= 0 summing to 1, fps > 0.
+    """
     file = str(path)
-    try:
-        z = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise PriorFileError(f"{file}: no such prior file") from None
-    except (OSError, ValueError) as e:
-        raise PriorFileError(f"{file}: not a prior file (.npz): {e}") from None
-    with z:
-        if "format" not in z.files or str(z["format"]) != FORMAT:
-            got = str(z["format"]) if "format" in z.files else "no 'format' array"
-            raise PriorFileError(f"{file}: not a torchface prior (format: {got}; expected {FORMAT!r})")
-        version = int(z["version"]) if "version" in z.files else -1
+    with NpzReader(path, PriorFileError, PRIOR_LIMITS, "prior file") as z:
+        if "format" not in z:
+            z.fail(f"not a torchface prior (no 'format' array; expected {FORMAT!r})")
+        fmt = z.string("format", max_chars=256)
+        if fmt != FORMAT:
+            z.fail(f"not a torchface prior (format: {fmt}; expected {FORMAT!r})")
+        if "version" not in z:
+            z.fail("lacks the array 'version'")
+        version = z.integer("version")
         if version != VERSION:
-            raise PriorFileError(
-                f"{file}: prior format version {version} is not supported (expected {VERSION})"
-            )
+            z.fail(f"prior format version {version} is not supported (expected {VERSION})")
         need = ("names", "n", "fps", "K", "q", "pi", "mu", "W", "sigma2")
-        lacking = [k for k in need if k not in z.files]
+        lacking = [k for k in need if k not in z]
         if lacking:
-            raise PriorFileError(f"{file}: lacks the arrays {lacking}")
-        names = tuple(str(s) for s in z["names"])
-        n, K, q = int(z["n"]), int(z["K"]), int(z["q"])
-        order = str(z["window_order"]) if "window_order" in z.files else WINDOW_ORDER
+            z.fail(f"lacks the arrays {lacking}")
+        order = z.string("window_order", max_chars=256) if "window_order" in z else WINDOW_ORDER
         if order != WINDOW_ORDER:
-            raise PriorFileError(
-                f"{file}: window order {order!r} is not supported (expected {WINDOW_ORDER!r})"
-            )
+            z.fail(f"window order {order!r} is not supported (expected {WINDOW_ORDER!r})")
+        m = z.check("names", "U", ndim=1).shape[0]
+        if not 1 <= m <= MAX_SHAPES:
+            z.fail(f"{m} names; expected 1 to {MAX_SHAPES}", "names")
+        names = z.strings("names")
+        if not all(names) or len(set(names)) != len(names):
+            dup = sorted({x for x in names if names.count(x) > 1})
+            z.fail(f"names must be distinct and non-empty (repeated: {dup})", "names")
+        n = z.integer("n", lo=0, hi=MAX_DIMS)
+        K = z.integer("K", lo=1, hi=MAX_COMPONENTS)
+        D = (n + 1) * m
+        if D > MAX_DIMS:
+            z.fail(f"windows of (n+1)*m = {D} dims, more than the {MAX_DIMS} allowed", "n")
+        q = z.integer("q", lo=0, hi=D - 1)
+        fps = z.number("fps", positive=True)
+        # the arrays' headers against the header integers before reading them
         try:
-            params = MPPCAParams(
-                *(torch.from_numpy(np.array(z[k], dtype=np.float64)) for k in ("pi", "mu", "W", "sigma2"))
-            )
-        except TorchfaceError as e:
-            raise PriorFileError(f"{file}: inconsistent parameters: {e}") from None
-        D = (n + 1) * len(names)
-        if (params.K, params.D, params.q) != (K, D, q):
+            for key, want in (("pi", (K,)), ("mu", (K, D)), ("W", (K, D, q)), ("sigma2", (K,))):
+                z.check(key, "iuf", shape=want)
+        except PriorFileError as e:
             raise PriorFileError(
-                f"{file}: parameters are K={params.K}, D={params.D}, q={params.q}; "
-                f"header says K={K}, D=(n+1)*m={D}, q={q}"
-            )
-        summary = json.loads(str(z["report"])) if "report" in z.files else {}
-        fps = float(z["fps"])
+                f"{e} (header says K={K}, D=(n+1)*m={D}, q={q}): inconsistent parameters"
+            ) from None
+        arrays = {
+            k: finite_or_fail(z, k, z.array(k)).astype(np.float64, copy=False)
+            for k in ("pi", "mu", "W", "sigma2")
+        }
+        summary = z.json("report") if "report" in z else {}
+        if not isinstance(summary, dict):
+            z.fail(f"expected a JSON object, got {type(summary).__name__}", "report")
+    pi, sigma2 = arrays["pi"], arrays["sigma2"]
+    if not np.all(sigma2 > 0):
+        raise PriorFileError(
+            f"{file}: sigma2 must be > 0, got {sigma2[~(sigma2 > 0)][:4].tolist()} (component noise)"
+        )
+    if np.any(pi < 0) or abs(float(pi.sum()) - 1.0) > PI_SUM_TOLERANCE:
+        raise PriorFileError(
+            f"{file}: pi must be >= 0 and sum to 1, got {pi[:8].tolist()} (sum {float(pi.sum()):.9g})"
+        )
+    params = MPPCAParams(*(torch.from_numpy(arrays[k]) for k in ("pi", "mu", "W", "sigma2")))
     if rig_names is not None:
         diff = name_differences(names, rig_names)
         if diff:

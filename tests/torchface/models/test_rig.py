@@ -82,14 +82,14 @@ def test_other_format_is_refused(tmp_path, tiny_rig: Rig) -> None:
 def test_truncated_file_is_refused(tmp_path, tiny_rig: Rig) -> None:
     path = save_rig(tiny_rig, tmp_path / "r.npz")
     path.write_bytes(path.read_bytes()[:100])
-    with pytest.raises(RigError, match="not a readable torchface rig file"):
+    with pytest.raises(RigError, match="r.npz: not a readable rig file"):
         load_rig(path)
 
 
 def test_inconsistent_shapes_in_file_are_refused(tmp_path, tiny_rig: Rig) -> None:
     path = save_rig(tiny_rig, tmp_path / "r.npz")
     _rewrite(path, deltas=np.zeros((3, 8, 3), np.float32))
-    with pytest.raises(RigError, match=r"deltas must be \(m=3, V=9, 3\), got \(3, 8, 3\)"):
+    with pytest.raises(RigError, match=r"r.npz: member .deltas.: expected shape \(3, 9, 3\), got \(3, 8, 3\)"):
         load_rig(path)
 
 
