@@ -40,7 +40,7 @@ def _prior(args: argparse.Namespace) -> None:
         f"{rep.fit_s:.1f} s)"
     )
     print(f"  train   ll/frame {rep.train['ll_per_frame']:.3f} nats ({rep.train['windows']} windows)")
-    if rep.heldout:
+    if rep.heldout and rep.heldout["windows"]:
         h = rep.heldout
         print(
             f"  held-out ll/frame {h['ll_per_frame']:.3f} nats, log p(x_t | history) "
@@ -62,6 +62,13 @@ def _prior_eval(args: argparse.Namespace) -> None:
     prior = load_prior(args.prior, rig_names)
     corpus = load_corpus(args.corpus, prior.names, prior.fps, args.missing)
     ev = evaluate(prior, corpus)
+    if not ev["windows"]:
+        from train.corpus import CorpusError
+
+        short = ", ".join(f"{t.path} ({t.frames} frames)" for t in corpus.takes)
+        raise CorpusError(
+            f"no take is longer than one window of n+1 = {prior.n + 1} frames at {prior.fps:g} fps: {short}"
+        )
     if args.json:
         print_json(ev)
         return
@@ -70,7 +77,8 @@ def _prior_eval(args: argparse.Namespace) -> None:
         f"  ll/frame {ev['ll_per_frame']:.3f} nats, log p(x_t | history) {ev['cond_ll_per_frame']:.3f} nats"
     )
     for name, d in ev["per_take"].items():
-        print(f"  {name}: {d['windows']} windows, ll/frame {d['ll_per_frame']}")
+        ll = "n/a (shorter than one window)" if d["ll_per_frame"] is None else f"{d['ll_per_frame']:.3f}"
+        print(f"  {name}: {d['windows']} windows, ll/frame {ll}")
 
 
 def _rig(args: argparse.Namespace) -> None:

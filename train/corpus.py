@@ -125,23 +125,39 @@ def window_stack(frames: np.ndarray, n: int) -> np.ndarray:
     return np.ascontiguousarray(w.reshape(T - n, (n + 1) * m))
 
 
-def resample(times: np.ndarray, values: np.ndarray, fps: float, max_gap_s: float = 0.5) -> list[np.ndarray]:
+MAX_SEGMENT_FRAMES = 100_000_000
+"""Frames one resampled segment may have (about 38 days at 30 fps): a guard against garbage times."""
+
+
+def resample(
+    times: np.ndarray, values: np.ndarray, fps: float, max_gap_s: float = 0.5, what: str = "take"
+) -> list[np.ndarray]:
     """Linear interpolation of ``values (T, m)`` at ``times (T,)`` onto a grid of step 1 / fps.
 
     Returns segments, split where consecutive rows are more than ``max_gap_s`` apart; each
-    segment's grid starts at its first row. Non-increasing timestamps are dropped.
+    segment's grid starts at its first row. A row whose time is not later than every row before
+    it is dropped (so one wild timestamp costs the rows it overtakes, never the axis's order).
+    what: the take's name in messages.
     """
     if fps <= 0:
         raise CorpusError(f"fps: expected > 0, got {fps}")
-    keep = np.concatenate([[True], np.diff(times) > 0])
+    if len(times) == 0:
+        raise CorpusError(f"{what}: no frames")
+    # keep[i]: later than the latest time kept before it (the running maximum of the earlier rows)
+    keep = np.concatenate([[True], times[1:] > np.maximum.accumulate(times)[:-1]])
     if not keep.all():
-        # a row whose time does not increase cannot be placed on the axis
-        log.warning("dropping %d row(s) with non-increasing time", int((~keep).sum()))
+        log.warning("%s: dropping %d row(s) with non-increasing time", what, int((~keep).sum()))
         times, values = times[keep], values[keep]
     cuts = np.nonzero(np.diff(times) > max_gap_s)[0] + 1
     out = []
     for t, v in zip(np.split(times, cuts), np.split(values, cuts)):
-        grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) * fps + 1e-9)) + 1) / fps
+        span = float((t[-1] - t[0]) * fps)
+        if not span <= MAX_SEGMENT_FRAMES:
+            raise CorpusError(
+                f"{what}: a segment spans {t[-1] - t[0]:.4g} s without a gap over {max_gap_s} s, "
+                f"more than {MAX_SEGMENT_FRAMES} frames at {fps:g} fps: the times are damaged"
+            )
+        grid = t[0] + np.arange(int(np.floor(span + 1e-9)) + 1) / fps
         out.append(np.stack([np.interp(grid, t, v[:, i]) for i in range(v.shape[1])], axis=1))
     return out
 
@@ -174,7 +190,7 @@ def load_take(
     if lacking:
         log.warning("%s: shape(s) %s absent from the take: filled with 0", file, lacking)
     mapped = take.weights @ from_arkit.T  # (T, m): x = a @ from_arkit^T
-    segments = resample(take.times, mapped, fps, max_gap_s)
+    segments = resample(take.times, mapped, fps, max_gap_s, what=file)
     return CorpusTake(
         name=Path(file).stem,
         path=file,

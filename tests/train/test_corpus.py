@@ -115,3 +115,34 @@ def test_real_takes_load() -> None:
     assert rates["jmtechart_myslate_3"] == 60.0 and rates["alex_rom_3"] == 30.0
     Y = corpus.windows(2)
     assert Y.shape[1] == 3 * 52 and float(Y.min()) >= 0 and float(Y.max()) <= 1
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".json", ".csv"])
+def test_damaged_takes_are_errors_naming_the_file(tmp_path, suffix) -> None:
+    from torchface.errors import TorchfaceError
+
+    p = write_weights(tmp_path / f"t{suffix}", None, smooth_take(40, 30.0, seed=2), ARKIT52, fps=30.0)
+    data = p.read_bytes()
+    for cut in (0, 7, len(data) // 3):
+        p.write_bytes(data[:cut])
+        if suffix == ".csv" and cut > 7:  # a cut CSV keeps its whole rows; the cut one is reported
+            take = load_take(p)
+            assert take.skipped and "truncated row" in take.skipped[-1].reason
+            continue
+        with pytest.raises(TorchfaceError, match=f"t{suffix}: ") as e:
+            load_take(p)
+        assert str(p) in str(e.value)
+
+
+@pytest.mark.parametrize("where", [0, 5, 9])
+def test_one_wild_timestamp_costs_rows_not_the_take(where) -> None:
+    times = np.arange(10) / 30.0
+    times[where] = 1e300
+    segs = resample(times, np.ones((10, 2)), 30.0)
+    assert sum(len(s) for s in segs) == where + 1  # the rows it overtakes are dropped
+    assert all(np.all(np.isfinite(s)) for s in segs)
+
+
+def test_damaged_time_axis_is_an_error_not_a_huge_grid() -> None:
+    with pytest.raises(CorpusError, match="x.npz: a segment spans .* the times are damaged"):
+        resample(np.arange(10) * 1e9, np.ones((10, 2)), 30.0, max_gap_s=1e12, what="x.npz")

@@ -250,3 +250,18 @@ def test_a_rerun_after_a_kill_leaves_no_temporaries_and_no_old_report(takes, tmp
     assert load_prior(tmp_path / "prior.npz", rig_names=ARKIT52).params.K == 2
     assert not (tmp_path / "r.json").exists() and not leftover.exists()
     assert not [p for p in os.listdir(tmp_path) if ".tmp" in p]
+
+
+def test_prior_eval_on_takes_shorter_than_a_window(takes, tmp_path, capsys) -> None:
+    from tests.torchface.priors.test_mppca import random_params
+    from torchface.priors.prior_file import Prior, save_prior
+
+    out = save_prior(tmp_path / "p.npz", Prior(random_params(2, 3 * 52, 2, seed=0), 2, ARKIT52, 30.0))
+    short = write_livelink_csv(tmp_path / "short.csv", None, smooth_take(2, 30.0, seed=9), ARKIT52)
+    assert main(["prior-eval", "--prior", str(out), "--corpus", str(short)]) == 2
+    err = capsys.readouterr().err
+    assert "no take is longer than one window of n+1 = 3 frames" in err and "short.csv (2 frames)" in err
+    assert "Traceback" not in err
+    # with one long take beside it, the short one is reported, not a crash
+    assert main(["prior-eval", "--prior", str(out), "--corpus", str(short), str(takes[2])]) == 0
+    assert "short: 0 windows, ll/frame n/a (shorter than one window)" in capsys.readouterr().out

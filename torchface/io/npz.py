@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import os
 import struct
+import tokenize
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -57,6 +58,7 @@ _DAMAGE = (
     zlib.error,
     UnicodeError,
     SyntaxError,
+    tokenize.TokenError,  # numpy tokenizes the header dict
     RecursionError,
     MemoryError,
 )
@@ -320,6 +322,10 @@ class NpzReader:
             arr = arr.astype(arr.dtype.newbyteorder("="))
         if arr.dtype.kind == "b" and count and int(arr.view(np.uint8).max()) > 1:
             self.fail("boolean array holds bytes other than 0 and 1: damaged", name)
+        if arr.dtype.kind == "U" and count:
+            codes = np.ascontiguousarray(arr).reshape(-1).view(np.uint32)
+            if codes.size and int(codes.max()) > 0x10FFFF:  # numpy would fail converting to str
+                self.fail("string holds characters outside Unicode: damaged", name)
         return arr
 
     def string(self, name: str, max_chars: int | None = None) -> str:

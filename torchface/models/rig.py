@@ -260,7 +260,7 @@ def _units_problem(extent: float) -> str | None:
         return None
     if extent > hi:
         for unit, scale in (("millimetres", 0.001), ("centimetres", 0.01)):
-            if lo * 10 <= extent * scale <= hi:
+            if 0.03 <= extent * scale <= 1.0:  # a face or a head with neck, once rescaled
                 return (
                     f"the neutral is {extent:.4g} units across, too big for a head in metres: "
                     f"looks like {unit}: scale by {scale} (torchface rigs are in metres)"

@@ -331,3 +331,121 @@ def test_eye_columns_default_to_the_gaze_shapes(tmp_path: Path) -> None:
     )  # fmt: skip
     with pytest.raises(ValueError, match="only"):
         write_livelink_csv(tmp_path / "u.csv", times, weights, extra={"Foo": np.zeros(8)})
+
+
+# ----------------------------------------------------------------------- damaged takes (reader side)
+def _csv(tmp_path: Path, T: int = 30) -> Path:
+    times, weights, extra = _random_take(T=T, seed=5)
+    return write_livelink_csv(tmp_path / "t.csv", times, weights, ARKIT52, extra=extra)
+
+
+@pytest.mark.parametrize(
+    ("cell", "reason"),
+    [
+        ("9" * (200 << 10), "line of .* characters, longer than"),
+        ("0.1\x00", "is not a number"),
+        ("9" * 400 + ":00:00:00.000", "is not HH:MM:SS:FF.fff"),
+    ],
+    ids=["field-over-128KiB", "nul", "400-digit-hour"],
+)
+def test_damaged_line_is_skipped_and_the_rest_read(tmp_path: Path, cell: str, reason: str) -> None:
+    p = _csv(tmp_path)
+    lines = p.read_text().split("\n")
+    cells = lines[5].split(",")
+    cells[0 if "HH" in reason else 7] = cell
+    lines[5] = ",".join(cells)
+    p.write_text("\n".join(lines))
+    take = read_livelink_csv(p)
+    assert len(take) == 29
+    assert [(s.line, s.file) for s in take.skipped] == [(6, str(p))]
+    assert __import__("re").search(reason, take.skipped[0].reason), take.skipped[0].reason
+    # line numbers after the damaged line still match the file's
+    assert take.times.shape == (29,)
+
+
+def test_damaged_header_is_an_error_naming_the_file(tmp_path: Path) -> None:
+    p = _csv(tmp_path)
+    text = p.read_text()
+    p.write_text("Timecode," + "x" * 70_000 + text)
+    with pytest.raises(WeightsFileError, match=r"t.csv: line 1 \(the header\)"):
+        read_livelink_csv(p)
+    p.write_bytes(b"\xff\xfe" + text.encode())
+    with pytest.raises(WeightsFileError, match="t.csv: cannot read"):
+        read_livelink_csv(p)
+
+
+@pytest.mark.parametrize("frac", [0.0, 0.2, 0.5, 0.9, 0.99])
+def test_truncated_npz_take(tmp_path: Path, frac: float) -> None:
+    times, weights, _ = _random_take(T=40)
+    p = write_weights(tmp_path / "w.npz", times, weights)
+    data = p.read_bytes()
+    p.write_bytes(data[: int(len(data) * frac)])
+    with pytest.raises(WeightsFileError, match="w.npz: "):
+        read_weights(p)
+
+
+@pytest.mark.parametrize(
+    ("member", "value", "match"),
+    [
+        ("weights", np.full((40, 52), np.nan), "frame 0 has a NaN or inf"),
+        ("weights", np.zeros((41, 52)), r"member 'weights': expected shape \(40, 52\)"),
+        ("fps", np.array(0.0), "fps must be a finite number > 0"),
+        ("fps", np.array("30"), "member 'fps': expected a integer or float array"),
+        ("names", np.arange(52), "member 'names': expected a string array"),
+        ("times", np.zeros((40, 2)), r"member 'times': expected 1 dimension"),
+    ],
+)
+def test_bad_npz_take_fields(tmp_path: Path, member: str, value: np.ndarray, match: str) -> None:
+    from bench.fuzz_targets.files import npy_of, replace_member
+
+    times, weights, _ = _random_take(T=40)
+    p = write_weights(tmp_path / "w.npz", times, weights)
+    p.write_bytes(replace_member(p.read_bytes(), member, npy_of(value)))
+    with pytest.raises(WeightsFileError, match=match) as e:
+        read_weights(p)
+    assert str(p) in str(e.value)
+
+
+def test_object_npz_take_is_not_unpickled(tmp_path: Path) -> None:
+    import pickle
+
+    from bench.fuzz_targets.files import npy_member, replace_member
+
+    times, weights, _ = _random_take(T=10)
+    p = write_weights(tmp_path / "w.npz", times, weights)
+    p.write_bytes(replace_member(p.read_bytes(), "names", npy_member((52,), "|O", pickle.dumps(ARKIT52))))
+    with pytest.raises(WeightsFileError, match="Python objects"):
+        read_weights(p)
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"extra": "DEEP"}, "nested too deeply"),
+        ({"fps": 0}, "fps must be a finite number > 0"),
+        ({"fps": "30"}, "fps must be a number"),
+        ({"names": "jawOpen"}, "names must be a list of strings"),
+        ({"weights": {"a": 1}}, "times and weights must be lists"),
+        ({"weights": [[0.1, 0.2], [0.3]]}, "bad field"),
+        ({"times": [], "weights": []}, "expected times|no frames"),
+    ],
+)
+def test_bad_json_take_fields(tmp_path: Path, change: dict, match: str) -> None:
+    times, weights, _ = _random_take(T=10)
+    p = write_weights(tmp_path / "w.json", times, weights[:, :2], names=["jawOpen", "eyeBlinkLeft"])
+    d = json.loads(p.read_text())
+    d.update(change)
+    text = json.dumps(d)
+    if change.get("extra") == "DEEP":
+        text = text.replace('"DEEP"', "[" * 100_000 + "]" * 100_000)
+    p.write_text(text.replace("NaN", "NaN"))
+    with pytest.raises(WeightsFileError, match=match) as e:
+        read_weights(p)
+    assert str(p) in str(e.value)
+
+
+def test_json_take_with_nan_is_refused(tmp_path: Path) -> None:
+    p = tmp_path / "w.json"
+    p.write_text('{"names": ["jawOpen"], "times": [0, 0.1], "weights": [[0.1], [NaN]], "fps": 10}')
+    with pytest.raises(WeightsFileError, match="w.json: frame 1 has a NaN or inf"):
+        read_weights(p)

@@ -89,7 +89,9 @@ def test_truncated_file_is_refused(tmp_path, tiny_rig: Rig) -> None:
 def test_inconsistent_shapes_in_file_are_refused(tmp_path, tiny_rig: Rig) -> None:
     path = save_rig(tiny_rig, tmp_path / "r.npz")
     _rewrite(path, deltas=np.zeros((3, 8, 3), np.float32))
-    with pytest.raises(RigError, match=r"r.npz: member .deltas.: expected shape \(3, 9, 3\), got \(3, 8, 3\)"):
+    with pytest.raises(
+        RigError, match=r"r.npz: member .deltas.: expected shape \(3, 9, 3\), got \(3, 8, 3\)"
+    ):
         load_rig(path)
 
 
@@ -129,3 +131,144 @@ def test_summary_fields(tiny_rig: Rig) -> None:
         assert key in s
     assert s["vertices"] == 9 and s["shapes"] == 3
     assert s["bbox_m"] == pytest.approx([0.1, 0.1, 0.0])
+
+
+# ------------------------------------------------------------------ damaged and hostile rig files
+def _saved(tmp_path, rig: Rig | None = None) -> bytes:
+    return save_rig(rig if rig is not None else make_tiny_rig(), tmp_path / "src.npz").read_bytes()
+
+
+def _member(arr) -> bytes:
+    from bench.fuzz_targets.files import npy_of
+
+    return npy_of(np.asarray(arr))
+
+
+def _with(tmp_path, data: bytes):
+    path = tmp_path / "bad.npz"
+    path.write_bytes(data)
+    return path
+
+
+def _refused(path, match: str) -> RigError:
+    with pytest.raises(RigError, match=match) as e:
+        load_rig(path)
+    assert str(path) in str(e.value), "the error names the file"
+    return e.value
+
+
+@pytest.mark.parametrize("frac", [0.0, 0.05, 0.3, 0.6, 0.9, 0.999])
+def test_truncated_rig_at_any_offset(tmp_path, frac) -> None:
+    data = _saved(tmp_path)
+    _refused(_with(tmp_path, data[: int(len(data) * frac)]), "bad.npz: ")
+
+
+def test_bad_crc_in_rig(tmp_path) -> None:
+    data = bytearray(_saved(tmp_path))
+    at = data.find(make_tiny_rig().deltas.numpy().tobytes()[:16])
+    data[at + 3] ^= 0x40
+    _refused(_with(tmp_path, bytes(data)), "member 'deltas': .*Bad CRC-32")
+
+
+def test_huge_texture_claim_is_refused_before_allocating(tmp_path) -> None:
+    """The issue's case: a small file whose texture header claims 20000 x 20000."""
+    from bench.fuzz_targets.files import forge_size, npy_member, replace_member
+
+    data = _saved(tmp_path)
+    stored = replace_member(data, "texture", npy_member((20000, 20000, 3), "|u1", b"\x80" * 192))
+    _refused(_with(tmp_path, stored), "member 'texture': shape \\(20000, 20000, 3\\)")
+    small = replace_member(data, "texture", npy_member((6000, 6000, 3), "|u1", b"\x80" * 192))
+    _refused(_with(tmp_path, small), "member 'texture': header claims shape \\(6000, 6000, 3\\)")
+    # deflated, with the ZIP sizes forged to match the claim: refused from the header alone
+    big = npy_member((10000, 10000, 3), "|u1", b"\x80" * 192)
+    forged = forge_size(replace_member(data, "texture", big, deflate=True), "texture", 300_000_128)
+    _refused(_with(tmp_path, forged), "member 'texture'")
+
+
+@pytest.mark.parametrize(
+    ("member", "value", "match"),
+    [
+        ("neutral", np.array(["a", "b"]), r"member 'neutral': expected a integer or float array"),
+        ("triangles", np.zeros((8, 3), np.float32), r"member 'triangles': expected a integer array"),
+        ("texture", np.zeros((8, 8, 3), np.float32), "member 'texture': expected a integer array"),
+        ("texture", np.zeros((8, 8, 3), np.uint16), "member 'texture': expected uint8 texels"),
+        ("deltas", np.zeros((3, 9), np.float32), r"member 'deltas': expected 3 dimension"),
+        ("region/mouth", np.zeros(9, np.uint8), r"member 'region/mouth': expected a bool array"),
+        ("version", np.array("1"), r"member 'version': expected a integer array, got <U1"),
+        ("version", np.array([1, 1]), r"member 'version': expected shape \(\), got \(2,\)"),
+        ("version", np.array(1.0), r"member 'version': expected a integer array"),
+        ("names", np.array("not json ["), r"member 'names': not valid JSON \(line 1"),
+        ("names", np.array('{"a": 1}'), r"member 'names': expected a JSON list, got dict"),
+        ("names", np.array("[1, 2, 3]"), r"member 'names': expected a JSON list of non-empty strings"),
+        ("names", np.array("[" * 5000 + "]" * 5000), "member 'names': JSON nested too deeply"),
+        ("names", np.array(["a", "b", "c"]), "member 'names': expected a JSON string"),
+        ("meta", np.array("[]"), "member 'meta': expected a JSON object, got list"),
+        ("meta", np.array('{"a": ' * 40 + "1" + "}" * 40), "member 'meta': JSON nested too deeply"),
+        ("landmarks", np.array('{"nose_tip": "4"}'), "member 'landmarks': landmark 'nose_tip' is '4'"),
+        ("landmarks", np.array('{"nose_tip": true}'), "member 'landmarks': landmark 'nose_tip' is True"),
+        ("landmarks", np.array('{"nose_tip": 99}'), "landmark 'nose_tip' index 99 outside"),
+        ("region_names", np.array('["mouth", "nope"]'), "lacks the field 'region/nope'"),
+        ("region_names", np.array("{"), "member 'region_names': not valid JSON"),
+        ("neutral", np.full((9, 3), np.nan, np.float32), "member 'neutral': 27 NaN or infinite"),
+        ("identity", np.full((2, 9, 3), np.inf, np.float32), "member 'identity': 54 NaN or infinite"),
+        ("deltas", np.full((3, 9, 3), 1e300), "deltas has 81 NaN or infinite"),  # inf once float32
+        ("triangles", np.array([[0, 1, 9]]), r"triangle indices must lie in \[0, 9\)"),
+        ("triangles", np.array([[0, -1, 2]]), r"triangle indices must lie in \[0, 9\)"),
+        ("triangles", np.zeros((0, 3), np.int64), "the rig has no triangles"),
+    ],
+)
+def test_bad_fields_are_refused_naming_them(tmp_path, member, value, match) -> None:
+    from bench.fuzz_targets.files import replace_member
+
+    _refused(_with(tmp_path, replace_member(_saved(tmp_path), member, _member(value))), match)
+
+
+@pytest.mark.parametrize("member", ["neutral", "deltas", "names", "format"])
+def test_object_arrays_are_never_unpickled(tmp_path, member) -> None:
+    import pickle
+
+    from bench.fuzz_targets.files import npy_member, replace_member
+
+    obj = npy_member((3,), "|O", pickle.dumps(["x", "y", "z"]))
+    _refused(_with(tmp_path, replace_member(_saved(tmp_path), member, obj)), "Python objects")
+
+
+@pytest.mark.parametrize(("scale", "unit"), [(1000.0, "millimetres: scale by 0.001"), (100.0, "centimetres")])
+def test_rig_in_other_units_is_refused_with_the_fix(tmp_path, scale, unit) -> None:
+    rig = make_tiny_rig()
+    big = dataclasses.replace(rig, neutral=rig.neutral * scale, deltas=rig.deltas * scale)
+    path = save_rig(big, tmp_path / "mm.npz")
+    err = _refused(path, f"looks like {unit}")
+    assert "torchface rigs are in metres" in str(err)
+
+
+def test_degenerate_rig_is_refused(tmp_path) -> None:
+    rig = make_tiny_rig()
+    path = save_rig(dataclasses.replace(rig, neutral=rig.neutral * 1e-3), tmp_path / "dot.npz")
+    _refused(path, "only 0.0001 m across")
+
+
+def test_legitimate_variants_still_load(tmp_path) -> None:
+    """Deflated (np.savez_compressed), float64 arrays, int32 triangles, extra members."""
+    from bench.fuzz_targets.files import npz_bytes, npz_members
+
+    rig = make_tiny_rig()
+    members = npz_members(_saved(tmp_path, rig))
+    members["neutral"] = _member(rig.neutral.double().numpy())
+    members["triangles"] = _member(rig.triangles.int().numpy())
+    members["future_field"] = _member(np.zeros(3))
+    back = load_rig(_with(tmp_path, npz_bytes(members, deflate=True)))
+    torch.testing.assert_close(back.neutral, rig.neutral)
+    assert torch.equal(back.triangles, rig.triangles) and back.triangles.dtype == torch.int64
+    assert back.names == rig.names and back.landmarks == rig.landmarks
+
+
+def test_default_rig_file_loads(tmp_path) -> None:
+    """The real default rig, written and read back through the checked reader."""
+    from torchface.models.default_rig import default_rig
+
+    rig = default_rig()
+    back = load_rig(save_rig(rig, tmp_path / "default.npz"))
+    assert back.num_vertices == rig.num_vertices and back.names == rig.names
+    assert torch.equal(back.triangles, rig.triangles) and torch.equal(back.deltas, rig.deltas)
+    assert back.texture is not None and back.texture.shape == rig.texture.shape  # type: ignore[union-attr]
