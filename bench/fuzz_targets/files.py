@@ -461,6 +461,8 @@ def sane_rig(rig: Any) -> str | None:
     ext = float((rig.neutral.max(0).values - rig.neutral.min(0).values).max())
     if not 1e-3 <= ext <= 2.0:
         return f"rig {ext} m across accepted"
+    if float(rig.deltas.abs().max()) > ext:
+        return "shapes larger than the head accepted"
     if rig.texture is not None and rig.texture.dtype != torch.uint8:
         return "non-uint8 texture accepted"
     if any(m.dtype != torch.bool or m.shape != (V,) for m in rig.regions.values()):

@@ -15,7 +15,12 @@ A rig holds
 - optional ``identity``: (k, V, 3) identity basis (unit-variance modes) for calibration.
 
 On disk a rig is one ``.npz`` file (no pickles) with ``format = "torchface-rig"`` and an integer
-``version``; readers reject other formats and versions with an error naming the file.
+``version``; readers reject other formats and versions with an error naming the file. ``load_rig``
+trusts nothing in the file: sizes are checked from the arrays' headers against the file and
+``MAX_*`` before anything is read (``torchface.io.npz``), JSON fields are bounded
+(``torchface.io.safe_json``), and a rig with no triangles, NaN values or a size that is not a
+head's in metres (``HEAD_SIZE_M``; millimetre and centimetre rigs get the scale to apply) is
+refused.
 """
 
 from __future__ import annotations
@@ -352,12 +357,13 @@ def load_rig(path: str | os.PathLike[str], dtype: torch.dtype = torch.float32) -
         texture = torch.from_numpy(z.array("texture")) if "texture" in z else None
         identity = floats("identity") if "identity" in z else None
 
-    problem = _units_problem(float((neutral.max(dim=0).values - neutral.min(dim=0).values).max()))
+    extent = float((neutral.max(dim=0).values - neutral.min(dim=0).values).max())
+    problem = _units_problem(extent)
     if problem:
         raise RigError(f"{path}: {problem}")
     meta = dict(meta)
     meta["source_file"] = str(path)
-    return Rig(
+    rig = Rig(
         neutral=neutral,
         deltas=deltas,
         triangles=triangles,
@@ -369,6 +375,16 @@ def load_rig(path: str | os.PathLike[str], dtype: torch.dtype = torch.float32) -
         identity=identity,
         meta=meta,
     )
+    for name, t in (("deltas", deltas), ("identity", identity)):
+        # a shape that moves a vertex further than the head is wide is in other units than the
+        # neutral (or damaged); tracking with it gives nonsense, not an error
+        reach = float(t.abs().max()) if t is not None and t.numel() else 0.0
+        if reach > extent:
+            raise RigError(
+                f"{path}: member {name!r} moves a vertex by {reach:.4g}, more than the neutral's "
+                f"{extent:.4g} m extent: not in the neutral's units (metres)"
+            )
+    return rig
 
 
 def _json_field(z: NpzReader, name: str, kind: type) -> Any:

@@ -242,6 +242,13 @@ def test_rig_in_other_units_is_refused_with_the_fix(tmp_path, scale, unit) -> No
     assert "torchface rigs are in metres" in str(err)
 
 
+@pytest.mark.parametrize("field", ["deltas", "identity"])
+def test_shapes_in_other_units_than_the_neutral_are_refused(tmp_path, field) -> None:
+    rig = make_tiny_rig()
+    path = save_rig(dataclasses.replace(rig, **{field: getattr(rig, field) * 1000}), tmp_path / "u.npz")
+    _refused(path, f"member '{field}' moves a vertex by .* more than the neutral's 0.1 m extent")
+
+
 def test_degenerate_rig_is_refused(tmp_path) -> None:
     rig = make_tiny_rig()
     path = save_rig(dataclasses.replace(rig, neutral=rig.neutral * 1e-3), tmp_path / "dot.npz")
