@@ -17,11 +17,12 @@ take as CSV, NPZ and JSON. Mutations:
 Outcomes (``bench.fuzz_targets``): ``clean_error`` = a ``TorchfaceError`` naming the file;
 ``handled`` = accepted and the result passes ``sane_*``; ``failure`` = anything else, including a
 call whose Python/numpy allocations peak above ``MAX_ALLOC_BYTES`` (tracemalloc), so a run stays
-far below 2 GB. Failures are logged with the mutation that caused them.
+far below 2 GB. ``failures`` lists each failure's mutation and what happened (also logged).
 """
 
 from __future__ import annotations
 
+import atexit
 import functools
 import io
 import json
@@ -29,6 +30,7 @@ import logging
 import math
 import pickle
 import resource
+import shutil
 import struct
 import tempfile
 import tracemalloc
@@ -142,7 +144,10 @@ def _array(raw: bytes) -> np.ndarray:
 # ------------------------------------------------------------------------------ base files
 @functools.cache
 def _work() -> Path:
-    return Path(tempfile.mkdtemp(prefix="torchface-fuzz-files-"))
+    """This process's scratch folder (base files, the current input); removed at exit."""
+    path = Path(tempfile.mkdtemp(prefix="torchface-fuzz-files-"))
+    atexit.register(shutil.rmtree, path, True)
+    return path
 
 
 @functools.cache
@@ -514,8 +519,8 @@ def sane_take(take: Any) -> str | None:
 # ------------------------------------------------------------------------------ driver
 def classify(
     read: Callable[[Path], Any], path: Path, sane: Callable[[Any], str | None], desc: str, trace: bool = True
-) -> Outcome:
-    """Run ``read(path)`` and say which outcome it had (module docstring).
+) -> tuple[Outcome, str]:
+    """Run ``read(path)``: its outcome (module docstring) and, for a failure, what happened.
 
     trace: measure the call's peak allocation with tracemalloc (slows pure-Python readers ~10x,
     so the text readers skip it); the process's peak RSS is checked against ``MAX_RSS_BYTES``.
@@ -543,8 +548,8 @@ def classify(
         problem = f"process peak RSS {rss >> 20} MiB"
     if problem is not None:
         log.warning("fuzz failure (%s) on %s: %s", desc, path.name, problem)
-        return "failure"
-    return "clean_error" if isinstance(result, TorchfaceError) else "handled"
+        return "failure", f"{desc}: {problem}"
+    return ("clean_error" if isinstance(result, TorchfaceError) else "handled"), ""
 
 
 def _run(
@@ -556,10 +561,10 @@ def _run(
     read: Callable[[Path], Any],
     sane: Callable[[Any], str | None],
     trace: bool = True,
-) -> dict[str, int]:
+) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     data = base()
-    counts = {"clean_error": 0, "handled": 0, "failure": 0}
+    counts: dict[str, Any] = {"clean_error": 0, "handled": 0, "failure": 0, "failures": []}
     path = _work() / f"fuzz-{seed}{suffix}"
     threads = torch.get_num_threads()
     # one thread: on small arrays torch's thread pool costs more than the work (60 ms vs 0.02 ms
@@ -570,7 +575,10 @@ def _run(
             mutate = mutators[int(rng.integers(len(mutators)))]
             desc, mutated = mutate(data, rng)
             path.write_bytes(mutated)
-            counts[classify(read, path, sane, desc, trace)] += 1
+            outcome, what = classify(read, path, sane, desc, trace)
+            counts[outcome] += 1
+            if what:
+                counts["failures"].append(what)
     finally:
         torch.set_num_threads(threads)
         path.unlink(missing_ok=True)
@@ -595,24 +603,24 @@ def _read_take(path: Path) -> Any:
     return load_take(path, missing="zero")
 
 
-def fuzz_rig(n: int, seed: int) -> dict[str, int]:
+def fuzz_rig(n: int, seed: int) -> dict[str, Any]:
     """Mutated rig files through ``torchface.models.rig.load_rig``."""
     return _run(n, seed, base_rig, ".npz", [mutate_bytes, mutate_npz, mutate_npz], _read_rig, sane_rig)
 
 
-def fuzz_prior(n: int, seed: int) -> dict[str, int]:
+def fuzz_prior(n: int, seed: int) -> dict[str, Any]:
     """Mutated prior files through ``torchface.priors.prior_file.load_prior``."""
     return _run(n, seed, base_prior, ".npz", [mutate_bytes, mutate_npz, mutate_npz], _read_prior, sane_prior)
 
 
-def fuzz_corpus_csv(n: int, seed: int) -> dict[str, int]:
+def fuzz_corpus_csv(n: int, seed: int) -> dict[str, Any]:
     """Mutated Live Link Face CSV takes through ``train.corpus.load_take``."""
     return _run(
         n, seed, base_take_csv, ".csv", [mutate_bytes, mutate_csv, mutate_csv], _read_take, sane_take, False
     )
 
 
-def fuzz_corpus_npz(n: int, seed: int) -> dict[str, int]:
+def fuzz_corpus_npz(n: int, seed: int) -> dict[str, Any]:
     """Mutated NPZ takes through ``train.corpus.load_take``."""
     return _run(
         n,
@@ -625,7 +633,7 @@ def fuzz_corpus_npz(n: int, seed: int) -> dict[str, int]:
     )
 
 
-def fuzz_corpus_json(n: int, seed: int) -> dict[str, int]:
+def fuzz_corpus_json(n: int, seed: int) -> dict[str, Any]:
     """Mutated JSON takes through ``train.corpus.load_take``."""
     return _run(
         n,
@@ -639,16 +647,7 @@ def fuzz_corpus_json(n: int, seed: int) -> dict[str, int]:
     )
 
 
-def fuzz_corpus(n: int, seed: int) -> dict[str, int]:
-    """The three corpus formats, about n / 3 inputs each."""
-    parts = [
-        f(max(1, n // 3), seed + i)
-        for i, f in enumerate((fuzz_corpus_csv, fuzz_corpus_npz, fuzz_corpus_json))
-    ]
-    return {k: sum(p[k] for p in parts) for k in parts[0]}
-
-
-TARGETS: dict[str, Callable[[int, int], dict[str, int]]] = {
+TARGETS: dict[str, Callable[[int, int], dict[str, Any]]] = {
     "rig": fuzz_rig,
     "prior": fuzz_prior,
     "corpus_csv": fuzz_corpus_csv,

@@ -16,14 +16,19 @@ from torchface.errors import TorchfaceError
 @pytest.mark.parametrize("target", sorted(files.TARGETS))
 def test_short_fuzz_run_has_no_failure(target) -> None:
     counts = files.TARGETS[target](100, 11)
-    assert sum(counts.values()) == 100
-    assert counts["failure"] == 0, counts
+    assert counts["clean_error"] + counts["handled"] + counts["failure"] == 100
+    assert counts["failure"] == 0, counts["failures"][:5]
     assert counts["clean_error"] > 0, counts  # the mutations do reach the checks
 
 
-def test_corpus_target_covers_the_three_formats() -> None:
-    counts = files.fuzz_corpus(9, 3)
-    assert sum(counts.values()) == 9 and counts["failure"] == 0
+def test_targets_are_found_by_the_harness() -> None:
+    from bench.fuzz import targets
+
+    found = targets()
+    assert {"rig", "prior", "corpus_csv", "corpus_npz", "corpus_json"} <= set(found)
+    # the harness calls a target with n=1, one seed at a time
+    one = files.fuzz_corpus_npz(1, 5)
+    assert one["clean_error"] + one["handled"] == 1 and one["failures"] == []
 
 
 def test_classifier_counts_what_a_naive_reader_does_as_failures(tmp_path, monkeypatch) -> None:
@@ -43,14 +48,17 @@ def test_classifier_counts_what_a_naive_reader_does_as_failures(tmp_path, monkey
         raise TorchfaceError(f"{p}: something is wrong")
 
     ok = lambda r: None  # noqa: E731
-    assert files.classify(naive, path, ok, "object") == "failure"
-    assert files.classify(nameless, path, ok, "nameless") == "failure"
-    assert files.classify(named, path, ok, "named") == "clean_error"
-    assert files.classify(lambda p: 1, path, ok, "fine") == "handled"
-    assert files.classify(lambda p: 1, path, lambda r: "wrong", "silently wrong") == "failure"
+    assert files.classify(naive, path, ok, "object")[0] == "failure"
+    assert files.classify(nameless, path, ok, "nameless") == (
+        "failure",
+        "nameless: error does not name the file: something is wrong",
+    )
+    assert files.classify(named, path, ok, "named") == ("clean_error", "")
+    assert files.classify(lambda p: 1, path, ok, "fine") == ("handled", "")
+    assert files.classify(lambda p: 1, path, lambda r: "wrong", "silent") == ("failure", "silent: wrong")
     monkeypatch.setattr(files, "MAX_ALLOC_BYTES", 1 << 20)
     huge = lambda p: np.ones(4 << 20, dtype=np.uint8)  # noqa: E731
-    assert files.classify(huge, path, ok, "allocates") == "failure"
+    assert files.classify(huge, path, ok, "allocates") == ("failure", "allocates: allocated 4 MiB")
 
 
 def test_sanity_checks_catch_silently_wrong_results() -> None:
