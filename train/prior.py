@@ -273,6 +273,9 @@ def run(cfg: PriorConfig, progress: Callable[[int, int], None] | None = None) ->
                     dt = time.perf_counter() - t0
                     pr = Prior(params, ns, names, cfg.fps)
                     ev = evaluate(pr, held)
+                    if not ev["windows"]:  # held-out takes shorter than n + 1 frames: no score
+                        log.info("search: K=%d q=%d n=%d has no held-out window; skipped", Ks, qs, ns)
+                        continue
                     row = {
                         "K": Ks,
                         "q": qs,
@@ -286,7 +289,10 @@ def run(cfg: PriorConfig, progress: Callable[[int, int], None] | None = None) ->
                     log.info("search %s", row)
                     search_rows.append(row)
             if not search_rows:
-                raise ConfigError("config key 'search': no grid point fits the data")
+                raise ConfigError(
+                    "config key 'search': no grid point fits the data "
+                    "(or every held-out take is shorter than n + 1 frames)"
+                )
             best = max(search_rows, key=lambda r: r["heldout_cond_ll_per_frame"])
             K, q, n = best["K"], best["q"], best["n"]
             log.info("search: best K=%d q=%d n=%d", K, q, n)

@@ -265,3 +265,11 @@ def test_prior_eval_on_takes_shorter_than_a_window(takes, tmp_path, capsys) -> N
     # with one long take beside it, the short one is reported, not a crash
     assert main(["prior-eval", "--prior", str(out), "--corpus", str(short), str(takes[2])]) == 0
     assert "short: 0 windows, ll/frame n/a (shorter than one window)" in capsys.readouterr().out
+
+
+def test_search_skips_window_sizes_the_held_out_take_is_too_short_for(takes, tmp_path) -> None:
+    short = write_livelink_csv(tmp_path / "short.csv", None, smooth_take(3, 30.0, seed=4), ARKIT52)
+    cfg = small_cfg([takes[0], short], tmp_path, max_iter=3)
+    cfg.search = SearchConfig(enabled=True, K=[1], q=[1], n=[0, 3])
+    rep = run(cfg)
+    assert [r["n"] for r in rep.search] == [0] and rep.n == 0  # n=3: no window of 4 frames in 3
