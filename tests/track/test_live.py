@@ -418,3 +418,26 @@ def test_a_bad_stream_option_fails_before_anything_opens(tmp_path: Path, kw: dic
 
     with pytest.raises(TorchfaceError, match=what):
         run(LiveConfig(source=str(tmp_path / "no-such-source"), rig=str(tmp_path / "no-rig.npz"), **kw))
+
+
+def test_kinect_without_a_device_is_one_message_and_writes_nothing(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 20: no Kinect on the bus: one clear line (not libfreenect's, run together), and no
+    --out or --record folder left behind with header-only files."""
+    from torchface.sensors.devices import DeviceError, list_devices
+    from track.cli import main
+
+    try:
+        if any(d.part == "camera" for d in list_devices()):
+            pytest.skip("a Kinect is plugged in")
+    except DeviceError as e:
+        pytest.skip(str(e))
+    out, rec = tmp_path / "out", tmp_path / "rec"
+    code = main(["live", "--source", "kinect", "--rig", "default", "--out", str(out), "--record", str(rec)])
+    captured = capfd.readouterr()  # the file descriptors: a child's or libfreenect's prints too
+    assert code == 2
+    lines = [ln for ln in (captured.out + captured.err).splitlines() if ln.strip()]
+    assert len(lines) == 1, lines
+    assert "Kinect 0: no Kinect v1 camera on the USB bus" in lines[0] and "`torchface devices`" in lines[0]
+    assert not out.exists() and not rec.exists()

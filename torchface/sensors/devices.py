@@ -252,3 +252,33 @@ def set_led(mode: str, backend: Any = None, index: int = 0) -> ControlRequest:
     req = led_request(mode)
     _send(req, backend, index)
     return req
+
+
+def check_camera(index: int = 0, backend: Any = None, usb_root: str | os.PathLike[str] = USB_ROOT) -> None:
+    """Raise ``DeviceError`` saying what to do when Kinect camera ``index`` cannot be opened:
+    none on the bus, fewer than ``index + 1``, or this user may not open its device node.
+
+    Checked from the bus (pyusb) before libfreenect is started, so that the user gets one
+    message instead of libfreenect's. Returns quietly when it cannot tell (no pyusb, no USB
+    backend, no device nodes): libfreenect has the last word then.
+    """
+    try:
+        found = list_devices(backend, usb_root)
+    except (MissingExtraError, DeviceError):
+        return
+    cams = [d for d in found if d.part == "camera" and d.supported]
+    if not cams:
+        others = sorted({f"{d.model} {d.part}" for d in found})
+        seen = f" (there is: {', '.join(others)})" if others else ""
+        raise DeviceError(
+            f"Kinect {index}: no Kinect v1 camera on the USB bus{seen}. Is it plugged in, and powered by "
+            "its own mains adapter (USB alone does not run it)? `torchface devices` lists what is there"
+        )
+    if not 0 <= index < len(cams):
+        raise DeviceError(f"Kinect {index}: only {len(cams)} Kinect camera(s) on the USB bus (from 0)")
+    cam = cams[index]
+    if cam.accessible is False:
+        raise DeviceError(
+            f"Kinect {index} ({cam.model} camera, {cam.node}, group {cam.group}): this user may not open it. "
+            "`torchface devices` prints the udev rule that grants access"
+        )

@@ -33,15 +33,29 @@ when both counters agree (the first colour frame is always missed: it plays befo
 stream starts). Counter gaps (frames libfreenect replaced before we read them) are counted in
 ``info()["counter_gaps"]``.
 
-Stopping: after ``max_frames``; in a fakenect replay after the recording's last frame (Debian's
-fakenect does not loop: one more read would block forever) -- or, as fakenect sometimes never
-delivers the last frame or two, at a stall within two frames of the end (logged); and with a
-``SourceError`` when no frame arrives within ``timeout_s`` (``start_timeout_s`` for the first
+Stopping: after ``max_frames``; in a fakenect replay after the recording's last frame; and with
+a ``SourceError`` when no frame arrives within ``timeout_s`` (``start_timeout_s`` for the first
 one) -- a stalled stream or a pulled cable -- or libfreenect reports an error. The sync calls
 block inside C (releasing the GIL), so they run in a daemon thread that hands the newest frame
 over (``dropped_in_reader`` counts the replaced ones) and the iterator waits with the timeout.
-A child reader (``KinectProcessSource``) that fakenect aborts within two frames of the end of
-its recording (it sometimes does) ends the replay too, with a warning.
+
+The end of a fakenect replay: Debian's fakenect (0.5.3) does not loop. At the end of INDEX.txt
+its ``freenect_process_events`` returns -1, and libfreenect_sync's runloop thread then stops the
+streams and frees the device's state -- its frame buffers and the mutexes and condition variables
+that a ``sync_get_depth``/``sync_get_video`` caller may be waiting on at that moment (and the
+next call finds no device, sets up a new one and waits forever). A reader in the sync API then
+touches freed memory: the replay lost its last frame or two (the wait never woke), the child
+died by SIGSEGV, or glibc aborted it (``free(): corrupted unsorted chunks``), more often the
+busier the machine. So fakenect never reaches the end here: it replays a view of the recording
+(``replay_view``: a temporary folder of links to the recording's files, whose INDEX.txt has one
+more line, far in the future), sleeps on that line while the last real frame is read, and the
+process exits with it still asleep.
+
+Without a device: ``start()`` (the first frame, before anything is written) fails with one
+message. For a device (not a replay) the USB bus is checked first
+(``torchface.sensors.devices.check_camera``: none plugged in, fewer than ``index + 1``, no
+permission), so libfreenect's own lines are only seen when it fails on a device that is there;
+``KinectProcessSource`` captures the child's output and puts those lines in its error message.
 """
 
 from __future__ import annotations
@@ -50,10 +64,13 @@ import contextlib
 import json
 import logging
 import os
+import re
 import select
+import shutil
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections import deque
@@ -86,9 +103,69 @@ def import_freenect() -> Any:
     return freenect
 
 
+# the recording a replay was started for, once FAKENECT_PATH names its view (``replay_view``)
+_RECORDING_ENV = "TORCHFACE_FAKENECT_RECORDING"
+
+
 def _fakenect_dir() -> Path | None:
-    p = os.environ.get("FAKENECT_PATH")
+    p = os.environ.get(_RECORDING_ENV) or os.environ.get("FAKENECT_PATH")
     return Path(p) if p else None
+
+
+_VIEW_PREFIX = "torchface-fakenect-"
+_INDEX_LINE = re.compile(r"^([dra])-(\d+(?:\.\d*)?)-(\d+)\.(pgm|ppm|dump)$")
+# how far past the recording's last line the view's extra line is (fakenect sleeps until then;
+# its sleep takes whole seconds as an int): 115 days
+_PARK_S = 1e7
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _sweep_views(tmp: Path) -> None:
+    """Remove the views of processes that are gone (a reader killed before it cleaned up)."""
+    for d in tmp.glob(f"{_VIEW_PREFIX}*"):
+        pid = d.name[len(_VIEW_PREFIX) :].partition("-")[0]
+        if pid.isdigit() and not _pid_alive(int(pid)):
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def replay_view(recording: str | os.PathLike[str], tmp: str | os.PathLike[str] | None = None) -> Path:
+    """A folder for ``FAKENECT_PATH`` that replays ``recording`` to its end without fakenect
+    reaching the end of its index (module docstring): links to the recording's files, and an
+    INDEX.txt of the recording's lines plus one accelerometer line ``_PARK_S`` later.
+
+    Lines our reader skips (no fakenect name, a missing file: ``FakenectSource``) are left out:
+    fakenect would exit(1) on a missing file, and take a blank line for the end. Made under
+    ``tmp`` (default: the system's temporary folder), named by this process's id; whoever
+    made it removes it once the replaying process has exited (``KinectProcessSource.close``),
+    and views of dead processes are swept when the next one is made.
+    """
+    rec = Path(recording).resolve()
+    root = Path(tmp) if tmp is not None else Path(tempfile.gettempdir())
+    _sweep_views(root)
+    view = Path(tempfile.mkdtemp(prefix=f"{_VIEW_PREFIX}{os.getpid()}-", dir=root))
+    lines, last_t = [], 0.0
+    for raw in (rec / "INDEX.txt").read_text(errors="replace").splitlines():
+        name = raw.strip()
+        m = _INDEX_LINE.match(name)
+        if not m or not (rec / name).is_file():
+            continue
+        (view / name).symlink_to(rec / name)
+        lines.append(name)
+        last_t = max(last_t, float(m.group(2)))
+    park = f"a-{last_t + _PARK_S:f}-0.dump"
+    (view / park).write_bytes(bytes(12))  # a freenect_raw_tilt_state of zeros, never delivered
+    lines.append(park)
+    (view / "INDEX.txt").write_text("\n".join(lines) + "\n")
+    return view
 
 
 class KinectSource:
@@ -160,7 +237,44 @@ class KinectSource:
         self._thread: threading.Thread | None = None
         self.frames_delivered = 0
         self.counter_gaps = 0
+        self.fakenect_view: Path | None = None
         self._closed = False
+
+    def start(self) -> None:
+        """Start reading, and wait for the first frame (``start_timeout_s``).
+
+        A source that cannot deliver fails here with one ``SourceError`` (for a device: the USB
+        bus is checked first, ``devices.check_camera``), before its consumer has written anything.
+        Iterating starts it if this was not called.
+        """
+        if self._closed:
+            raise SourceError(f"Kinect {self.device_index}: source is closed")
+        if self._thread is not None:
+            return
+        if self.fakenect is None:
+            from torchface.sensors.devices import DeviceError, check_camera
+
+            try:
+                check_camera(self.device_index)
+            except DeviceError as e:
+                raise SourceError(str(e)) from None
+        else:
+            # before the first sync call: fakenect reads FAKENECT_PATH when it opens its index
+            self.fakenect_view = replay_view(self.fakenect)
+            os.environ[_RECORDING_ENV] = str(self.fakenect)
+            os.environ["FAKENECT_PATH"] = str(self.fakenect_view)
+        self._thread = threading.Thread(target=self._read_loop, name="kinect-reader", daemon=True)
+        self._thread.start()
+        got = self._get(self.start_timeout_s)
+        if got is None:
+            raise SourceError(
+                f"Kinect {self.device_index}: no frame within {self.start_timeout_s:g} s of starting "
+                "(the stream did not start)"
+            )
+        if got[0] == "error":
+            raise SourceError(str(got[1]))
+        with self._cond:  # back in front, for the iterator (the newest-wins rule still applies)
+            self._items.appendleft(got)
 
     # -- the reader thread
     def _get_depth(self) -> tuple[np.ndarray, int, float]:
@@ -235,9 +349,7 @@ class KinectSource:
     def __iter__(self) -> Iterator[Frame]:
         if self._closed:
             raise SourceError(f"Kinect {self.device_index}: source is closed")
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._read_loop, name="kinect-reader", daemon=True)
-            self._thread.start()
+        self.start()
         while self.max_frames is None or self.frames_delivered < self.max_frames:
             wait = self.start_timeout_s if self.frames_delivered == 0 else self.timeout_s
             got = self._get(wait)
@@ -269,8 +381,8 @@ class KinectSource:
             yield self._frame(*payload)
 
     def _near_replay_end(self) -> bool:
-        # Debian's fakenect sometimes never delivers a replay's last frame or two (its reader runs
-        # ahead and stops at the end of INDEX.txt): a stall within 2 frames of the end is the end
+        # a guard, not the normal end (fakenect never reaches the end of its index here: module
+        # docstring): a stall within 2 frames of the recording's end is its end
         return (
             self.fakenect is not None
             and self._last_counter is not None
@@ -313,6 +425,7 @@ class KinectSource:
             "format": "kinect",
             "device_index": self.device_index,
             "fakenect": str(self.fakenect) if self.fakenect is not None else None,
+            "fakenect_view": str(self.fakenect_view) if self.fakenect_view is not None else None,
             "depth_mode": mode,
             "frames": None,
             "frames_delivered": self.frames_delivered,
@@ -343,8 +456,8 @@ class KinectSource:
         if th is None:
             return
         if self.fakenect is not None:
-            # Debian's fakenect: sync_stop() waits for a frame that never comes after the end
-            log.debug("fakenect replay: freenect.sync_stop() skipped (it blocks after the last frame)")
+            # sync_stop() joins the runloop thread, which sleeps on the view's last line
+            log.debug("fakenect replay: freenect.sync_stop() skipped (fakenect sleeps past the end)")
             return
         stopper = threading.Thread(target=self._fn.sync_stop, name="kinect-stop", daemon=True)
         stopper.start()
@@ -372,8 +485,35 @@ def _send(out: IO[bytes], kind: bytes, meta: dict[str, Any], *arrays: np.ndarray
     out.flush()
 
 
+def _line_buffered_stdout() -> None:
+    # libfreenect and fakenect printf() to C's stdout, fully buffered on a pipe: line by line
+    # instead, so each line reaches the parent as it is printed, not at exit (never, at _exit)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        libc.setvbuf(ctypes.c_void_p.in_dll(libc, "stdout"), None, 1, 0)  # 1 = _IOLBF
+    except (OSError, AttributeError, ValueError):
+        pass
+
+
+def _flush_c_stdio() -> None:
+    with contextlib.suppress(OSError, AttributeError):
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+
+
+LOG_PREFIX = "kinect reader: "
+
+
 def serve(argv: list[str] | None = None) -> int:
-    """Child side: run ``KinectSource`` and write its frames to the original stdout."""
+    """Child side: run ``KinectSource`` and write its frames to the original stdout.
+
+    The first message (``I``, the source's info) is sent once the first frame has arrived, so
+    the parent's constructor returns an open source or raises. The child's stderr (and its fd 1,
+    where libfreenect prints) carry log lines prefixed ``LOG_PREFIX`` and libfreenect's own.
+    """
     import argparse
 
     p = argparse.ArgumentParser(prog="python -m torchface.sensors.kinect")
@@ -386,31 +526,66 @@ def serve(argv: list[str] | None = None) -> int:
     # the protocol owns the original stdout; libfreenect/fakenect print to fd 1, so fd 1 -> stderr
     out = os.fdopen(os.dup(1), "wb", buffering=1 << 20)
     os.dup2(2, 1)
-    logging.basicConfig(level=logging.WARNING, format="kinect reader: %(levelname)s %(message)s")
+    _line_buffered_stdout()
+    logging.basicConfig(level=logging.WARNING, format=f"{LOG_PREFIX}%(levelname)s %(message)s")
     code = 0
     try:
         src = KinectSource(args.index, args.depth, args.timeout, args.start_timeout, args.max_frames)
+        src.start()
         _send(out, b"I", src.info())
         for f in src:
             meta = {"timestamp": f.timestamp, "index": f.index, **f.extra}
             _send(out, b"F", meta, f.color, f.depth.astype(np.float32))
         _send(out, b"Z", src.info())
     except (TorchfaceError, MissingExtraError) as e:
-        _send(out, b"E", {"message": str(e)})
+        with contextlib.suppress(BrokenPipeError, OSError):
+            _send(out, b"E", {"message": str(e)})
         code = 3
     except BrokenPipeError:
         code = 0  # the reading process went away
     with contextlib.suppress(BrokenPipeError, OSError):
         out.flush()
-    # never sync_stop/exit normally: after a fakenect recording's end libfreenect blocks forever
+    with contextlib.suppress(OSError, ValueError):
+        sys.stdout.flush()
+        sys.stderr.flush()
+    _flush_c_stdio()
+    # never sync_stop/exit normally: libfreenect's runloop thread is asleep in fakenect (or
+    # reading a device); _exit ends the process without waiting for it
     os._exit(code)
+
+
+# libfreenect prints sentences without line ends ("...not disabled.Failed to open motor ..."):
+# a new one starts after . ! ? or ] directly followed by a capital
+_SENTENCE = re.compile(r"(?<=[.!?\]])(?=[A-Z])")
+
+
+def summarize_library_output(lines: list[str], limit: int = 400) -> str:
+    """libfreenect's printed lines as one line: sentences split apart, repeats dropped.
+
+    >>> summarize_library_output(["Failed to open camera.Failed to open motor.", "Failed to open camera."])
+    'Failed to open camera.; Failed to open motor.'
+    """
+    seen: list[str] = []
+    for line in lines:
+        for part in _SENTENCE.split(line):
+            part = part.strip()
+            if part and part not in seen:
+                seen.append(part)
+    text = "; ".join(seen)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class KinectProcessSource:
     """``KinectSource`` run in a child process with extra environment ``env``; frames over a pipe.
 
     env: variables for the child (e.g. ``fakenect_env(dir)``); the rest as ``KinectSource``.
-    A child that dies or reports an error ends iteration with a ``SourceError``.
+    The constructor returns once the first frame has arrived, or raises ``SourceError`` (no
+    device, no permission, libfreenect failed: one message, with what libfreenect printed). A
+    child that dies or reports an error ends iteration with a ``SourceError``.
+
+    The child's log lines are logged here at their level; libfreenect's printed lines at debug
+    level, and kept for error messages. After ``close()``: ``exit_code`` (the child's) and
+    ``stderr_text`` (everything it printed).
     """
 
     def __init__(
@@ -429,26 +604,69 @@ class KinectProcessSource:
         self.skipped: list[Skipped] = []
         self.timeout_s = timeout_s + 5.0  # the child enforces the stall timeout; this is a backstop
         self._start_timeout = start_timeout_s + 60.0  # includes the child's interpreter start
-        self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, env={**os.environ, **(env or {})})
-        assert self._proc.stdout is not None
+        self.exit_code: int | None = None
+        self._stderr: list[str] = []
+        self._library_lines: list[str] = []
+        self._finished = False
+        self._view: str | None = None
+        self._proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, **(env or {})}
+        )
+        assert self._proc.stdout is not None and self._proc.stderr is not None
         self._fd = self._proc.stdout.fileno()
+        self._stderr_thread = threading.Thread(
+            target=self._read_stderr, args=(self._proc.stderr,), name="kinect-reader-stderr", daemon=True
+        )
+        self._stderr_thread.start()
         self._closed = False
         self.frames_delivered = 0
         try:
             kind, meta, _ = self._recv(self._start_timeout)
-        except BaseException:  # a hung or broken child: never leave it running
+        except SourceError as e:  # a hung or broken child: never leave it running
+            self.close()
+            raise SourceError(self._with_library_output(str(e))) from None
+        except BaseException:
             self.close()
             raise
         if kind == b"E":
             self.close()
-            raise SourceError(str(meta["message"]))
+            raise SourceError(self._with_library_output(str(meta["message"])))
         if kind != b"I":
             self.close()
             raise SourceError(f"Kinect reader process: expected its info first, got {kind!r}")
         self._info: dict[str, Any] = meta
+        self._view = meta.get("fakenect_view")
         self.intrinsics = Intrinsics.from_dict(meta["intrinsics"])
         self.fps = float(meta["fps"])
 
+    # -- the child's stderr
+    def _read_stderr(self, stream: IO[bytes]) -> None:
+        levels = logging.getLevelNamesMapping()
+        for raw in stream:
+            line = raw.decode(errors="replace").rstrip("\n")
+            self._stderr.append(line)
+            if line.startswith(LOG_PREFIX):
+                level, _, message = line[len(LOG_PREFIX) :].partition(" ")
+                log.log(
+                    levels.get(level, logging.WARNING), "kinect reader (pid %d): %s", self._proc.pid, message
+                )
+            elif line.strip():
+                self._library_lines.append(line)
+                log.debug("libfreenect (pid %d): %s", self._proc.pid, line)
+
+    def _with_library_output(self, message: str) -> str:
+        # the child exits right after its error; its last lines come with the end of its stderr
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self._proc.wait(timeout=5)
+        self._stderr_thread.join(timeout=2)
+        said = summarize_library_output(self._library_lines)
+        return f"{message} (libfreenect: {said})" if said else message
+
+    @property
+    def stderr_text(self) -> str:
+        return "\n".join(self._stderr)
+
+    # -- frames
     def _read_exact(self, n: int, timeout: float) -> bytes:
         buf = bytearray()
         deadline = time.monotonic() + timeout
@@ -483,35 +701,23 @@ class KinectProcessSource:
     def __iter__(self) -> Iterator[Frame]:
         K = self.intrinsics
         H, W = K.height, K.width
-        last_counter = self._info.get("last_counter")
-        seen = -1
         while not self._closed:
             wait = self._start_timeout if self.frames_delivered == 0 else self.timeout_s
             try:
                 kind, meta, body = self._recv(wait)
-            except SourceError:
-                rc = self._proc.poll()
-                if rc is not None and rc < 0 and last_counter is not None and seen >= last_counter - 2:
-                    # Debian's fakenect may abort at the end of its index: the replay is over
-                    log.warning(
-                        "fakenect replay reader died by signal %d at the recording's end (counter %d of %d)",
-                        -rc,
-                        seen,
-                        last_counter,
-                    )
-                    return
-                raise
+            except SourceError as e:
+                raise SourceError(self._with_library_output(str(e))) from None
             if kind == b"Z":
                 self._info = meta
+                self._finished = True
                 return
             if kind == b"E":
-                raise SourceError(str(meta["message"]))
+                raise SourceError(self._with_library_output(str(meta["message"])))
             if kind != b"F" or len(body) != H * W * 7:
                 raise SourceError(f"Kinect reader process: bad message {kind!r} of {len(body)} bytes")
             color = np.frombuffer(body, np.uint8, H * W * 3).reshape(H, W, 3)
             depth = np.frombuffer(body, np.float32, H * W, offset=H * W * 3).reshape(H, W)
             extra = {k: v for k, v in meta.items() if k not in ("timestamp", "index")}
-            seen = int(extra.get("counter", seen))
             self.frames_delivered += 1
             yield Frame(float(meta["timestamp"]), color, depth, K, int(meta["index"]), None, extra)
 
@@ -519,10 +725,15 @@ class KinectProcessSource:
         return {**self._info, "reader_pid": self._proc.pid}
 
     def close(self) -> None:
-        """Stop the child (terminate, then kill) and close the pipe."""
+        """Stop the child and close the pipes: a child that finished its stream exits by itself
+        (waited for up to 5 s), any other is terminated, then killed. Then ``exit_code`` is set
+        and a fakenect replay's view folder (``replay_view``) removed."""
         if self._closed:
             return
         self._closed = True
+        if self._finished:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self._proc.wait(timeout=5)
         if self._proc.poll() is None:
             self._proc.terminate()
             try:
@@ -530,8 +741,13 @@ class KinectProcessSource:
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait(timeout=3)
-        if self._proc.stdout is not None:
-            self._proc.stdout.close()
+        self.exit_code = self._proc.returncode
+        self._stderr_thread.join(timeout=2)
+        for stream in (self._proc.stdout, self._proc.stderr):
+            if stream is not None:
+                stream.close()
+        if self._view:  # only now: the child's fakenect opened its files until it died
+            shutil.rmtree(self._view, ignore_errors=True)
 
     def __enter__(self) -> KinectProcessSource:
         return self

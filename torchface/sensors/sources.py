@@ -141,19 +141,22 @@ def _generic_info(src: FrameSource) -> dict[str, Any]:
 def open_live_source(spec: str, timeout_s: float = 2.0) -> tuple[FrameSource, bool]:
     """(source, is_live) for the live commands (``torchface-track live``, ``capture``).
 
-    ``kinect`` / ``kinect:N``: the Kinect v1 (device N) through libfreenect; ``fakenect:DIR``: a
+    ``kinect`` / ``kinect:N``: the Kinect v1 (device N) through libfreenect (it has delivered its
+    first frame when this returns, or this raises ``SourceError``); ``fakenect:DIR``: a
     fakenect recording replayed through the real libfreenect fakenect library at its own rate
     (``torchface.sensors.kinect``), as the sensor would deliver it; anything else: a recording
     opened by ``open_source`` (not live: read as fast as it is consumed).
     """
     s = os.fspath(spec)
     if s == "kinect" or s.startswith("kinect:"):
-        from torchface.sensors.kinect import KinectSource
+        from torchface.sensors.kinect import KinectProcessSource
 
         n = s.partition(":")[2] or "0"
         if not n.isdigit():
             raise UnknownSourceError(f"{s!r}: expected kinect or kinect:N (device number)")
-        return KinectSource(int(n), timeout_s=timeout_s), True
+        # in a child process, as a replay is: libfreenect's printed lines become one error
+        # message, and the device has delivered a frame before this returns
+        return KinectProcessSource(index=int(n), timeout_s=timeout_s), True
     if s.startswith("fakenect:"):
         from torchface.sensors.kinect import fakenect_replay_source
 

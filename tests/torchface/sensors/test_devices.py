@@ -19,7 +19,15 @@ usb_backend = pytest.importorskip("usb.backend", reason="pyusb is not installed 
 import usb.core  # noqa: E402
 
 from torchface.sensors import devices  # noqa: E402
-from torchface.sensors.devices import DeviceError, list_devices, may_open, set_led, set_tilt, udev_rule  # noqa: E402
+from torchface.sensors.devices import (  # noqa: E402
+    DeviceError,
+    check_camera,
+    list_devices,
+    may_open,
+    set_led,
+    set_tilt,
+    udev_rule,
+)
 
 
 def _descriptor(vid: int, pid: int, bus: int, address: int) -> SimpleNamespace:
@@ -156,3 +164,40 @@ def test_devices_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["devices", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert isinstance(out["devices"], list) and out["actions"] == []
+
+
+def _nodes(root: Path, devs: list[tuple[int, int, int, int]], mode: int = 0o666) -> Path:
+    for _, _, bus, addr in devs:
+        node = root / f"{bus:03d}" / f"{addr:03d}"
+        node.parent.mkdir(parents=True, exist_ok=True)
+        node.touch()
+        node.chmod(mode)
+    return root
+
+
+@pytest.mark.parametrize(
+    ("devs", "index", "match"),
+    [
+        ([], 0, r"no Kinect v1 camera on the USB bus\. Is it plugged in"),
+        (KINECT[:2], 0, r"no Kinect v1 camera on the USB bus \(there is: Kinect v1 audio, Kinect v1 motor\)"),
+        (KINECT, 1, r"Kinect 1: only 1 Kinect camera"),
+    ],
+    ids=["nothing", "motor-only", "index"],
+)
+def test_check_camera_says_what_is_missing(tmp_path: Path, devs: list, index: int, match: str) -> None:
+    with pytest.raises(DeviceError, match=match):
+        check_camera(index, backend=RecordingBackend(devs), usb_root=_nodes(tmp_path, devs))
+
+
+def test_check_camera_passes_a_camera_and_names_a_locked_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = _nodes(tmp_path, KINECT)
+    check_camera(0, backend=RecordingBackend(KINECT), usb_root=root)
+    monkeypatch.setattr(
+        devices, "may_open", lambda node, uid=None, gids=None: False
+    )  # as a user without the rule
+    with pytest.raises(
+        DeviceError, match=r"Kinect 0 \(Kinect v1 camera, .*/001/006, .*may not open it.*udev rule"
+    ):
+        check_camera(0, backend=RecordingBackend(KINECT), usb_root=root)

@@ -22,7 +22,13 @@ from torchface.sensors.fakenect import FakenectSource, FakenectUnavailableError,
 if importlib.util.find_spec("freenect") is None:
     pytest.skip("the freenect binding is not installed (the 'kinect' extra)", allow_module_level=True)
 
-from torchface.sensors.kinect import KinectProcessSource, KinectSource, fakenect_replay_source  # noqa: E402
+from torchface.sensors.kinect import (  # noqa: E402
+    KinectProcessSource,
+    KinectSource,
+    fakenect_replay_source,
+    replay_view,
+    summarize_library_output,
+)
 
 K = Intrinsics(640, 480, 530.0, 528.0, 320.5, 241.0)  # not the default: the sidecar must be used
 
@@ -118,12 +124,9 @@ def test_stalled_stream_is_a_source_error(tmp_path: Path) -> None:
         lines.append(line)
     index.write_text("\n".join(lines) + "\n")
     _env(rec)
-    src = fakenect_replay_source(rec, timeout_s=1.0, start_timeout_s=1.0)
-    try:
-        with pytest.raises(SourceError, match="no frame within 1 s"):
-            list(src)
-    finally:
-        src.close()
+    # the first frame is awaited when the source is opened: a stream that never starts fails there
+    with pytest.raises(SourceError, match="no frame within 1 s of starting"):
+        fakenect_replay_source(rec, timeout_s=1.0, start_timeout_s=1.0)
 
 
 def test_dying_reader_process_is_a_source_error(tmp_path: Path) -> None:
@@ -146,8 +149,9 @@ def test_registered_depth_refused_under_fakenect(tmp_path: Path, monkeypatch: py
         KinectSource(depth="mm")
 
 
-def test_no_device_is_a_source_error(monkeypatch: pytest.MonkeyPatch) -> None:
-    # the real libfreenect with no Kinect on the bus (CI): a clear error, no hang
+def test_no_device_is_one_clear_source_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the real libfreenect with no Kinect on the bus (CI): the bus is checked before libfreenect
+    # starts, so the error says what to do and libfreenect prints nothing
     from torchface.sensors.devices import DeviceError, list_devices
 
     try:
@@ -158,5 +162,68 @@ def test_no_device_is_a_source_error(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("FAKENECT_PATH", raising=False)
     with KinectSource(timeout_s=1.0, start_timeout_s=5.0) as src:
         assert src.info()["depth_mode"].startswith("registered")
-        with pytest.raises(SourceError, match="no depth frame|no frame within"):
+        with pytest.raises(
+            SourceError, match=r"^Kinect 0: no Kinect v1 camera on the USB bus\. Is it plugged in"
+        ):
             next(iter(src))
+    with pytest.raises(SourceError, match=r"^Kinect 2: no Kinect v1 camera") as e:
+        KinectProcessSource(index=2, timeout_s=1.0, start_timeout_s=5.0)
+    assert "libfreenect" not in str(e.value) and "\n" not in str(e.value)
+
+
+# -- the end of a replay (the module docstring of torchface.sensors.kinect)
+
+
+def test_replay_view_parks_fakenect_past_the_end(tmp_path: Path) -> None:
+    rec = _write(tmp_path / "rec", 3)
+    (rec / "INDEX.txt").write_text((rec / "INDEX.txt").read_text() + "\nr-9.000000-9.ppm\nnot a frame\n")
+    view = replay_view(rec, tmp=tmp_path)
+    lines = (view / "INDEX.txt").read_text().splitlines()
+    original = [ln for ln in (rec / "INDEX.txt").read_text().splitlines() if ln.startswith(("d-", "r-"))]
+    assert lines[:-1] == original[:-1]  # the blank line, the missing file and the bad name left out
+    for name in lines[:-1]:
+        assert (view / name).resolve() == (rec / name).resolve()
+    last_t = max(float(n.split("-")[1]) for n in lines[:-1])
+    kind, t, _ = lines[-1].split("-")
+    assert kind == "a" and float(t) - last_t > 1e6 and (view / lines[-1]).stat().st_size == 12
+
+
+@pytest.mark.parametrize("run", range(4))
+def test_replay_ends_cleanly_with_its_last_frame(tmp_path: Path, run: int) -> None:
+    """Issue 19 item 11: the reader child aborted (``free(): corrupted unsorted chunks``) or died
+    by SIGSEGV at the end of a replay, and lost the last frame or two. glibc's malloc here fills
+    freed memory with a pattern and checks the heap, so that any use of libfreenect_sync's freed
+    device state fails loudly (before the fix: 3 of 10 replays died, half lost the last frame)."""
+    rec = _write(tmp_path / "rec", 4)
+    env = {**_env(rec), "MALLOC_PERTURB_": "165", "MALLOC_CHECK_": "3"}
+    with KinectProcessSource(env=env, timeout_s=2.0) as src:
+        counters = [f.extra["counter"] for f in src]
+        view = Path(src.info()["fakenect_view"])
+        assert view.is_dir()
+    assert counters[-1] == 3, counters  # the recording's last frame, every time
+    assert src.exit_code == 0, src.stderr_text
+    for bad in ("free()", "corrupted", "Aborted", "Segmentation", "No more lines", "never came"):
+        assert bad not in src.stderr_text, src.stderr_text
+    assert not view.exists()  # removed once the child was gone
+
+
+def test_what_libfreenect_prints_ends_up_in_the_error(tmp_path: Path) -> None:
+    rec = _write(tmp_path / "rec", 3)
+    first_depth = next(ln for ln in (rec / "INDEX.txt").read_text().splitlines() if ln.startswith("d-"))
+    (rec / first_depth).write_bytes(b"P5 640 480 65535 but no line end")  # fakenect: exit(1)
+    with pytest.raises(SourceError) as e:
+        fakenect_replay_source(rec, timeout_s=2.0, start_timeout_s=5.0)
+    message = str(e.value)
+    assert "\n" not in message
+    assert "exit code 1" in message and "(libfreenect: Error: PGM/PPM has incorrect formatting" in message
+
+
+def test_library_lines_are_split_into_sentences() -> None:
+    run_together = (
+        "Failed to open camera subdevice or it is not disabled."
+        "Failed to open motor subddevice or it is not disabled."
+    )
+    assert summarize_library_output([run_together, "Error: Invalid index [0]"]) == (
+        "Failed to open camera subdevice or it is not disabled.; "
+        "Failed to open motor subddevice or it is not disabled.; Error: Invalid index [0]"
+    )
