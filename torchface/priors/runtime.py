@@ -27,16 +27,25 @@ and majorizer Hessian ``A^T H_a A``. Where the two name sets differ:
 - a prior shape no rig shape reaches (ICT has no ``tongueOut``) is marginalised out of the
   MPPCA (its rows of mu and W in every frame of the window, same sigma2): the exact prior of
   the shapes the rig has;
-- rig weights the map does not see, its null space (a rig shape with no counterpart, such as a
-  ``cheekRaiser_L``; the difference of two split halves), get no prior term: the corpus says
-  nothing about them, and any Gaussian we put there (the halves equal, an unmatched shape at 0)
-  would be a bias no data supports. The depth and texture terms and the [0, 1] bounds decide
-  them; a prior fitted in the rig's own names remains the way to give them one.
+- rig weights the map does not see, its null space N (a rig shape with no counterpart, such as
+  a ``cheekRaiser_L``; the difference of two split halves), get no prior on their *values*:
+  the corpus says nothing about them, and a Gaussian there (the halves equal, an unmatched
+  shape at 0) would be a bias no data supports. They get only a random walk,
+  ``N (x_t - x_{t-1}) ~ N(0, s2 I)``, with s2 the median over the prior's shapes of the variance
+  of one frame's step under the mixture (``step_variance``): they may go anywhere the data
+  take them, no faster than the corpus's shapes move. Measured on the ICT rig with a prior in
+  ARKit names (``bench/track.py --rigs ict --variants full --prior-names arkit``): without the
+  walk the brows' left-right difference jittered (its mean second difference 0.15 per frame^2,
+  vertex jitter 0.15 mm/frame^2); with it 0.005 and 0.115, as with a prior in the rig's own
+  names (0.110), vertex error 0.221 / 1.11 mm either way. A prior without history (n = 0) and
+  a track's first frame have no walk. A prior fitted in the rig's own names remains the way to
+  give those weights a prior of their own.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -223,40 +232,59 @@ class PriorNamesError(TorchfaceError):
 
 
 class MappedWindowPrior(nn.Module):
-    """A ``WindowPrior`` over p shapes carried onto a rig's m shapes by ``a = x @ A.T``.
+    """A ``WindowPrior`` over p shapes carried onto a rig's m shapes by ``a = x @ A.T``, plus a
+    random walk on the rig weights A does not see (module docstring).
 
     prior: the prior over the p mapped shapes (already marginalised to the ones A reaches)
     A: (p, m) rig weights -> the prior's shapes; names: (m,) the rig's shape names
-    unconstrained: rig shapes A does not see (no prior term); marginalised: the prior's shapes
-        no rig shape reaches (integrated out of ``prior``)
+    step_var: variance of one frame's step along null(A) (0: no term there)
+    unconstrained: rig shapes A does not see at all; marginalised: the prior's shapes no rig
+        shape reaches (integrated out of ``prior``)
 
+    Buffers: A, N (r, m) orthonormal rows spanning null(A).
     Same interface as ``WindowPrior`` for the tracker: ``n``, ``m``, ``names``, ``shorter``,
     ``neg_log_prior``, ``gauss_newton_terms`` and ``residual_terms``, all in rig weights.
     """
 
     A: Tensor
+    N: Tensor
 
     def __init__(
         self,
         prior: WindowPrior,
         A: Tensor,
         names: Sequence[str],
+        step_var: float = 0.0,
         unconstrained: Sequence[str] = (),
         marginalised: Sequence[str] = (),
     ) -> None:
         super().__init__()
         check_shape("A", A, (prior.m, len(names)))
+        if not step_var >= 0:
+            raise ShapeError(f"step_var: expected >= 0, got {step_var}")
         self.prior = prior
         self.n, self.m, self.names, self.fps = prior.n, len(names), tuple(names), prior.fps
+        self.step_var = float(step_var)
         self.unconstrained, self.marginalised = tuple(unconstrained), tuple(marginalised)
+        A64 = A.to(torch.float64)
+        # null(A): the right singular vectors beyond A's rank
+        _, sv, Vh = torch.linalg.svd(A64, full_matrices=True)
+        rank = int((sv > 1e-9 * max(float(sv.max()) if sv.numel() else 0.0, 1.0)).sum())
         self.register_buffer("A", A.to(prior.mu.dtype))
+        self.register_buffer("N", Vh[rank:].to(prior.mu.dtype))
+
+    @property
+    def walks(self) -> bool:
+        """Whether the null-space random walk applies (a step variance, a history, a null space)."""
+        return self.step_var > 0 and self.n >= 1 and self.N.shape[0] > 0
 
     def shorter(self, k: int) -> MappedWindowPrior:
         """The exact marginal over the last k+1 frames, mapped the same way."""
         if k == self.n:
             return self
-        short = self.prior.shorter(k)
-        return MappedWindowPrior(short, self.A, self.names, self.unconstrained, self.marginalised)
+        return MappedWindowPrior(
+            self.prior.shorter(k), self.A, self.names, self.step_var, self.unconstrained, self.marginalised
+        )
 
     def to_prior(self, x: Tensor) -> Tensor:
         """(..., m) rig weights -> (..., p) the prior's shapes."""
@@ -267,26 +295,64 @@ class MappedWindowPrior(nn.Module):
         check_shape("x", x, (None, self.m))
         check_shape("history", history, (x.shape[0], self.n, self.m))
 
+    def _walk(self, x: Tensor, history: Tensor) -> tuple[Tensor, Tensor]:
+        """Null-space coordinates of this frame's step, scaled: (B, r) ``N (x - x_prev) / sqrt(s2)``,
+        and the walk's -log density (B,)."""
+        N = self.N.to(x.dtype)
+        z = (x - history[:, -1]) @ N.T / math.sqrt(self.step_var)
+        r = N.shape[0]
+        return z, 0.5 * z.square().sum(-1) + 0.5 * r * math.log(2 * math.pi * self.step_var)
+
     def neg_log_prior(self, x: Tensor, history: Tensor) -> Tensor:
-        """Exact -log p(A [history; x]) in nats. x: (B, m), history: (B, n, m) -> (B,)."""
+        """Exact -log of p(A [history; x]) times the walk's density. x: (B, m), history: (B, n, m)."""
         self._check(x, history)
-        return self.prior.neg_log_prior(self.to_prior(x), self.to_prior(history))
+        value = self.prior.neg_log_prior(self.to_prior(x), self.to_prior(history))
+        return value + self._walk(x, history)[1] if self.walks else value
 
     def gauss_newton_terms(self, x: Tensor, history: Tensor) -> GaussNewtonTerms:
-        """The prior's majorizer through A: ``H = A^T H_a A`` (B, m, m), ``g = A^T g_a``."""
+        """The prior's majorizer through A, ``H = A^T H_a A``, ``g = A^T g_a``, plus the walk's
+        exact quadratic ``N^T N / s2`` and ``N^T z / sqrt(s2)``."""
         self._check(x, history)
         Ha, ga, value = self.prior.gauss_newton_terms(self.to_prior(x), self.to_prior(history))
         A = self.A.to(Ha.dtype)
         # H[b, i, j] = sum_pq A[p, i] Ha[b, p, q] A[q, j]; g[b, i] = sum_p ga[b, p] A[p, i]
         H = torch.einsum("pi,bpq,qj->bij", A, Ha, A)
-        return GaussNewtonTerms(0.5 * (H + H.mT), ga @ A, value)
+        g = ga @ A
+        if self.walks:
+            N = self.N.to(Ha.dtype)
+            z, v = self._walk(x.to(Ha.dtype), history.to(Ha.dtype))
+            H = H + (N.T @ N / self.step_var)[None]
+            g = g + z @ N / math.sqrt(self.step_var)
+            value = value + v
+        return GaussNewtonTerms(0.5 * (H + H.mT), g, value)
 
     def residual_terms(self, x: Tensor, history: Tensor) -> ResidualTerms:
-        """Square-root form through A: ``L = L_a A`` is (B, p, m), not square nor triangular
-        (H is singular along the rig weights A does not see); ``L^T L = H``, ``L^T r = g``."""
+        """Square-root form: ``L = [L_a A; N / sqrt(s2)]`` is (B, p (+ r), m), not square nor
+        triangular; ``L^T L = H``, ``L^T r = g``."""
         self._check(x, history)
         La, r, value = self.prior.residual_terms(self.to_prior(x), self.to_prior(history))
-        return ResidualTerms(La @ self.A.to(La.dtype), r, value)
+        L = La @ self.A.to(La.dtype)
+        if self.walks:
+            z, v = self._walk(x.to(La.dtype), history.to(La.dtype))
+            Lw = (self.N.to(La.dtype) / math.sqrt(self.step_var)).expand(x.shape[0], -1, -1)
+            L, r, value = torch.cat((L, Lw), dim=1), torch.cat((r, z), dim=-1), value + v
+        return ResidualTerms(L, r, value)
+
+
+def step_variance(prior: WindowPrior) -> float:
+    """The median over the prior's shapes of the variance of one frame's step ``x_t - x_{t-1}``
+    under the mixture (0 for a prior without history, n = 0)."""
+    if prior.n < 1:
+        return 0.0
+    p, m, n = prior.params, prior.m, prior.n
+    cur, prev = slice(n * m, (n + 1) * m), slice((n - 1) * m, n * m)
+    dW = p.W[:, cur] - p.W[:, prev]  # (K, m, q)
+    dmu = p.mu[:, cur] - p.mu[:, prev]  # (K, m)
+    # per component: Var = |dW_i|^2 + 2 sigma2 (the isotropic part of both frames); mixed by pi
+    var_k = dW.square().sum(-1) + 2 * p.sigma2[:, None]
+    mean = (p.pi[:, None] * dmu).sum(0)
+    var = (p.pi[:, None] * (var_k + dmu.square())).sum(0) - mean.square()
+    return float(var.median())
 
 
 def prior_for_rig(
@@ -322,7 +388,7 @@ def prior_for_rig(
         prior.params.marginal(dims), prior.n, [prior.names[i] for i in keep], prior.fps, dtype=prior.mu.dtype
     )
     A = torch.from_numpy(rt.matrix[keep])
-    mapped = MappedWindowPrior(kept, A, rig, rt.unmatched_source, rt.missing_target)
+    mapped = MappedWindowPrior(kept, A, rig, step_variance(kept), rt.unmatched_source, rt.missing_target)
     log.info(
         "prior: %d of its %d shapes carried onto the rig's %d (%d by name, %d through ARKit); "
         "marginalised (not in the rig): %s; rig shapes without a prior term: %s",

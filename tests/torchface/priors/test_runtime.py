@@ -165,6 +165,26 @@ A_REF = torch.tensor(
 )
 
 
+# null(A_REF), by hand: cheekRaiser_L alone, and the difference of the two brow halves
+N_REF = torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.0], [0.0, 0.5**0.5, -(0.5**0.5), 0.0, 0.0]], dtype=F64)
+
+
+def dense_step_variance(prior: WindowPrior) -> float:
+    """Median over the kept shapes of Var(a_t - a_{t-1}) under the mixture, from the dense
+    covariances of the marginal over the kept shapes (reference of ``step_variance``)."""
+    n = prior.n
+    dims = [j * M + i for j in range(n + 1) for i in KEPT]
+    C = dense_covariances(prior.params)[:, dims][:, :, dims]
+    mu, pi, p = prior.params.mu[:, dims], prior.params.pi, len(KEPT)
+    out = []
+    for i in range(p):
+        t, s = n * p + i, (n - 1) * p + i
+        var_k = C[:, t, t] + C[:, s, s] - 2 * C[:, t, s]
+        mean_k = mu[:, t] - mu[:, s]
+        out.append(float((pi * (var_k + mean_k**2)).sum() - (pi * mean_k).sum() ** 2))
+    return float(torch.tensor(out, dtype=F64).median())
+
+
 def arkit_prior(n: int, seed: int = 0) -> WindowPrior:
     p = make_prior(n, seed=seed)
     return WindowPrior(p.params, n, PRIOR_NAMES, fps=30.0)
@@ -182,14 +202,25 @@ def dense_mapped_neg_log(prior: WindowPrior, x: torch.Tensor, h: torch.Tensor, k
         + prior.params.pi[c].log()
         for c in range(prior.K)
     ]
-    return -torch.logsumexp(torch.stack(comps, dim=-1), dim=-1)
+    value = -torch.logsumexp(torch.stack(comps, dim=-1), dim=-1)
+    if k >= 1:  # the random walk along null(A): N (x_t - x_{t-1}) ~ N(0, s2 I)
+        s2 = dense_step_variance(prior)
+        sd = torch.tensor(s2, dtype=F64).sqrt()
+        walk = (
+            torch.distributions.Normal(torch.zeros((), dtype=F64), sd)
+            .log_prob((x - h[:, -1]) @ N_REF.T)
+            .sum(-1)
+        )
+        value = value - walk
+    return value
 
 
 @pytest.mark.parametrize(("n", "k"), [(0, 0), (2, 2), (2, 1), (3, 0)])
 def test_mapped_prior_is_the_dense_density_of_the_mapped_weights(n, k) -> None:
     """A prior in ARKit names on a rig with split, aliased, unmatched and missing shapes: value
-    and gradient against the dense mixture density of A x (autograd), the Hessian against the
-    gamma-weighted dense x-block carried through A."""
+    and gradient against the dense mixture density of A x times the random walk along null(A)
+    (autograd), the Hessian against the gamma-weighted dense x-block carried through A plus the
+    walk's N^T N / s2."""
     from torchface.priors.runtime import MappedWindowPrior, prior_for_rig
 
     prior = arkit_prior(n, seed=n + k)
@@ -223,27 +254,37 @@ def test_mapped_prior_is_the_dense_density_of_the_mapped_weights(n, k) -> None:
     )
     Cxx = torch.linalg.inv(C)[:, k * len(KEPT) :, k * len(KEPT) :]
     Href = torch.einsum("bc,pi,cpq,qj->bij", torch.softmax(lp, -1), A_REF, Cxx, A_REF)
+    if k >= 1:
+        Href = Href + N_REF.T @ N_REF / dense_step_variance(prior)
     torch.testing.assert_close(H, Href, rtol=1e-9, atol=1e-9)
     L, r, _ = short.residual_terms(x, hk)
     torch.testing.assert_close(L.mT @ L, H, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close((L.mT @ r[..., None])[..., 0], grad, rtol=1e-9, atol=1e-9)
 
 
-def test_rig_weights_the_map_does_not_see_get_no_prior_term() -> None:
-    """An unmatched rig shape and the difference of two split halves: no gradient, no curvature
-    (the ARKit corpus says nothing about them); every other direction is curved."""
+def test_rig_weights_the_map_does_not_see_get_only_a_random_walk() -> None:
+    """An unmatched rig shape and the difference of two split halves: no prior on their values
+    (the same offset in every frame of the window changes nothing), a step along them costs
+    |step|^2 / (2 s2), and a track's first frame has no term on them at all."""
     from torchface.priors.runtime import prior_for_rig
 
     mapped = prior_for_rig(arkit_prior(2), RIG_NAMES)
-    x, h = torch.full((3, 5), 0.3, dtype=F64), torch.rand(1, 2, 5, dtype=F64).expand(3, 2, 5)
-    x[1, 4] = 0.9  # moving cheekRaiser_L changes nothing
-    H, g, v = mapped.gauss_newton_terms(x, h)
-    unseen = torch.tensor([[0, 0, 0, 0, 1.0], [0, 1.0, -1.0, 0, 0]], dtype=F64)
-    torch.testing.assert_close(H @ unseen.T, torch.zeros(3, 5, 2, dtype=F64), rtol=0, atol=1e-12)
-    torch.testing.assert_close(g @ unseen.T, torch.zeros(3, 2, dtype=F64), rtol=0, atol=1e-12)
-    assert float(v[0]) == pytest.approx(float(v[1]), abs=1e-12)
-    seen = torch.linalg.eigvalsh(H)[:, 2:]  # rank 3 = the prior's kept shapes
-    assert (seen > 1e-6).all()
+    s2 = dense_step_variance(arkit_prior(2))
+    assert mapped.step_var == pytest.approx(s2, rel=1e-9)
+    x = torch.full((1, 5), 0.3, dtype=F64)
+    h = torch.rand(1, 2, 5, generator=torch.Generator().manual_seed(3), dtype=F64)
+    h[:, -1] = x
+    shift = 0.2 * N_REF[0] + 0.1 * N_REF[1]  # cheekRaiser_L up, the brows apart
+    base = mapped.gauss_newton_terms(x, h)
+    moved = mapped.gauss_newton_terms(x + shift, h + shift)
+    torch.testing.assert_close(moved.value, base.value, rtol=0, atol=1e-12)
+    torch.testing.assert_close(moved.g, base.g, rtol=0, atol=1e-12)
+    torch.testing.assert_close(base.g @ N_REF.T, torch.zeros(1, 2, dtype=F64), rtol=0, atol=1e-12)
+    stepped = mapped.neg_log_prior(x + shift, h)
+    assert float(stepped - base.value) == pytest.approx(0.5 * float(shift @ shift) / s2, rel=1e-9)
+    first = mapped.shorter(0).gauss_newton_terms(x, h[:, :0])
+    torch.testing.assert_close(first.H @ N_REF.T, torch.zeros(1, 5, 2, dtype=F64), rtol=0, atol=1e-12)
+    assert (torch.linalg.eigvalsh(base.H) > 1e-6).all()  # every direction curved once there is history
 
 
 def test_prior_for_rig_keeps_a_rig_prior_and_maps_other_spellings() -> None:
