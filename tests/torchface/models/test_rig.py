@@ -279,3 +279,15 @@ def test_default_rig_file_loads(tmp_path) -> None:
     assert back.num_vertices == rig.num_vertices and back.names == rig.names
     assert torch.equal(back.triangles, rig.triangles) and torch.equal(back.deltas, rig.deltas)
     assert back.texture is not None and back.texture.shape == rig.texture.shape  # type: ignore[union-attr]
+
+
+def test_model_info_on_a_millimetre_rig_is_a_one_line_error(tmp_path, capsys) -> None:
+    from torchface.cli import main
+
+    rig = make_tiny_rig()
+    path = save_rig(
+        dataclasses.replace(rig, neutral=rig.neutral * 1000, deltas=rig.deltas * 1000), tmp_path / "mm.npz"
+    )
+    assert main(["model", "info", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "mm.npz: " in err and "looks like millimetres: scale by 0.001" in err and "Traceback" not in err
