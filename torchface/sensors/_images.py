@@ -2,7 +2,12 @@
 
 Every decoder checks the file's magic bytes against what the caller expects, so a JPEG renamed
 ``.png`` or a PPM where a PGM belongs is reported as such, and wraps the decoder's own failure
-(truncated data, bad header) in a ``FrameDecodeError`` that names the file.
+(truncated data, bad header) in a ``FrameDecodeError`` that names the file. Errors describe what
+is wrong and never quote the file's bytes: a recording may name any file, and its contents are
+nobody's business in a log. Files are read by ``read_regular``: regular files only (a FIFO or a
+device named by a recording would block or never end), up to a size limit. Given the expected
+``size``, a decoder refuses an image of another size from its header, before decoding pixels (a
+PNG header may claim gigapixels).
 
 Writers go through ``write_atomic``: data is written to a temporary name in the same directory,
 flushed, fsynced, then ``os.replace``d onto its final name, so a reader (or a process killed
@@ -14,6 +19,7 @@ from __future__ import annotations
 import io
 import os
 import re
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -57,13 +63,55 @@ def sniff(data: bytes) -> str:
 _KIND_NAMES = {"png": "PNG", "jpeg": "JPEG", "P5": "PGM (P5)", "P6": "PPM (P6)", "unknown": "unrecognised"}
 
 
-def _read_bytes(path: Path) -> bytes:
+# no frame image of a Kinect-class sensor comes near this; a larger file is not one of ours
+IMAGE_FILE_LIMIT = 256 * 2**20
+
+
+def read_regular(path: str | os.PathLike[str], limit: int, error: type[SourceError] | None = None) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes.
+
+    error: the exception class raised (with the file and the reason); ``FrameDecodeError`` by
+    default. FIFOs, devices and directories are refused without blocking (O_NONBLOCK, fstat).
+    """
+    path = Path(path)
+
+    def fail(reason: str) -> SourceError:
+        if error is None:
+            return FrameDecodeError(path, reason)
+        return error(f"{path}: {reason}")
+
     try:
-        return path.read_bytes()
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except FileNotFoundError:
-        raise FrameDecodeError(path, "file is missing") from None
+        raise fail("file is missing") from None
+    except (OSError, ValueError) as e:  # ValueError: a NUL in the name
+        raise fail(f"cannot be opened ({getattr(e, 'strerror', None) or e})") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise fail("not a regular file")
+        if st.st_size > limit:
+            raise fail(f"{st.st_size} bytes, more than the {limit} this reader accepts")
+        chunks = []
+        left = limit + 1
+        while left > 0:
+            chunk = os.read(fd, min(left, 1 << 20))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            left -= len(chunk)
     except OSError as e:
-        raise FrameDecodeError(path, f"cannot be read ({e.strerror or e})") from None
+        raise fail(f"cannot be read ({e.strerror or e})") from None
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
+    if len(data) > limit:  # grew while being read
+        raise fail(f"more than the {limit} bytes this reader accepts")
+    return data
+
+
+def _read_bytes(path: Path) -> bytes:
+    return read_regular(path, IMAGE_FILE_LIMIT)
 
 
 def _check_kind(path: Path, data: bytes, expected: tuple[str, ...]) -> str:
@@ -71,25 +119,42 @@ def _check_kind(path: Path, data: bytes, expected: tuple[str, ...]) -> str:
     if kind not in expected:
         want = " or ".join(_KIND_NAMES.get(k, k) for k in expected)
         got = _KIND_NAMES.get(kind, kind)
-        raise FrameDecodeError(path, f"expected {want} data, the file holds {got} data (header {data[:8]!r})")
+        raise FrameDecodeError(path, f"expected {want} data, the file holds {got} data")
     return kind
 
 
-def _pil_decode(path: Path, data: bytes) -> Image.Image:
+def _size_error(path: Path, got: tuple[int, int], want: tuple[int, int]) -> FrameDecodeError:
+    return FrameDecodeError(path, f"size {got[0]}x{got[1]} differs from the intrinsics' {want[0]}x{want[1]}")
+
+
+def _pil_decode(path: Path, data: bytes, size: tuple[int, int] | None) -> Image.Image:
     try:
         img = Image.open(io.BytesIO(data))
+        if size is not None and img.size != size:
+            raise _size_error(path, img.size, size)  # from the header, before any pixel is decoded
         img.load()
+    except FrameDecodeError:
+        raise
     except Exception as e:  # PIL raises OSError, SyntaxError, ValueError... for broken files
-        raise FrameDecodeError(path, f"cannot be decoded ({type(e).__name__}: {e})") from None
+        raise FrameDecodeError(path, f"cannot be decoded ({type(e).__name__}: {_short(e)})") from None
     return img
 
 
-def read_depth_png(path: str | os.PathLike[str]) -> np.ndarray:
-    """A single-channel 16-bit PNG as ``(H, W)`` uint16 (raw units, no scaling)."""
+def _short(e: BaseException, n: int = 120) -> str:
+    """A decoder's message, cut: it describes the failure, it is not a place for file data."""
+    text = str(e).replace("\n", " ")
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def read_depth_png(path: str | os.PathLike[str], size: tuple[int, int] | None = None) -> np.ndarray:
+    """A single-channel 16-bit PNG as ``(H, W)`` uint16 (raw units, no scaling).
+
+    size: expected (width, height); another size is a ``FrameDecodeError`` before decoding
+    """
     path = Path(path)
     data = _read_bytes(path)
     _check_kind(path, data, ("png",))
-    img = _pil_decode(path, data)
+    img = _pil_decode(path, data, size)
     if img.mode not in ("I;16", "I;16B", "I;16L", "I"):
         raise FrameDecodeError(path, f"expected a 16-bit single-channel depth PNG, got PIL mode {img.mode!r}")
     arr = np.asarray(img)
@@ -103,11 +168,14 @@ def read_depth_png(path: str | os.PathLike[str]) -> np.ndarray:
 _BY_SUFFIX = {".png": ("png",), ".jpg": ("jpeg",), ".jpeg": ("jpeg",), ".ppm": ("P6",)}
 
 
-def read_color(path: str | os.PathLike[str], formats: tuple[str, ...] | None = None) -> np.ndarray:
+def read_color(
+    path: str | os.PathLike[str], formats: tuple[str, ...] | None = None, size: tuple[int, int] | None = None
+) -> np.ndarray:
     """A colour image (PNG/JPEG/PPM) as ``(H, W, 3)`` uint8 RGB; grey or RGBA are converted.
 
     formats: accepted contents ('png', 'jpeg', 'P6'); default: the one the file's suffix names,
     so a JPEG renamed ``.png`` is an error, not silently decoded
+    size: expected (width, height); another size is a ``FrameDecodeError`` before decoding
     """
     path = Path(path)
     data = _read_bytes(path)
@@ -115,9 +183,13 @@ def read_color(path: str | os.PathLike[str], formats: tuple[str, ...] | None = N
         formats = _BY_SUFFIX.get(path.suffix.lower(), ("png", "jpeg"))
     kind = _check_kind(path, data, formats)
     if kind == "P6":
-        return read_pnm(path, "P6", data=data)
-    img = _pil_decode(path, data)
-    if img.mode not in ("RGB", "RGBA", "L", "P"):
+        arr = read_pnm(path, "P6", data=data, size=size)
+        if arr.dtype != np.uint8:
+            raise FrameDecodeError(path, "expected an 8-bit PPM (maxval < 256), got a 16-bit one")
+        return arr
+    img = _pil_decode(path, data, size)
+    # 16-bit colour PNGs open as "RGB" with the low bytes dropped, or as I;16 (grey): refuse the latter
+    if img.mode not in ("RGB", "RGBA", "L", "LA", "P", "PA"):
         raise FrameDecodeError(path, f"expected an 8-bit colour image, got PIL mode {img.mode!r}")
     return np.ascontiguousarray(np.asarray(img.convert("RGB")))
 
@@ -126,12 +198,17 @@ _PNM_HEADER = re.compile(rb"\A(P[56])(?:\s|#[^\n]*\n)+(\d+)(?:\s|#[^\n]*\n)+(\d+
 
 
 def read_pnm(
-    path: str | os.PathLike[str], kind: str, byteorder: str = ">", data: bytes | None = None
+    path: str | os.PathLike[str],
+    kind: str,
+    byteorder: str = ">",
+    data: bytes | None = None,
+    size: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """A binary PGM (``kind='P5'``) or PPM (``'P6'``).
 
     Returns ``(H, W)`` (P5) or ``(H, W, 3)`` (P6), uint8 for maxval < 256 else uint16 read with
     ``byteorder`` ('>' = the Netpbm standard, '<' = what libfreenect's ``record`` writes).
+    size: expected (width, height); another size is a ``FrameDecodeError``
     """
     path = Path(path)
     if data is None:
@@ -139,10 +216,15 @@ def read_pnm(
     _check_kind(path, data, (kind,))
     m = _PNM_HEADER.match(data[:512])
     if not m:
-        raise FrameDecodeError(path, f"malformed {kind} header {data[:40]!r}")
-    w, h, maxval = int(m.group(2)), int(m.group(3)), int(m.group(4))
+        raise FrameDecodeError(path, f"malformed {kind} header (expected '{kind} width height maxval')")
+    digits = [m.group(i) for i in (2, 3, 4)]
+    if any(len(g) > 9 for g in digits):
+        raise FrameDecodeError(path, f"bad {kind} header values: a number of more than 9 digits")
+    w, h, maxval = (int(g) for g in digits)
     if not (0 < maxval < 65536) or w <= 0 or h <= 0:
         raise FrameDecodeError(path, f"bad {kind} header values: width {w}, height {h}, maxval {maxval}")
+    if size is not None and (w, h) != size:
+        raise _size_error(path, (w, h), size)
     channels = 3 if kind == "P6" else 1
     dtype = np.dtype(np.uint8) if maxval < 256 else np.dtype(byteorder + "u2")
     need = w * h * channels * dtype.itemsize
@@ -191,7 +273,6 @@ def png_bytes(arr: np.ndarray, compress_level: int = 1) -> bytes:
     if not ok:
         raise ValueError(f"PNG encoding failed for an array of shape {arr.shape} {arr.dtype}")
     return data.tobytes()
-    return buf.getvalue()
 
 
 def jpeg_bytes(arr: np.ndarray, quality: int = 95) -> bytes:

@@ -68,10 +68,22 @@ from torchface.sensors._images import (
     SourceError,
     pnm_bytes,
     read_pnm,
+    read_regular,
     write_atomic,
 )
 from torchface.sensors.frame import Frame, Skipped
-from torchface.sensors.recording import Entry, IndexedSource, check_monotonic
+from torchface.sensors.recording import (
+    INDEX_FILE_LIMIT,
+    Entry,
+    Folder,
+    IndexedSource,
+    check_intrinsics,
+    drop_duplicates,
+    intrinsics_from_json,
+    keep_in_order,
+    text_lines,
+    timestamp_problem,
+)
 from torchface.sensors.tum import associate
 
 log = logging.getLogger(__name__)
@@ -129,13 +141,10 @@ def disparity_step_m(z: float | np.ndarray) -> float | np.ndarray:
 # reader
 
 
-def _intrinsics(root: Path) -> tuple[Intrinsics, str]:
-    p = root / "intrinsics.json"
-    if p.is_file():
-        try:
-            return Intrinsics.from_dict(json.loads(p.read_text())), "intrinsics.json"
-        except (ValueError, TypeError, TorchfaceError) as e:
-            raise SourceError(f"{p}: bad intrinsics ({e})") from None
+def _intrinsics(folder: Folder) -> tuple[Intrinsics, str]:
+    if folder.has("intrinsics.json"):
+        where = str(folder.root / "intrinsics.json")
+        return intrinsics_from_json(where, folder.read_json("intrinsics.json")), "intrinsics.json"
     return Intrinsics.kinect_v1(), "default (Kinect v1: fakenect recordings carry no intrinsics)"
 
 
@@ -158,31 +167,38 @@ class FakenectSource(IndexedSource):
         index = root / "INDEX.txt"
         if not index.is_file():
             raise SourceError(f"{root}: missing INDEX.txt; not a fakenect recording")
+        folder = Folder(root)
         self.skipped = []
-        intrinsics, self.intrinsics_source = _intrinsics(root)
+        intrinsics, self.intrinsics_source = _intrinsics(folder)
         lines: list[Entry] = []
-        for n, line in enumerate(index.read_text(errors="replace").splitlines(), start=1):
+        name = str(index)
+        for n, line in text_lines(name, folder.read("INDEX.txt", INDEX_FILE_LIMIT), self.skipped):
             s = line.strip()
             if not s:
                 continue
             m = _NAME.match(s)
             if not m or _EXT[m.group(1)] != m.group(4):
                 self.skipped.append(
-                    Skipped(
-                        str(index),
-                        f"not a fakenect file name (d-T-C.pgm, r-T-C.ppm, a-T-C.dump): {s[:80]!r}",
-                        n,
-                    )
+                    Skipped(name, "not a fakenect file name (d-T-C.pgm, r-T-C.ppm, a-T-C.dump)", n)
                 )
                 continue
-            if not (root / s).is_file():
-                self.skipped.append(Skipped(str(root / s), "file named in the index is missing", n))
+            t = float(m.group(2))
+            why = timestamp_problem(t)
+            if why is None and (len(m.group(3)) > 10 or int(m.group(3)) >= 2**32):
+                why = "the counter in the file name is not a uint32"
+            if why is not None:
+                self.skipped.append(Skipped(name, f"{why}; skipped", n))
                 continue
-            lines.append(Entry(float(m.group(2)), (s,), n, {"type": m.group(1), "counter": int(m.group(3))}))
-        check_monotonic(str(index), lines)
-        depth = [e for e in lines if e.data["type"] == "d"]
-        rgb = [e for e in lines if e.data["type"] == "r"]
-        self._accel = [e for e in lines if e.data["type"] == "a"]
+            why = folder.problem(s)
+            if why is not None:
+                self.skipped.append(Skipped(folder.display(s), why, n))
+                continue
+            lines.append(Entry(t, (s,), n, {"type": m.group(1), "counter": int(m.group(3))}))
+        lines = drop_duplicates(name, lines, self.skipped)
+        # time order per stream: depth, colour and accelerometer dumps interleave in the index
+        depth = keep_in_order(name, [e for e in lines if e.data["type"] == "d"], self.skipped)
+        rgb = keep_in_order(name, [e for e in lines if e.data["type"] == "r"], self.skipped)
+        self._accel = keep_in_order(name, [e for e in lines if e.data["type"] == "a"], self.skipped)
         pairs, lone_rgb, lone_depth = associate(rgb, depth, pair_tolerance)
         for e in lone_depth:
             self.skipped.append(
@@ -203,19 +219,16 @@ class FakenectSource(IndexedSource):
                 "accel": self._accel[k].files[0] if k >= 0 else None,
             }
             entries.append(Entry(d.timestamp, (d.files[0], r.files[0]), d.line, data))
-        super().__init__(root, intrinsics, entries)
+        super().__init__(root, intrinsics, entries, folder)
 
     def raw_depth(self, i: int) -> np.ndarray:
         """Frame ``i``'s depth as stored: (H, W) uint16 disparity (or mm), native byte order."""
         if not -len(self) <= i < len(self):
             raise IndexError(f"frame {i} out of range for {self.path} with {len(self)} frames")
-        return self._read_depth(self.path / self.entries[i].files[0])
+        return self._read_depth(self.folder.path(self.entries[i].files[0]))
 
     def _read_depth(self, path: Path) -> np.ndarray:
-        raw = path.read_bytes() if path.is_file() else None
-        if raw is None:
-            raise FrameDecodeError(path, "file is missing")
-        d = read_pnm(path, "P5", "<", data=raw)
+        d = read_pnm(path, "P5", "<", size=self._size)
         if d.dtype != np.uint16:
             raise FrameDecodeError(path, "expected a 16-bit PGM (maxval 65535), got an 8-bit one")
         if self.depth_format == "disparity" and d.max(initial=0) > DISP_INVALID:
@@ -230,17 +243,12 @@ class FakenectSource(IndexedSource):
         return d
 
     def _decode(self, position: int, entry: Entry) -> Frame:
-        depth_file, rgb_file = (self.path / f for f in entry.files)
+        depth_file, rgb_file = (self.folder.path(f) for f in entry.files)
         raw = self._read_depth(depth_file)
-        color = read_pnm(rgb_file, "P6")
+        color = read_pnm(rgb_file, "P6", size=self._size)
         if color.dtype != np.uint8:
             raise FrameDecodeError(rgb_file, "expected an 8-bit PPM (maxval 255)")
         K = self.intrinsics
-        for f, shape in ((depth_file, raw.shape), (rgb_file, color.shape[:2])):
-            if shape != (K.height, K.width):
-                raise FrameDecodeError(
-                    f, f"size {shape[1]}x{shape[0]} differs from the intrinsics' {K.width}x{K.height}"
-                )
         if self.depth_format == "mm":
             depth = raw.astype(np.float32) / np.float32(1000.0)
         else:
@@ -252,16 +260,19 @@ class FakenectSource(IndexedSource):
             "rgb_timestamp": d["rgb_timestamp"],
         }
         if d["accel"] is not None:
-            extra["accel"] = self._read_accel(self.path / d["accel"])
+            extra["accel"] = self._read_accel(d["accel"])
         return Frame(entry.timestamp, color, depth, K, position, None, extra)
 
-    def _read_accel(self, path: Path) -> dict[str, Any] | None:
-        data = path.read_bytes()
-        if len(data) != _TILT.size:
+    def _read_accel(self, name: str) -> dict[str, Any] | None:
+        # an accelerometer sample rides along with the frame: a bad one loses only itself
+        try:
+            data = read_regular(self.folder.path(name), 4096)
+            why = None if len(data) == _TILT.size else f"has {len(data)} bytes, expected {_TILT.size}"
+        except FrameDecodeError as e:
+            why = e.reason
+        if why is not None:
             # fakenect itself substitutes dummy values for old-format dumps; so do we, with a record
-            skip = Skipped(
-                str(path), f"accelerometer dump has {len(data)} bytes, expected {_TILT.size}; ignored"
-            )
+            skip = Skipped(self.folder.display(name), f"accelerometer dump {why}; ignored")
             if skip not in self.skipped:
                 self.skipped.append(skip)
             return None
@@ -305,7 +316,7 @@ class FakenectWriter:
         fsync: bool = False,
     ) -> None:
         self.dir = Path(dir)
-        self.intrinsics = intrinsics or Intrinsics.kinect_v1()
+        self.intrinsics = check_intrinsics(intrinsics or Intrinsics.kinect_v1())
         if (self.intrinsics.width, self.intrinsics.height) != (FRAME_W, FRAME_H):
             raise ShapeError(
                 f"intrinsics: fakenect replays {FRAME_W}x{FRAME_H} only, "

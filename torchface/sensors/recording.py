@@ -18,20 +18,37 @@ index line is a partial write, and readers report it in ``skipped`` and ignore i
 files left by a kill (``.000123.png.tmp-PID``) are never indexed and are ignored.
 
 Reader policy for broken input (shared by the TUM and fakenect readers, which subclass
-``IndexedSource``): an index line that cannot be parsed, or that names a missing file, is
-reported in ``skipped`` at open and left out; a file that exists but cannot be decoded is found
-when the frame is read: ``source[i]`` raises ``FrameDecodeError`` naming the file, iteration
-skips the frame and appends it to ``skipped``. Timestamps that decrease are refused at open
-with a ``SourceError`` naming the file and line: we never reorder frames behind the user's back.
+``IndexedSource``): a broken frame is reported and skipped, not a reason to drop the take.
+
+- Index and list files are read as bytes and decoded line by line: a line that is not UTF-8,
+  is longer than ``LINE_LIMIT``, cannot be parsed, has a timestamp that is not finite (or beyond
+  ``MAX_ABS_TIMESTAMP``), repeats an earlier line's files, or names a file that is missing, not
+  a regular file, or outside the recording's folder (``..``, an absolute path, a symbolic link
+  leading out) is reported in ``skipped`` with its file and line and left out at open.
+- Frames out of time order: the fewest lines whose removal leaves the timestamps
+  non-decreasing are reported and skipped (never reordered); if that would drop more than
+  ``max(1, n // 10)`` of n lines, the index is not one take in time order and the reader refuses
+  it with a ``SourceError`` naming the file and the first line out of order.
+- A file that exists but cannot be decoded (or has the wrong size or pixel format) is found when
+  the frame is read: ``source[i]`` raises ``FrameDecodeError`` naming the file, iteration skips
+  the frame and appends it to ``skipped``.
+- Metadata (``recording.json``, intrinsics, depth scale) is not skippable: a missing field, a
+  focal length that is not a positive finite number, a depth scale of 0... is a ``SourceError``
+  naming the file and the field (``checked_intrinsics``). So is a recording without a single
+  usable frame, at open or, if no frame decodes, at the end of iteration.
+- Errors and skip reasons name files, lines and fields and describe the fault; they never quote
+  a file's contents.
 """
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import math
 import os
 import shutil
+import stat
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -50,6 +67,7 @@ from torchface.sensors._images import (
     png_bytes,
     read_color,
     read_depth_png,
+    read_regular,
     write_atomic,
 )
 from torchface.sensors.frame import Frame, Skipped
@@ -75,15 +93,270 @@ class Entry:
     data: dict[str, Any] = field(default_factory=dict)
 
 
-def check_monotonic(index_file: str, entries: list[Entry]) -> None:
-    """Refuse decreasing timestamps with a ``SourceError`` naming the index file and line."""
-    for prev, cur in zip(entries, entries[1:]):
-        if cur.timestamp < prev.timestamp:
-            where = f"{index_file}:{cur.line}" if cur.line is not None else index_file
+# limits beyond which a value or a file cannot be a real recording's: refused, never trusted
+LINE_LIMIT = 1 << 20  # bytes of one index line (frames.jsonl lines carry a frame's extras)
+INDEX_FILE_LIMIT = 1 << 30  # bytes of an index or list file
+META_FILE_LIMIT = 16 << 20  # bytes of recording.json, intrinsics.json, camera.txt
+MAX_ABS_TIMESTAMP = 1e12  # seconds (~31,700 years): beyond it a timestamp is a corrupt number
+MAX_IMAGE_SIDE = 32768  # pixels
+MAX_FOCAL_PX = 1e6  # pixels: a 0.04 degree field of view across VGA
+
+
+def _type_name(value: object) -> str:
+    return "null" if value is None else type(value).__name__
+
+
+def _number(where: str, key: str, value: object) -> float:
+    """``value`` as a float if it is a JSON/Python number (not a bool), else a ``SourceError``."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise SourceError(f"{where}: {key} is a {_type_name(value)}, expected a number")
+    try:
+        return float(value)
+    except OverflowError:  # a JSON integer of a thousand digits
+        raise SourceError(f"{where}: {key} is an integer too large for a float") from None
+
+
+def checked_intrinsics(
+    where: str, width: object, height: object, fx: object, fy: object, cx: object, cy: object
+) -> Intrinsics:
+    """Intrinsics from raw values, or a ``SourceError`` naming ``where`` and the field at fault.
+
+    width, height: whole numbers in [1, MAX_IMAGE_SIDE]; fx, fy: finite, in (0, MAX_FOCAL_PX];
+    cx, cy: finite, within one image size of the image (a principal point beyond that is a
+    corrupt value, not a cropped sensor).
+    """
+    vals = {"width": width, "height": height, "fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    v = {k: _number(where, f"intrinsics {k}", x) for k, x in vals.items()}
+    for k in ("width", "height"):
+        if not (math.isfinite(v[k]) and v[k] == int(v[k]) and 1 <= v[k] <= MAX_IMAGE_SIDE):
             raise SourceError(
-                f"{where}: timestamp {cur.timestamp:.6f} is earlier than the previous frame's "
-                f"{prev.timestamp:.6f} (line {prev.line}); frames out of order are refused, not reordered"
+                f"{where}: intrinsics {k} = {v[k]!r}: expected a whole number of pixels "
+                f"in [1, {MAX_IMAGE_SIDE}]"
             )
+    for k in ("fx", "fy"):
+        if not (math.isfinite(v[k]) and 0 < v[k] <= MAX_FOCAL_PX):
+            raise SourceError(
+                f"{where}: intrinsics {k} = {v[k]!r}: expected a focal length in pixels "
+                f"in (0, {MAX_FOCAL_PX:g}]"
+            )
+    for k, side in (("cx", v["width"]), ("cy", v["height"])):
+        if not (math.isfinite(v[k]) and -side <= v[k] <= 2 * side):
+            raise SourceError(
+                f"{where}: intrinsics {k} = {v[k]!r}: expected a finite principal point "
+                f"within [{-side:g}, {2 * side:g}] pixels"
+            )
+    return Intrinsics(int(v["width"]), int(v["height"]), v["fx"], v["fy"], v["cx"], v["cy"])
+
+
+def intrinsics_from_json(where: str, d: object) -> Intrinsics:
+    """``checked_intrinsics`` of a JSON object holding width, height, fx, fy, cx, cy."""
+    if not isinstance(d, dict):
+        raise SourceError(
+            f"{where}: intrinsics are a {_type_name(d)}, expected an object with "
+            "width, height, fx, fy, cx, cy"
+        )
+    for k in ("width", "height", "fx", "fy", "cx", "cy"):
+        if k not in d:
+            raise SourceError(f"{where}: intrinsics lack the field {k!r}")
+    return checked_intrinsics(where, d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"])
+
+
+def check_intrinsics(K: Intrinsics, where: str = "intrinsics") -> Intrinsics:
+    """``K`` itself if its values pass ``checked_intrinsics``; writers call it before writing."""
+    return checked_intrinsics(where, K.width, K.height, K.fx, K.fy, K.cx, K.cy)
+
+
+def checked_scale(where: str, key: str, value: object, low: float, high: float) -> float:
+    """A depth scale in [low, high], or a ``SourceError`` naming the field (0 would make every
+    depth pixel invalid, NaN or inf every depth value)."""
+    x = _number(where, key, value)
+    if not (math.isfinite(x) and low <= x <= high):
+        raise SourceError(f"{where}: {key} = {x!r}: expected a number in [{low:g}, {high:g}]")
+    return x
+
+
+def timestamp_problem(t: float) -> str | None:
+    """Why ``t`` (seconds) cannot be a frame's time, or None."""
+    if not math.isfinite(t):
+        return f"timestamp {t} is not finite"
+    if abs(t) > MAX_ABS_TIMESTAMP:
+        return f"timestamp {t:g} is beyond +-{MAX_ABS_TIMESTAMP:g} s"
+    return None
+
+
+def keep_in_order(index_file: str, entries: list[Entry], skipped: list[Skipped]) -> list[Entry]:
+    """The entries minus the fewest whose removal leaves the timestamps non-decreasing; those
+    are reported in ``skipped``. More than ``max(1, n // 10)`` of them: a ``SourceError``
+    naming the file and the first line out of order (frames are never reordered)."""
+    n = len(entries)
+    # longest non-decreasing subsequence by patience sorting: tails[k] = position of the
+    # smallest last timestamp of a kept run of length k + 1; prev links each position to its run
+    tails: list[int] = []
+    tail_t: list[float] = []
+    prev = [-1] * n
+    for i, e in enumerate(entries):
+        k = bisect.bisect_right(tail_t, e.timestamp)
+        prev[i] = tails[k - 1] if k else -1
+        if k == len(tails):
+            tails.append(i)
+            tail_t.append(e.timestamp)
+        else:
+            tails[k] = i
+            tail_t[k] = e.timestamp
+    keep = set()
+    i = tails[-1] if tails else -1
+    while i >= 0:
+        keep.add(i)
+        i = prev[i]
+    dropped = [j for j in range(n) if j not in keep]
+    if not dropped:
+        return entries
+    if len(dropped) > max(1, n // 10):
+        for a, b in zip(entries, entries[1:]):
+            if b.timestamp < a.timestamp:
+                where = f"{index_file}:{b.line}" if b.line is not None else index_file
+                raise SourceError(
+                    f"{where}: timestamp {b.timestamp:.6f} is earlier than the previous frame's "
+                    f"{a.timestamp:.6f} (line {a.line}); {len(dropped)} of {n} lines are out of time "
+                    "order: the index is refused, frames are never reordered"
+                )
+    kept_pos = sorted(keep)
+    for j in dropped:
+        k = bisect.bisect_left(kept_pos, j)
+        before = entries[kept_pos[k - 1]] if k > 0 else None
+        after = entries[kept_pos[k]] if k < len(kept_pos) else None
+        near = "; ".join(
+            f"{side} kept line {e.line} at {e.timestamp:.6f}"
+            for side, e in (("previous", before), ("next", after))
+            if e is not None
+        )
+        skipped.append(
+            Skipped(
+                index_file,
+                f"timestamp {entries[j].timestamp:.6f} is out of time order ({near}); skipped, not reordered",
+                entries[j].line,
+            )
+        )
+    return [entries[j] for j in kept_pos]
+
+
+def drop_duplicates(index_file: str, entries: list[Entry], skipped: list[Skipped]) -> list[Entry]:
+    """The entries minus those naming the same files as an earlier one (a duplicated line)."""
+    seen: dict[tuple[str, ...], Entry] = {}
+    out = []
+    for e in entries:
+        first = seen.setdefault(e.files, e)
+        if first is not e:
+            skipped.append(
+                Skipped(index_file, f"names the same file(s) as line {first.line}; duplicate skipped", e.line)
+            )
+            continue
+        out.append(e)
+    return out
+
+
+class Folder:
+    """A recording's folder: every file an index names must be a regular file inside it.
+
+    Names are checked after resolving every symbolic link on the way, so ``../x``, ``/etc/x``
+    and a link (of the file or of a directory above it) leading out of the folder are refused
+    alike; links that stay inside are followed.
+    """
+
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        self.root = Path(root)
+        try:
+            self.real = self.root.resolve(strict=True)
+        except (OSError, RuntimeError) as e:
+            raise SourceError(
+                f"{self.root}: cannot be opened ({getattr(e, 'strerror', None) or e})"
+            ) from None
+
+    def problem(self, name: str) -> str | None:
+        """None if ``name`` (relative to the folder) is a regular file inside it, else why not."""
+        if not name:
+            return "empty file name"
+        if "\x00" in name:
+            return "the file name holds a NUL character"
+        if os.path.isabs(name):
+            return "an absolute path: indexed files must lie inside the recording's folder"
+        try:
+            real = (self.root / name).resolve()  # follows every link on the way
+        except (OSError, RuntimeError) as e:  # RuntimeError: a symbolic link loop (Python < 3.13)
+            return f"cannot be resolved ({getattr(e, 'strerror', None) or e})"
+        if not real.is_relative_to(self.real):
+            return "lies outside the recording's folder (by '..' or a symbolic link); refused"
+        try:
+            st = os.stat(real)
+        except FileNotFoundError:
+            return "file named in the index is missing"
+        except OSError as e:
+            return f"cannot be examined ({e.strerror or e})"
+        if not stat.S_ISREG(st.st_mode):
+            return "not a regular file"
+        return None
+
+    def path(self, name: str) -> Path:
+        """``root / name`` if it passes ``problem``, else a ``FrameDecodeError`` naming it."""
+        why = self.problem(name)
+        if why is not None:
+            raise FrameDecodeError(self.display(name), why)
+        return self.root / name
+
+    def display(self, name: str) -> str:
+        """``root / name`` for messages; an absurdly long or NUL-holding name is cut and quoted."""
+        if len(name) > 200 or "\x00" in name:
+            return f"{self.root}/{name[:120]!r}..."
+        return str(self.root / name)
+
+    def has(self, name: str) -> bool:
+        """Whether the folder holds an entry ``name`` at all (a dangling link counts: reading it
+        then says what is wrong, rather than the reader acting as if it were absent)."""
+        return os.path.lexists(self.root / name)
+
+    def read_json(self, name: str) -> Any:
+        """A metadata file's JSON value; a ``SourceError`` naming the file if it is not JSON."""
+        path = self.root / name
+        raw = self.read(name, META_FILE_LIMIT)
+        try:
+            return json.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError as e:
+            raise SourceError(f"{path}: cannot be read as JSON (not UTF-8 text at byte {e.start})") from None
+        except (ValueError, RecursionError) as e:
+            raise SourceError(f"{path}: cannot be read as JSON ({_json_error(e)})") from None
+
+    def read(self, name: str, limit: int) -> bytes:
+        """The bytes of a metadata or index file of the folder; a ``SourceError`` if it cannot be
+        one (outside the folder, not a regular file, larger than ``limit``)."""
+        why = self.problem(name)
+        if why is not None:
+            raise SourceError(f"{self.root / name}: {why.replace('file named in the index is ', '')}")
+        return read_regular(self.root / name, limit, SourceError)
+
+
+def text_lines(
+    file: str, data: bytes, skipped: list[Skipped] | None, limit: int = LINE_LIMIT
+) -> Iterator[tuple[int, str]]:
+    """(line number, text) of each line of ``data``; a line that is not UTF-8 or longer than
+    ``limit`` bytes is reported in ``skipped`` and left out, or, if ``skipped`` is None, is a
+    ``SourceError`` naming the file and line. A UTF-8 byte-order mark is dropped."""
+    for n, raw in enumerate(data.split(b"\n"), start=1):
+        why = None
+        if len(raw) > limit:
+            why = f"a line of {len(raw)} bytes, more than the {limit} a line may have"
+        else:
+            try:
+                text = raw.decode("utf-8")
+            except UnicodeDecodeError as e:
+                why = f"not UTF-8 text (an invalid byte at column {e.start + 1})"
+        if why is not None:
+            if skipped is None:
+                raise SourceError(f"{file}:{n}: {why}")
+            skipped.append(Skipped(file, f"{why}; skipped", n))
+            continue
+        if n == 1:
+            text = text.removeprefix("\ufeff")
+        yield n, text.rstrip("\r")
 
 
 def median_fps(timestamps: list[float] | np.ndarray) -> float:
@@ -99,24 +372,41 @@ def median_fps(timestamps: list[float] | np.ndarray) -> float:
 class IndexedSource:
     """A recording on disk: an index of entries, each decoded on demand into a ``Frame``.
 
-    Subclasses fill ``entries`` and ``skipped`` at open and implement ``_decode``.
+    Subclasses fill ``entries`` and ``skipped`` at open and implement ``_decode`` (reading
+    files through ``self.folder.path(name)``, which confines them to the recording's folder).
     ``len`` counts indexed frames whose files exist; iteration may yield fewer if some of them
-    turn out undecodable (each is then recorded in ``skipped``).
+    turn out undecodable (each is then recorded in ``skipped``). No usable entry at open, or
+    no decodable frame by the end of an iteration, is a ``SourceError``.
     """
 
     format: str = "?"
 
-    def __init__(self, path: str | os.PathLike[str], intrinsics: Intrinsics, entries: list[Entry]) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        intrinsics: Intrinsics,
+        entries: list[Entry],
+        folder: Folder | None = None,
+    ) -> None:
         self.path = Path(path)
+        self.folder = folder if folder is not None else Folder(self.path)
         self.intrinsics = intrinsics
         self.entries = entries
         self.skipped: list[Skipped] = getattr(self, "skipped", [])
+        if not entries:
+            raise SourceError(
+                f"{self.path}: no usable frame in this {self.format} recording" + _skip_summary(self.skipped)
+            )
         self.fps = median_fps([e.timestamp for e in entries])
         self._closed = False
 
     # -- subclass hook
     def _decode(self, position: int, entry: Entry) -> Frame:
         raise NotImplementedError
+
+    @property
+    def _size(self) -> tuple[int, int]:
+        return (self.intrinsics.width, self.intrinsics.height)
 
     # -- sequence protocol
     def __len__(self) -> int:
@@ -132,14 +422,23 @@ class IndexedSource:
         return self._decode(j, self.entries[j])
 
     def __iter__(self) -> Iterator[Frame]:
+        yielded = 0
         for j, entry in enumerate(self.entries):
             try:
-                yield self._decode(j, entry)
+                frame = self._decode(j, entry)
             except FrameDecodeError as e:
                 skip = Skipped(e.file, e.reason, entry.line)
                 if skip not in self.skipped:
                     self.skipped.append(skip)
                 log.warning("skipping frame %d: %s", j, skip)
+                continue
+            yielded += 1
+            yield frame
+        if yielded == 0:
+            raise SourceError(
+                f"{self.path}: none of the {len(self.entries)} indexed frames could be "
+                "decoded" + _skip_summary(self.skipped)
+            )
 
     @property
     def timestamps(self) -> np.ndarray:
@@ -177,6 +476,13 @@ class IndexedSource:
         return f"{type(self).__name__}({str(self.path)!r}, frames={len(self)}, fps={self.fps:.2f})"
 
 
+def _skip_summary(skipped: list[Skipped], n: int = 3) -> str:
+    if not skipped:
+        return ""
+    more = f" (and {len(skipped) - n} more)" if len(skipped) > n else ""
+    return "; skipped: " + "; ".join(str(s) for s in skipped[:n]) + more
+
+
 def depth_m_to_units(depth: np.ndarray, metres_per_unit: float, what: str) -> np.ndarray:
     """Metres -> uint16 units (rounded); NaN, <= 0 and out-of-range values become 0 (invalid)."""
     d = np.asarray(depth, dtype=np.float64)
@@ -208,14 +514,58 @@ def _to_json(value: Any) -> Any:
     return value
 
 
+_EXTRA_KINDS = "biuf"  # numpy dtype kinds an extra's array may have: bool, ints, floats
+
+
 def _from_json(value: Any) -> Any:
+    """Inverse of ``_to_json``; a malformed ``__ndarray__`` is a ``TorchfaceError`` saying why."""
     if isinstance(value, dict):
         if "__ndarray__" in value:
-            return np.array(value["__ndarray__"], dtype=value.get("dtype", "float64"))
+            dtype_name = value.get("dtype", "float64")
+            try:
+                dtype = np.dtype(dtype_name) if isinstance(dtype_name, str) else None
+            except TypeError:
+                dtype = None
+            if dtype is None or dtype.kind not in _EXTRA_KINDS:
+                raise TorchfaceError(
+                    f"array dtype is not a numeric numpy dtype name ({_type_name(dtype_name)})"
+                )
+            data = value["__ndarray__"]
+            if not isinstance(data, list | int | float):
+                raise TorchfaceError(
+                    f"array data is a {_type_name(data)}, expected a (nested) list of numbers"
+                )
+            try:
+                with np.errstate(all="ignore"):
+                    return np.array(data, dtype=dtype)
+            except (ValueError, TypeError, OverflowError):
+                raise TorchfaceError(f"array data is ragged or does not fit dtype {dtype.name}") from None
         return {k: _from_json(v) for k, v in value.items()}
     if isinstance(value, list):
         return [_from_json(v) for v in value]
     return value
+
+
+def _clean_extra(name: str, line: int, extra: object, skipped: list[Skipped]) -> dict[str, Any]:
+    """The keys of a frame's ``extra`` that decode; each one that does not is reported (the
+    frame itself is fine: an extra is auxiliary data, not a reason to skip it)."""
+    if extra is None:
+        return {}
+    if not isinstance(extra, dict):
+        skipped.append(Skipped(name, f"extra is a {_type_name(extra)}, expected an object; ignored", line))
+        return {}
+    out = {}
+    for k, v in extra.items():
+        try:
+            _from_json(v)
+        except TorchfaceError as e:
+            skipped.append(Skipped(name, f"extra {k[:40]!r}: {e}; ignored", line))
+            continue
+        except RecursionError:
+            skipped.append(Skipped(name, f"extra {k[:40]!r}: nested too deeply; ignored", line))
+            continue
+        out[k] = v
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -260,10 +610,13 @@ class RecordingWriter:
     ) -> None:
         if color_format not in COLOR_FORMATS:
             raise TorchfaceError(f"color_format: expected one of {COLOR_FORMATS}, got {color_format!r}")
-        if not (depth_scale_mm > 0 and math.isfinite(depth_scale_mm)):
-            raise TorchfaceError(f"depth_scale_mm: expected a positive number, got {depth_scale_mm!r}")
+        lo, hi = DEPTH_SCALE_MM_RANGE
+        if not (lo <= depth_scale_mm <= hi):  # what the reader accepts (False for NaN)
+            raise TorchfaceError(
+                f"depth_scale_mm: expected a number in [{lo:g}, {hi:g}], got {depth_scale_mm!r}"
+            )
         self.dir = Path(dir)
-        self.intrinsics = intrinsics
+        self.intrinsics = check_intrinsics(intrinsics)
         self.color_format = color_format
         self.depth_scale_mm = float(depth_scale_mm)
         self.jpeg_quality = int(jpeg_quality)
@@ -405,25 +758,38 @@ class RecordingWriter:
 # reader
 
 
-def _read_header(path: Path) -> dict[str, Any]:
-    hp = path / "recording.json"
-    try:
-        header = json.loads(hp.read_text())
-    except FileNotFoundError:
-        raise SourceError(f"{hp}: missing; not a {FORMAT_NAME} directory") from None
-    except (OSError, ValueError) as e:
-        raise SourceError(f"{hp}: cannot be read as JSON ({e})") from None
+# rec stores depth as uint16 * depth_scale_mm millimetres: 1 um to 1 m per unit
+DEPTH_SCALE_MM_RANGE = (1e-3, 1e3)
+
+
+def _read_header(folder: Folder) -> dict[str, Any]:
+    hp = folder.root / "recording.json"
+    if not folder.has("recording.json"):
+        raise SourceError(f"{hp}: missing; not a {FORMAT_NAME} directory")
+    header = folder.read_json("recording.json")
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        got = header.get("format") if isinstance(header, dict) else type(header).__name__
-        raise SourceError(f"{hp}: format is {got!r}, expected {FORMAT_NAME!r}")
-    if not isinstance(header.get("version"), int) or header["version"] > FORMAT_VERSION:
-        raise SourceError(
-            f"{hp}: version {header.get('version')!r} unsupported (this reader: {FORMAT_VERSION})"
+        got = header.get("format") if isinstance(header, dict) else None
+        shown = repr(got) if isinstance(got, str) and len(got) <= 40 else f"a {_type_name(got)}"
+        raise SourceError(f"{hp}: format is {shown}, expected {FORMAT_NAME!r}")
+    version = header.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
+        shown = (
+            repr(version) if isinstance(version, int) and abs(version) < 10**6 else f"a {_type_name(version)}"
         )
+        raise SourceError(f"{hp}: version {shown} unsupported (this reader: 1 to {FORMAT_VERSION})")
     for key in ("intrinsics", "depth_scale_mm"):
         if key not in header:
             raise SourceError(f"{hp}: lacks the field {key!r}")
     return header
+
+
+def _json_error(e: BaseException) -> str:
+    """json's own message (positions only, no data) or a word for a nesting bomb."""
+    if isinstance(e, RecursionError):
+        return "nested too deeply"
+    if isinstance(e, json.JSONDecodeError):
+        return f"{e.msg} at line {e.lineno} column {e.colno}"
+    return type(e).__name__
 
 
 class RecordingSource(IndexedSource):
@@ -433,78 +799,105 @@ class RecordingSource(IndexedSource):
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         path = Path(path)
-        self.header = _read_header(path)
-        try:
-            intrinsics = Intrinsics.from_dict(self.header["intrinsics"])
-        except (TorchfaceError, TypeError, ValueError) as e:
-            raise SourceError(f"{path / 'recording.json'}: bad intrinsics ({e})") from None
-        self.depth_scale_mm = float(self.header["depth_scale_mm"])
+        folder = Folder(path)
+        self.header = _read_header(folder)
+        where = str(path / "recording.json")
+        intrinsics = intrinsics_from_json(where, self.header["intrinsics"])
+        self.depth_scale_mm = checked_scale(
+            where, "depth_scale_mm", self.header["depth_scale_mm"], *DEPTH_SCALE_MM_RANGE
+        )
         self.skipped = []
-        entries = self._read_index(path)
-        super().__init__(path, intrinsics, entries)
+        entries = self._read_index(folder)
+        super().__init__(path, intrinsics, entries, folder)
 
-    def _read_index(self, path: Path) -> list[Entry]:
-        ip = path / "frames.jsonl"
+    def _read_index(self, folder: Folder) -> list[Entry]:
+        ip = folder.root / "frames.jsonl"
         name = str(ip)
-        try:
-            raw = ip.read_bytes()
-        except FileNotFoundError:
-            raise SourceError(f"{ip}: missing; the recording has no index") from None
-        lines = raw.split(b"\n")
-        tail = lines.pop()  # b"" when the file ends with a newline
+        if not folder.has("frames.jsonl"):
+            raise SourceError(f"{ip}: missing; the recording has no index")
+        raw = folder.read("frames.jsonl", INDEX_FILE_LIMIT)
+        body, sep, tail = raw.rpartition(b"\n")
+        if not sep:  # no newline at all: the only line is the partial one
+            body, tail = b"", raw
         entries: list[Entry] = []
-        for n, text in enumerate(lines, start=1):
-            if not text.strip():
-                continue
-            e = self._parse_line(path, name, n, text)
-            if e is not None:
-                entries.append(e)
+        n_lines = body.count(b"\n") + 1 if sep else 0
+        if body:
+            for n, text in text_lines(name, body, self.skipped):
+                if not text.strip():
+                    continue
+                e = self._parse_line(folder, name, n, text)
+                if e is not None:
+                    entries.append(e)
         if tail.strip():
             self.skipped.append(
                 Skipped(
                     name,
                     f"truncated last index line (partial write, {len(tail)} bytes), ignored",
-                    len(lines) + 1,
+                    n_lines + 1,
                 )
             )
-        check_monotonic(name, entries)
-        return entries
+        entries = drop_duplicates(name, entries, self.skipped)
+        return keep_in_order(name, entries, self.skipped)
 
-    def _parse_line(self, path: Path, name: str, n: int, text: bytes) -> Entry | None:
+    def _parse_line(self, folder: Folder, name: str, n: int, text: str) -> Entry | None:
+        def skip(reason: str) -> None:
+            self.skipped.append(Skipped(name, reason, n))
+
         try:
             d = json.loads(text)
-            t = float(d["timestamp"])
-            files = (str(d["depth"]), str(d["color"]))
-        except (ValueError, KeyError, TypeError) as e:
-            self.skipped.append(Skipped(name, f"unreadable index line ({type(e).__name__}: {e})", n))
+        except (ValueError, RecursionError) as e:
+            skip(f"unreadable index line ({_json_error(e)})")
             return None
-        if not math.isfinite(t):
-            self.skipped.append(Skipped(name, f"timestamp {t} is not finite", n))
+        if not isinstance(d, dict):
+            skip(f"unreadable index line (a JSON {_type_name(d)}, expected an object)")
             return None
-        for f in files:
-            if not (path / f).is_file():
-                self.skipped.append(Skipped(str(path / f), "file named in the index is missing", n))
+        for key in ("timestamp", "depth", "color"):
+            if key not in d:
+                skip(f"unreadable index line (no field {key!r})")
                 return None
-        return Entry(t, files, n, d)
+        t = d["timestamp"]
+        if isinstance(t, bool) or not isinstance(t, int | float):
+            skip(f"unreadable index line (timestamp is a {_type_name(t)}, expected a number)")
+            return None
+        try:
+            t = float(t)
+        except OverflowError:
+            t = math.inf
+        why = timestamp_problem(t)
+        if why is not None:
+            skip(why)
+            return None
+        files = (d["depth"], d["color"])
+        for key, f in zip(("depth", "color"), files):
+            if not isinstance(f, str):
+                skip(f"unreadable index line ({key} is a {_type_name(f)}, expected a file name)")
+                return None
+        for f in files:
+            why = folder.problem(f)
+            if why is not None:
+                self.skipped.append(Skipped(folder.display(f), why, n))
+                return None
+        index = d.get("index")
+        if index is not None and (isinstance(index, bool) or not isinstance(index, int)):
+            skip(f"field 'index' is a {_type_name(index)}, expected an integer; ignored")
+            index = None
+        segment = d.get("segment")
+        if segment is not None and not isinstance(segment, str):
+            skip(f"segment label is a {_type_name(segment)}, expected a string; the frame is read unlabelled")
+            segment = None
+        extra = _clean_extra(name, n, d.get("extra"), self.skipped)
+        return Entry(t, files, n, {"index": index, "segment": segment, "extra": extra})
 
     def _decode(self, position: int, entry: Entry) -> Frame:
-        depth_file, color_file = (self.path / f for f in entry.files)
-        units = read_depth_png(depth_file)
-        color = read_color(color_file)
+        depth_file, color_file = (self.folder.path(f) for f in entry.files)
+        units = read_depth_png(depth_file, size=self._size)
+        color = read_color(color_file, size=self._size)
         K = self.intrinsics
-        if units.shape != (K.height, K.width):
-            raise FrameDecodeError(
-                depth_file, f"size {units.shape[::-1]} differs from intrinsics {K.width}x{K.height}"
-            )
-        if color.shape[:2] != (K.height, K.width):
-            raise FrameDecodeError(
-                color_file, f"size {color.shape[1::-1]} differs from intrinsics {K.width}x{K.height}"
-            )
         depth = units.astype(np.float32) * np.float32(self.depth_scale_mm / 1000.0)
         d = entry.data
-        extra = _from_json(d.get("extra") or {})
-        extra["recording_index"] = d.get("index")
-        return Frame(entry.timestamp, color, depth, K, position, d.get("segment"), extra)
+        extra = _from_json(d["extra"])
+        extra["recording_index"] = d["index"]
+        return Frame(entry.timestamp, color, depth, K, position, d["segment"], extra)
 
     def segments(self) -> list[dict[str, Any]]:
         """Contiguous runs of a segment label: ``{"name", "first", "last", "frames"}`` (positions)."""
@@ -522,11 +915,13 @@ class RecordingSource(IndexedSource):
 
     def info(self) -> dict[str, Any]:
         info = super().info()
+        h = self.header
+        # only strings from the free-form header fields: a NaN there would make info invalid JSON
         info.update(
-            sensor=self.header.get("sensor"),
-            created=self.header.get("created"),
+            sensor=h.get("sensor") if isinstance(h.get("sensor"), str) else None,
+            created=h.get("created") if isinstance(h.get("created"), str) else None,
             depth_scale_mm=self.depth_scale_mm,
-            color_format=self.header.get("color_format"),
+            color_format=h.get("color_format") if isinstance(h.get("color_format"), str) else None,
             intrinsics_source="recording.json",
         )
         return info

@@ -60,13 +60,22 @@ def _accepted() -> str:
     return ", ".join(f"{s}:DIR" for s in SCHEMES) + ", or a bare directory holding one of those layouts"
 
 
+def _is_dir(p: Path) -> bool:
+    try:
+        return p.is_dir()
+    except (OSError, ValueError):  # ValueError: a NUL in the path; OSError: a name too long...
+        return False
+
+
 def detect_format(path: str | os.PathLike[str]) -> str:
     """Scheme of a bare directory, by its marker files; ``UnknownSourceError`` if none match."""
     p = Path(path)
-    if not p.is_dir():
+    if not _is_dir(p):
         raise UnknownSourceError(f"{p}: no such directory (accepted sources: {_accepted()})")
     for scheme, markers in _MARKERS:
-        if any((p / m).is_file() for m in markers):
+        # lexists: a marker that is a broken link or a FIFO still says the layout; its reader
+        # then says what is wrong with it
+        if any(os.path.lexists(p / m) for m in markers):
             return scheme
     marks = ", ".join(f"{m} ({s})" for s, ms in _MARKERS for m in ms)
     raise UnknownSourceError(
@@ -96,7 +105,7 @@ def open_source(uri: str | os.PathLike[str], **options: Any) -> FrameSource:
     fakenect); an option the reader does not take is a ``SourceError`` naming it.
     """
     scheme, path = parse_uri(uri)
-    if not path.is_dir():
+    if not _is_dir(path):
         raise SourceError(f"{path}: no such directory (from {os.fspath(uri)!r})")
     try:
         return SCHEMES[scheme](path, **options)

@@ -40,17 +40,34 @@ import numpy as np
 from torchface.errors import ShapeError, TorchfaceError
 from torchface.geometry.camera import Intrinsics
 from torchface.sensors._images import (
-    FrameDecodeError,
     SourceError,
     png_bytes,
     read_color,
     read_depth_png,
+    read_regular,
     write_atomic,
 )
 from torchface.sensors.frame import Frame, Skipped
-from torchface.sensors.recording import Entry, IndexedSource, check_monotonic, depth_m_to_units
+from torchface.sensors.recording import (
+    INDEX_FILE_LIMIT,
+    META_FILE_LIMIT,
+    Entry,
+    Folder,
+    IndexedSource,
+    check_intrinsics,
+    checked_intrinsics,
+    checked_scale,
+    depth_m_to_units,
+    drop_duplicates,
+    intrinsics_from_json,
+    keep_in_order,
+    text_lines,
+    timestamp_problem,
+)
 
 TUM_DEPTH_SCALE = 5000.0
+DEPTH_SCALE_RANGE = (1.0, 1e6)  # stored units per metre: 1 m to 1 um steps
+MAX_ABS_TRANSLATION = 1e6  # metres: beyond it a ground-truth translation is a corrupt number
 
 
 # ----------------------------------------------------------------------------------------------
@@ -115,20 +132,33 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
 # trajectory files
 
 
-def read_tum_trajectory(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+def read_tum_trajectory(
+    path: str | os.PathLike[str], skipped: list[Skipped] | None = None, folder: Folder | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Read "timestamp tx ty tz qx qy qz qw" lines.
 
+    skipped: None = a malformed line (not UTF-8, not 8 numbers, non-finite, zero quaternion,
+        time going back) is a ``SourceError`` naming the file and line; a list = such lines
+        are appended to it and left out (how ``TumSource`` reads ``groundtruth.txt``)
+    folder: the recording's folder, to which ``path`` (a name inside it) is then confined
     returns: times (N,) float64 seconds; poses (N, 4, 4) float64 homogeneous matrices
-    raises: SourceError naming the file and line of a malformed row or a decreasing time
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise SourceError(f"{path}: cannot be read ({e.strerror or e})") from None
+    if folder is not None:
+        data = folder.read(str(path), INDEX_FILE_LIMIT)
+        path = folder.root / path
+    else:
+        data = read_regular(path, INDEX_FILE_LIMIT, SourceError)
+    name = str(path)
+
+    def bad(n: int, why: str) -> None:
+        if skipped is None:
+            raise SourceError(f"{name}:{n}: {why}")
+        skipped.append(Skipped(name, f"{why}; ground-truth line skipped", n))
+
     times, rows = [], []
     prev = -math.inf
-    for n, line in enumerate(text.splitlines(), start=1):
+    for n, line in text_lines(name, data, skipped):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
@@ -136,15 +166,25 @@ def read_tum_trajectory(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.nd
         try:
             vals = [float(p) for p in parts]
         except ValueError:
-            raise SourceError(f"{path}:{n}: not numbers: {s[:80]!r}") from None
+            bad(n, "not numbers")
+            continue
         if len(vals) != 8:
-            raise SourceError(
-                f"{path}:{n}: expected 8 values 'timestamp tx ty tz qx qy qz qw', got {len(vals)}"
-            )
-        if not all(math.isfinite(v) for v in vals) or np.linalg.norm(vals[4:]) < 1e-9:
-            raise SourceError(f"{path}:{n}: non-finite value or zero quaternion")
+            bad(n, f"expected 8 values 'timestamp tx ty tz qx qy qz qw', got {len(vals)}")
+            continue
+        why = timestamp_problem(vals[0])
+        if why is not None:
+            bad(n, why)
+            continue
+        qn = float(np.linalg.norm(vals[4:]))
+        if not all(math.isfinite(v) and abs(v) <= MAX_ABS_TRANSLATION for v in vals[1:4]):
+            bad(n, f"a translation that is not finite or beyond {MAX_ABS_TRANSLATION:g} m")
+            continue
+        if not (math.isfinite(qn) and qn > 1e-9):
+            bad(n, "non-finite value or zero quaternion")
+            continue
         if vals[0] < prev:
-            raise SourceError(f"{path}:{n}: timestamp {vals[0]:.6f} is earlier than the previous {prev:.6f}")
+            bad(n, f"timestamp {vals[0]:.6f} is earlier than the previous {prev:.6f}")
+            continue
         prev = vals[0]
         times.append(vals[0])
         rows.append(vals[1:])
@@ -212,26 +252,40 @@ def interpolate_pose(
 # reader
 
 
-def _read_list(path: Path, root: Path, skipped: list[Skipped]) -> list[Entry]:
+def _timestamp(field: str) -> tuple[float | None, str | None]:
+    """(seconds, None) or (None, why not) of a timestamp field of a TUM list."""
+    try:
+        t = float(field)
+    except ValueError:
+        return None, "the timestamp is not a number"
+    why = timestamp_problem(t)
+    return (None, why) if why else (t, None)
+
+
+def _read_list(folder: Folder, name: str, skipped: list[Skipped]) -> list[Entry]:
     """Entries of rgb.txt / depth.txt; bad lines and missing files are reported and left out."""
+    path = str(folder.root / name)
     entries: list[Entry] = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in text_lines(path, folder.read(name, INDEX_FILE_LIMIT), skipped):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
         parts = s.split()
-        try:
-            t = float(parts[0])
-            f = parts[1]
-        except (ValueError, IndexError):
-            skipped.append(Skipped(str(path), f"expected 'timestamp filename', got {s[:80]!r}", n))
+        if len(parts) < 2:
+            skipped.append(Skipped(path, f"expected 'timestamp filename', got {len(parts)} field", n))
             continue
-        if not (root / f).is_file():
-            skipped.append(Skipped(str(root / f), "file named in the index is missing", n))
+        t, why = _timestamp(parts[0])
+        f = parts[1]
+        if t is None:
+            skipped.append(Skipped(path, f"expected 'timestamp filename': {why}", n))
+            continue
+        why = folder.problem(f)
+        if why is not None:
+            skipped.append(Skipped(folder.display(f), why, n))
             continue
         entries.append(Entry(t, (f,), n))
-    check_monotonic(str(path), entries)
-    return entries
+    entries = drop_duplicates(path, entries, skipped)
+    return keep_in_order(path, entries, skipped)
 
 
 def associate(
@@ -263,31 +317,38 @@ def associate(
     )
 
 
-def read_intrinsics_file(root: Path) -> tuple[Intrinsics, float, str]:
-    """(intrinsics, depth_scale, where from) of a TUM-layout directory."""
-    ij = root / "intrinsics.json"
-    if ij.is_file():
-        try:
-            d = json.loads(ij.read_text())
-            return Intrinsics.from_dict(d), float(d.get("depth_scale", TUM_DEPTH_SCALE)), "intrinsics.json"
-        except (ValueError, TypeError, TorchfaceError) as e:
-            raise SourceError(f"{ij}: bad intrinsics ({e})") from None
-    ct = root / "camera.txt"
-    if ct.is_file():
-        for n, line in enumerate(ct.read_text().splitlines(), start=1):
+def read_intrinsics_file(root: str | os.PathLike[str] | Folder) -> tuple[Intrinsics, float, str]:
+    """(intrinsics, depth_scale, where from) of a TUM-layout directory; a ``SourceError``
+    naming the file, line and field if its intrinsics or depth scale are unusable."""
+    folder = root if isinstance(root, Folder) else Folder(root)
+    if folder.has("intrinsics.json"):
+        where = str(folder.root / "intrinsics.json")
+        d = folder.read_json("intrinsics.json")
+        K = intrinsics_from_json(where, d)
+        scale = checked_scale(where, "depth_scale", d.get("depth_scale", TUM_DEPTH_SCALE), *DEPTH_SCALE_RANGE)
+        return K, scale, "intrinsics.json"
+    if folder.has("camera.txt"):
+        ct = str(folder.root / "camera.txt")
+        for n, line in text_lines(ct, folder.read("camera.txt", META_FILE_LIMIT), None):
             s = line.strip()
             if not s or s.startswith("#"):
                 continue
             try:
                 v = [float(x) for x in s.split()]
-                if len(v) not in (4, 6):
-                    raise ValueError(f"{len(v)} values")
-            except ValueError as e:
-                raise SourceError(f"{ct}:{n}: expected 'fx fy cx cy [width height]' ({e})") from None
-            w, h = (int(v[4]), int(v[5])) if len(v) == 6 else (640, 480)
-            return Intrinsics(w, h, v[0], v[1], v[2], v[3]), TUM_DEPTH_SCALE, "camera.txt"
+            except ValueError:
+                raise SourceError(f"{ct}:{n}: expected 'fx fy cx cy [width height]': not numbers") from None
+            if len(v) not in (4, 6):
+                raise SourceError(f"{ct}:{n}: expected 'fx fy cx cy [width height]', got {len(v)} values")
+            w, h = (v[4], v[5]) if len(v) == 6 else (640, 480)
+            K = checked_intrinsics(f"{ct}:{n}", w, h, v[0], v[1], v[2], v[3])
+            return K, TUM_DEPTH_SCALE, "camera.txt"
         raise SourceError(f"{ct}: no intrinsics line")
     return Intrinsics.kinect_v1(), TUM_DEPTH_SCALE, "default (Kinect v1: no intrinsics.json or camera.txt)"
+
+
+def _reason(e: SourceError) -> str:
+    """An error's message without its leading 'file: ' (the Skipped record names the file)."""
+    return str(e).split(": ", 1)[-1]
 
 
 class TumSource(IndexedSource):
@@ -305,20 +366,20 @@ class TumSource(IndexedSource):
         root = Path(path)
         if not root.is_dir():
             raise SourceError(f"{root}: not a directory")
+        folder = Folder(root)
         self.tolerance = tolerance
         self.skipped = []
-        intrinsics, self.depth_scale, self.intrinsics_source = read_intrinsics_file(root)
-        assoc = root / "associations.txt"
-        if assoc.is_file():
+        intrinsics, self.depth_scale, self.intrinsics_source = read_intrinsics_file(folder)
+        if folder.has("associations.txt"):
             self.association = "associations.txt"
-            entries = self._read_associations(assoc, root)
+            entries = self._read_associations(folder)
         else:
             self.association = f"nearest timestamp within {tolerance} s"
             for f in ("rgb.txt", "depth.txt"):
-                if not (root / f).is_file():
+                if not folder.has(f):
                     raise SourceError(f"{root}: missing {f} (and no associations.txt)")
-            rgb = _read_list(root / "rgb.txt", root, self.skipped)
-            depth = _read_list(root / "depth.txt", root, self.skipped)
+            rgb = _read_list(folder, "rgb.txt", self.skipped)
+            depth = _read_list(folder, "depth.txt", self.skipped)
             pairs, lone_rgb, lone_depth = associate(rgb, depth, tolerance)
             for e in lone_depth:
                 self.skipped.append(
@@ -332,48 +393,52 @@ class TumSource(IndexedSource):
                 Entry(d.timestamp, (d.files[0], r.files[0]), d.line, {"rgb_timestamp": r.timestamp})
                 for r, d in pairs
             ]
-        gt = root / "groundtruth.txt"
         self.gt_times: np.ndarray = np.zeros(0)
         self.gt_poses: np.ndarray = np.zeros((0, 4, 4))
-        if gt.is_file():
-            self.gt_times, self.gt_poses = read_tum_trajectory(gt)
+        if folder.has("groundtruth.txt"):
+            # ground truth rides along with the frames: a bad line (or file) loses only itself
+            try:
+                self.gt_times, self.gt_poses = read_tum_trajectory("groundtruth.txt", self.skipped, folder)
+            except SourceError as e:
+                self.skipped.append(
+                    Skipped(str(root / "groundtruth.txt"), f"{_reason(e)}; ground truth ignored")
+                )
         self.gt_max_gap = gt_max_gap
-        super().__init__(root, intrinsics, entries)
+        super().__init__(root, intrinsics, entries, folder)
 
-    def _read_associations(self, path: Path, root: Path) -> list[Entry]:
+    def _read_associations(self, folder: Folder) -> list[Entry]:
+        path = str(folder.root / "associations.txt")
         entries = []
-        for n, line in enumerate(path.read_text().splitlines(), start=1):
+        form = "expected 't_rgb rgb_file t_depth depth_file'"
+        for n, line in text_lines(path, folder.read("associations.txt", INDEX_FILE_LIMIT), self.skipped):
             s = line.strip()
             if not s or s.startswith("#"):
                 continue
             p = s.split()
-            try:
-                t1, f1, t2, f2 = float(p[0]), p[1], float(p[2]), p[3]
-            except (ValueError, IndexError):
-                self.skipped.append(
-                    Skipped(str(path), f"expected 't_rgb rgb_file t_depth depth_file', got {s[:80]!r}", n)
-                )
+            if len(p) < 4:
+                self.skipped.append(Skipped(path, f"{form}, got {len(p)} fields", n))
                 continue
+            (t1, why1), (t2, why2) = _timestamp(p[0]), _timestamp(p[2])
+            if t1 is None or t2 is None:
+                self.skipped.append(Skipped(path, f"{form}: {why1 or why2}", n))
+                continue
+            f1, f2 = p[1], p[3]
             # TUM's associate.py writes rgb first; accept depth first too, told by the folder name
             (tr, fr), (td, fd) = ((t2, f2), (t1, f1)) if f1.startswith("depth") else ((t1, f1), (t2, f2))
-            missing = [f for f in (fd, fr) if not (root / f).is_file()]
-            if missing:
-                self.skipped.append(Skipped(str(root / missing[0]), "file named in the index is missing", n))
+            problems = [(f, w) for f in (fd, fr) if (w := folder.problem(f)) is not None]
+            if problems:
+                f, why = problems[0]
+                self.skipped.append(Skipped(folder.display(f), why, n))
                 continue
             entries.append(Entry(td, (fd, fr), n, {"rgb_timestamp": tr}))
-        check_monotonic(str(path), entries)
-        return entries
+        entries = drop_duplicates(path, entries, self.skipped)
+        return keep_in_order(path, entries, self.skipped)
 
     def _decode(self, position: int, entry: Entry) -> Frame:
-        depth_file, rgb_file = (self.path / f for f in entry.files)
-        units = read_depth_png(depth_file)
-        color = read_color(rgb_file)
+        depth_file, rgb_file = (self.folder.path(f) for f in entry.files)
+        units = read_depth_png(depth_file, size=self._size)
+        color = read_color(rgb_file, size=self._size)
         K = self.intrinsics
-        for f, shape in ((depth_file, units.shape), (rgb_file, color.shape[:2])):
-            if shape != (K.height, K.width):
-                raise FrameDecodeError(
-                    f, f"size {shape[1]}x{shape[0]} differs from the intrinsics' {K.width}x{K.height}"
-                )
         depth = units.astype(np.float32) / np.float32(self.depth_scale)
         extra: dict[str, Any] = {"rgb_timestamp": entry.data.get("rgb_timestamp")}
         pose = interpolate_pose(
@@ -416,8 +481,8 @@ class TumWriter:
         fsync: bool = False,
     ) -> None:
         self.dir = Path(dir)
-        self.intrinsics = intrinsics
-        self.depth_scale = float(depth_scale)
+        self.intrinsics = check_intrinsics(intrinsics)
+        self.depth_scale = checked_scale("TumWriter", "depth_scale", depth_scale, *DEPTH_SCALE_RANGE)
         self.fsync = fsync
         names = (
             "rgb.txt",

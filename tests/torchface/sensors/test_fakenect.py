@@ -153,14 +153,23 @@ def test_missing_file_and_bad_index_lines(tmp_path: Path) -> None:
     assert any("no colour frame" in r for r in reasons)
 
 
-def test_out_of_order_refused_naming_the_line(tmp_path: Path) -> None:
+def test_out_of_order_frame_skipped_and_disorder_refused(tmp_path: Path) -> None:
     write_fk(tmp_path, 3, accel=False)
     p = tmp_path / "INDEX.txt"
     lines = p.read_text().splitlines()
-    lines = lines[:2] + lines[4:] + lines[2:4]
-    p.write_text("\n".join(lines) + "\n")
-    with pytest.raises(SourceError, match=r"INDEX.txt:5: timestamp .* earlier"):
-        FakenectSource(tmp_path)
+    p.write_text("\n".join(lines[:2] + lines[4:] + lines[2:4]) + "\n")  # frame 1 moved to the end
+    src = FakenectSource(tmp_path)
+    # [t0, t2, t1]: dropping either t2 (lines 3-4) or t1 (lines 5-6) restores the order
+    assert all("out of time order" in s.reason for s in src.skipped)
+    dropped = sorted(s.line for s in src.skipped)
+    kept = [f.extra["counter"] for f in src]
+    assert (dropped, kept) in (([3, 4], [0, 1]), ([5, 6], [0, 2]))
+    write_fk(tmp_path / "b", 5, accel=False)
+    p = tmp_path / "b" / "INDEX.txt"
+    lines = p.read_text().splitlines()
+    p.write_text("\n".join(lines[::-1]) + "\n")
+    with pytest.raises(SourceError, match=r"INDEX.txt:\d+: timestamp .* earlier .* 4 of 5 lines"):
+        FakenectSource(tmp_path / "b")
 
 
 def test_writer_rejects_non_vga(tmp_path: Path) -> None:

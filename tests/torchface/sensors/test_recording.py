@@ -252,13 +252,25 @@ def test_missing_file_named_in_index(tmp_path: Path) -> None:
     assert "missing" in src.skipped[0].reason
 
 
-def test_out_of_order_index_is_refused_naming_the_line(tmp_path: Path) -> None:
+def test_a_frame_out_of_time_order_is_skipped_naming_its_line(tmp_path: Path) -> None:
     write_rec(tmp_path, 3)
     index = tmp_path / "frames.jsonl"
     lines = index.read_text().splitlines()
     lines[1], lines[2] = lines[2], lines[1]
     index.write_text("\n".join(lines) + "\n")
-    with pytest.raises(SourceError, match=r"frames.jsonl:3: timestamp .* earlier"):
+    src = RecordingSource(tmp_path)
+    [skip] = src.skipped
+    assert skip.file == str(index) and skip.line in (2, 3) and "out of time order" in skip.reason
+    ts = [f.timestamp for f in src]
+    assert len(ts) == 2 and ts == sorted(ts)  # kept, never reordered
+
+
+def test_an_index_mostly_out_of_order_is_refused_naming_the_line(tmp_path: Path) -> None:
+    write_rec(tmp_path, 5)
+    index = tmp_path / "frames.jsonl"
+    lines = index.read_text().splitlines()
+    index.write_text("\n".join(reversed(lines)) + "\n")
+    with pytest.raises(SourceError, match=r"frames.jsonl:2: timestamp .* earlier.* 4 of 5 lines"):
         RecordingSource(tmp_path)
 
 

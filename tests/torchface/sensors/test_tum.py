@@ -180,25 +180,39 @@ def test_missing_file_named_in_index(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("index", ["associations.txt", "depth.txt"])
-def test_out_of_order_refused_naming_the_line(tmp_path: Path, index: str) -> None:
-    write_tum(tmp_path, 3)
+def test_out_of_order_frame_skipped_and_disorder_refused(tmp_path: Path, index: str) -> None:
+    write_tum(tmp_path, 5)
     if index == "depth.txt":
         (tmp_path / "associations.txt").unlink()
     p = tmp_path / index
-    lines = p.read_text().splitlines()
+    text = p.read_text()
+    lines = text.splitlines()
     lines[-1], lines[-2] = lines[-2], lines[-1]
     p.write_text("\n".join(lines) + "\n")
-    n = len(lines)
-    with pytest.raises(SourceError, match=rf"{index}:{n}: timestamp .* earlier"):
+    src = TumSource(tmp_path)
+    [skip] = [s for s in src.skipped if "out of time order" in s.reason]
+    assert skip.file == str(p) and skip.line in (len(lines) - 1, len(lines))
+    assert len(src) == 4 and [f.timestamp for f in src] == sorted(f.timestamp for f in src)
+    # most lines out of order: not one take in time order; refused, naming the file and line
+    frames = [x for x in text.splitlines() if x and not x.startswith("#")]
+    heads = [x for x in text.splitlines() if not x or x.startswith("#")]
+    p.write_text("\n".join(heads + frames[::-1]) + "\n")
+    with pytest.raises(SourceError, match=rf"{index}:{len(heads) + 2}: timestamp .* earlier"):
         TumSource(tmp_path)
 
 
-def test_bad_groundtruth_line_is_named(tmp_path: Path) -> None:
-    write_tum(tmp_path, 2)
-    with open(tmp_path / "groundtruth.txt", "a") as f:
+def test_bad_groundtruth_line_is_reported_and_skipped(tmp_path: Path) -> None:
+    poses = write_tum(tmp_path, 2)
+    gt = tmp_path / "groundtruth.txt"
+    n = len(gt.read_text().splitlines()) + 1
+    with open(gt, "a") as f:
         f.write("1.0 2.0 3.0\n")
-    with pytest.raises(SourceError, match=r"groundtruth.txt:\d+: expected 8 values"):
-        TumSource(tmp_path)
+    src = TumSource(tmp_path)
+    [skip] = src.skipped
+    assert skip.file == str(gt) and skip.line == n and "expected 8 values" in skip.reason
+    np.testing.assert_allclose(src[1].extra["groundtruth"], poses[1], atol=1e-6)
+    with pytest.raises(SourceError, match=rf"groundtruth.txt:{n}: expected 8 values"):
+        read_tum_trajectory(gt)  # read on its own (an evaluation's input): strict
 
 
 def test_refuses_overwrite(tmp_path: Path) -> None:
