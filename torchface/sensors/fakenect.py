@@ -191,7 +191,7 @@ class FakenectSource(IndexedSource):
                 continue
             why = folder.problem(s)
             if why is not None:
-                self.skipped.append(Skipped(folder.display(s), why, n))
+                self.skipped.append(folder.skipped(name, n, s, why))
                 continue
             lines.append(Entry(t, (s,), n, {"type": m.group(1), "counter": int(m.group(3))}))
         lines = drop_duplicates(name, lines, self.skipped)

@@ -272,20 +272,29 @@ class Folder:
                 f"{self.root}: cannot be opened ({getattr(e, 'strerror', None) or e})"
             ) from None
 
+    # what is wrong with a name itself (reported against the index line, not as a file)
+    _EMPTY = "an empty file name"
+    _NUL = "a file name holding a NUL character"
+    _ABSOLUTE = "an absolute path; indexed files must lie inside the recording's folder"
+    _UP = "a path leading out of the recording's folder ('..'); refused"
+    _NAME_PROBLEMS = (_EMPTY, _NUL, _ABSOLUTE, _UP)
+
     def problem(self, name: str) -> str | None:
         """None if ``name`` (relative to the folder) is a regular file inside it, else why not."""
         if not name:
-            return "empty file name"
+            return self._EMPTY
         if "\x00" in name:
-            return "the file name holds a NUL character"
+            return self._NUL
         if os.path.isabs(name):
-            return "an absolute path: indexed files must lie inside the recording's folder"
+            return self._ABSOLUTE
+        if os.path.normpath(name).split(os.sep)[0] == "..":
+            return self._UP
         try:
             real = (self.root / name).resolve()  # follows every link on the way
         except (OSError, RuntimeError) as e:  # RuntimeError: a symbolic link loop (Python < 3.13)
             return f"cannot be resolved ({getattr(e, 'strerror', None) or e})"
         if not real.is_relative_to(self.real):
-            return "lies outside the recording's folder (by '..' or a symbolic link); refused"
+            return "a symbolic link leading out of the recording's folder; refused"
         try:
             st = os.stat(real)
         except FileNotFoundError:
@@ -295,6 +304,14 @@ class Folder:
         if not stat.S_ISREG(st.st_mode):
             return "not a regular file"
         return None
+
+    def skipped(self, index_file: str, line: int | None, name: str, why: str) -> Skipped:
+        """The record of an index line whose file ``name`` has the ``problem`` ``why``: against
+        the index line if the name itself is at fault, else against the file."""
+        if why in self._NAME_PROBLEMS:
+            shown = repr(name) if len(name) <= 120 else repr(name[:120]) + "..."
+            return Skipped(index_file, f"file {shown}: {why}", line)
+        return Skipped(self.display(name), why, line)
 
     def path(self, name: str) -> Path:
         """``root / name`` if it passes ``problem``, else a ``FrameDecodeError`` naming it."""
@@ -875,7 +892,7 @@ class RecordingSource(IndexedSource):
         for f in files:
             why = folder.problem(f)
             if why is not None:
-                self.skipped.append(Skipped(folder.display(f), why, n))
+                self.skipped.append(folder.skipped(name, n, f, why))
                 return None
         index = d.get("index")
         if index is not None and (isinstance(index, bool) or not isinstance(index, int)):

@@ -281,7 +281,7 @@ def _read_list(folder: Folder, name: str, skipped: list[Skipped]) -> list[Entry]
             continue
         why = folder.problem(f)
         if why is not None:
-            skipped.append(Skipped(folder.display(f), why, n))
+            skipped.append(folder.skipped(path, n, f, why))
             continue
         entries.append(Entry(t, (f,), n))
     entries = drop_duplicates(path, entries, skipped)
@@ -428,7 +428,7 @@ class TumSource(IndexedSource):
             problems = [(f, w) for f in (fd, fr) if (w := folder.problem(f)) is not None]
             if problems:
                 f, why = problems[0]
-                self.skipped.append(Skipped(folder.display(f), why, n))
+                self.skipped.append(folder.skipped(path, n, f, why))
                 continue
             entries.append(Entry(td, (fd, fr), n, {"rgb_timestamp": tr}))
         entries = drop_duplicates(path, entries, self.skipped)
