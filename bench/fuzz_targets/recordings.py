@@ -433,7 +433,7 @@ def _edit_frame_line(ctx: Ctx, edit: Callable[[bytes], bytes]) -> str:
 
 
 def m_timestamp(ctx: Ctx) -> str:
-    value = ctx.pick(["nan", "inf", "-inf", "1e300", "-1e300", "9" * 400, "1e309", "-1", "0", "abc"])
+    value = ctx.pick(["nan", "inf", "-inf", "1e300", "-1e300", "9" * 400, "9" * 20, "1e309", "-1", "abc"])
     if ctx.fmt == "fakenect":
         # the time is in the file's name: rename the file and its index line together
         lines = _lines(ctx.root / "INDEX.txt")

@@ -165,7 +165,7 @@ class FakenectSource(IndexedSource):
             raise TorchfaceError(f"depth_format: expected one of {DEPTH_FORMATS}, got {depth_format!r}")
         self.depth_format = depth_format
         index = root / "INDEX.txt"
-        if not index.is_file():
+        if not os.path.lexists(index):  # present but a FIFO, a link out...: reading it says so
             raise SourceError(f"{root}: missing INDEX.txt; not a fakenect recording")
         folder = Folder(root)
         self.skipped = []
