@@ -20,6 +20,7 @@ import io
 import os
 import re
 import stat
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -129,7 +130,10 @@ def _size_error(path: Path, got: tuple[int, int], want: tuple[int, int]) -> Fram
 
 def _pil_decode(path: Path, data: bytes, size: tuple[int, int] | None) -> Image.Image:
     try:
-        img = Image.open(io.BytesIO(data))
+        with warnings.catch_warnings():
+            if size is not None:  # checked below, before any pixel is decoded
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(io.BytesIO(data))
         if size is not None and img.size != size:
             raise _size_error(path, img.size, size)  # from the header, before any pixel is decoded
         img.load()

@@ -790,9 +790,7 @@ def _read_header(folder: Folder) -> dict[str, Any]:
         raise SourceError(f"{hp}: format is {shown}, expected {FORMAT_NAME!r}")
     version = header.get("version")
     if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
-        shown = (
-            repr(version) if isinstance(version, int) and abs(version) < 10**6 else f"a {_type_name(version)}"
-        )
+        shown = repr(version) if type(version) is int and abs(version) < 10**6 else f"a {_type_name(version)}"
         raise SourceError(f"{hp}: version {shown} unsupported (this reader: 1 to {FORMAT_VERSION})")
     for key in ("intrinsics", "depth_scale_mm"):
         if key not in header:

@@ -246,3 +246,41 @@ def test_fakenect_env_variables(tmp_path: Path) -> None:
     with pytest.raises(SourceError, match="INDEX.txt"):
         fakenect_env(tmp_path / "nothing")
     json.dumps(env)
+
+
+def test_a_counter_beyond_uint32_or_a_time_beyond_range_is_skipped(tmp_path: Path) -> None:
+    write_fk(tmp_path, 3, accel=False)
+    p = tmp_path / "INDEX.txt"
+    lines = p.read_text().splitlines()
+    for k, new in ((2, f"d-{stamp(1):f}-4294967296.pgm"), (5, f"r-{'9' * 20}-2.ppm")):
+        (tmp_path / lines[k]).rename(tmp_path / new)
+        lines[k] = new
+    p.write_text("\n".join(lines) + "\n")
+    src = FakenectSource(tmp_path)
+    reasons = {s.line: s.reason for s in src.skipped if s.file == str(p)}
+    assert "not a uint32" in reasons[3] and "is beyond" in reasons[6]
+    assert [f.extra["counter"] for f in src] == [0]
+
+
+@pytest.mark.parametrize("how", ["missing", "link-out", "wrong-size"])
+def test_a_bad_accelerometer_dump_loses_only_itself(tmp_path: Path, how: str) -> None:
+    root = tmp_path / "rec"
+    write_fk(root, 2, accel=True)
+    dump = root / f"a-{stamp(1):f}-1.dump"
+    if how == "missing":
+        dump.unlink()
+    elif how == "link-out":
+        (tmp_path / "x.dump").write_bytes(dump.read_bytes())
+        dump.unlink()
+        dump.symlink_to(tmp_path / "x.dump")
+    else:
+        dump.write_bytes(b"\0" * 5)
+    src = FakenectSource(root)
+    frames = list(src)
+    assert len(frames) == 2 and frames[0].extra["accel"]["raw"] == (0, -819, 5)
+    if how == "wrong-size":
+        assert frames[1].extra["accel"] is None
+        assert any(s.file == str(dump) and "has 5 bytes" in s.reason for s in src.skipped)
+    else:  # the dump line itself is skipped at open; frame 1 falls back to frame 0's sample
+        assert frames[1].extra["accel"]["raw"] == (0, -819, 5)
+        assert any(s.file == str(dump) for s in src.skipped)

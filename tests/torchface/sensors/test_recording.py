@@ -321,3 +321,146 @@ def test_png_levels_decode_to_the_same_pixels() -> None:
         RecordingWriter(
             "/nonexistent-never-created", Intrinsics(4, 3, 5.0, 5.0, 1.5, 1.0), png_compress_level=12
         )
+
+
+# ---------------------------------------------------------------------------------------------
+# malformed index fields (issue 19): a bad extra or label loses only itself; a bad timestamp or
+# file name skips its line; every one is reported with the file and line
+
+
+def _set_field(path: Path, line: int, key: str, raw: str) -> None:
+    """Put the JSON text ``raw`` as field ``key`` of index line ``line`` (1-based)."""
+    index = path / "frames.jsonl"
+    lines = index.read_text().splitlines()
+    d = json.loads(lines[line - 1])
+    d[key] = "__V__"
+    lines[line - 1] = json.dumps(d).replace('"__V__"', raw)
+    index.write_text("\n".join(lines) + "\n")
+
+
+BAD_EXTRAS = [
+    ("[1, 2]", "extra is a list, expected an object"),
+    ('"text"', "extra is a str, expected an object"),
+    ('{"k": {"__ndarray__": "abc"}}', "extra 'k': array data is a str"),
+    ('{"k": {"__ndarray__": [[1], [1, 2]]}}', "extra 'k': array data is ragged"),
+    ('{"k": {"__ndarray__": [1], "dtype": "bogus"}}', "extra 'k': array dtype is not a numeric"),
+    ('{"k": {"__ndarray__": [1], "dtype": "object"}}', "extra 'k': array dtype is not a numeric"),
+    ('{"k": {"__ndarray__": [1], "dtype": 5}}', "extra 'k': array dtype is not a numeric"),
+    (
+        '{"k": {"__ndarray__": [100000000000000000000000000000], "dtype": "int64"}}',
+        "does not fit dtype int64",
+    ),
+    ('{"k": {"__ndarray__": ["a", "b"]}}', "extra 'k': array data is ragged or does not fit"),
+    ('{"k": ' + "[" * 50_000 + "]" * 50_000 + "}", "unreadable index line"),
+]
+
+
+@pytest.mark.parametrize("raw, reason", BAD_EXTRAS, ids=[r for _, r in BAD_EXTRAS])
+def test_a_malformed_extra_is_reported_and_the_frame_kept(tmp_path: Path, raw: str, reason: str) -> None:
+    write_rec(tmp_path, 3)
+    _set_field(tmp_path, 2, "extra", raw)
+    src = RecordingSource(tmp_path)
+    [skip] = src.skipped
+    assert skip.file == str(tmp_path / "frames.jsonl") and skip.line == 2 and reason in skip.reason
+    frames = list(src)
+    if "unreadable" in reason:  # nested past JSON's own limit: the line itself is unreadable
+        assert [f.index for f in frames] == [0, 1]
+        return
+    assert len(frames) == 3 and np.array_equal(frames[1].color, make_arrays(1)[0])
+    assert frames[0].extra["i"] == 0 and "k" not in frames[1].extra
+
+
+def test_good_keys_of_an_extra_survive_a_bad_one(tmp_path: Path) -> None:
+    write_rec(tmp_path, 2)
+    _set_field(tmp_path, 1, "extra", '{"i": 0, "bad": {"__ndarray__": "x"}, "nan": {"__ndarray__": [NaN]}}')
+    f = RecordingSource(tmp_path)[0]
+    assert f.extra["i"] == 0 and "bad" not in f.extra and np.isnan(f.extra["nan"]).all()
+
+
+@pytest.mark.parametrize(
+    "key, raw, reason, kept",
+    [
+        ("segment", "[1]", "segment label is a list", True),
+        ("segment", "5", "segment label is a int", True),
+        ("index", '"x"', "field 'index' is a str", True),
+        ("index", "1.5", "field 'index' is a float", True),
+        ("timestamp", '"0.5"', "timestamp is a str, expected a number", False),
+        ("timestamp", "true", "timestamp is a bool", False),
+        ("timestamp", "null", "timestamp is a null", False),
+        ("timestamp", "9" * 400, "timestamp inf is not finite", False),
+        ("timestamp", "1e13", "is beyond", False),
+        ("depth", "5", "depth is a int, expected a file name", False),
+        ("color", '["a"]', "color is a list, expected a file name", False),
+    ],
+)
+def test_malformed_index_fields(tmp_path: Path, key: str, raw: str, reason: str, kept: bool) -> None:
+    write_rec(tmp_path, 3)
+    _set_field(tmp_path, 2, key, raw)
+    src = RecordingSource(tmp_path)
+    [skip] = src.skipped
+    assert skip.line == 2 and reason in skip.reason, skip
+    frames = list(src)
+    assert len(frames) == (3 if kept else 2)
+    if kept and key == "segment":
+        assert frames[1].segment is None and src.segments() is not None
+    if kept and key == "index":
+        assert frames[1].extra["recording_index"] is None
+
+
+@pytest.mark.parametrize("raw", ["[1, 2]", "7", '"text"', "null"])
+def test_an_index_line_that_is_not_an_object_is_skipped(tmp_path: Path, raw: str) -> None:
+    write_rec(tmp_path, 3)
+    index = tmp_path / "frames.jsonl"
+    lines = index.read_text().splitlines()
+    lines[1] = raw
+    index.write_text("\n".join(lines) + "\n")
+    src = RecordingSource(tmp_path)
+    [skip] = src.skipped
+    assert skip.line == 2 and "expected an object" in skip.reason and len(list(src)) == 2
+
+
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        ("version", "1", "version a str unsupported"),
+        ("version", True, "version a bool unsupported"),
+        ("version", 2, "version 2 unsupported"),
+        ("format", ["x"], "format is a list"),
+        ("intrinsics", [525, 525], "intrinsics are a list"),
+        ("depth_scale_mm", "1", "depth_scale_mm is a str"),
+    ],
+)
+def test_header_fields_of_the_wrong_type(tmp_path: Path, key: str, value, match: str) -> None:
+    write_rec(tmp_path, 1)
+    hp = tmp_path / "recording.json"
+    doc = json.loads(hp.read_text())
+    doc[key] = value
+    hp.write_text(json.dumps(doc))
+    with pytest.raises(SourceError, match=f"recording.json: {match}"):
+        RecordingSource(tmp_path)
+
+
+def test_nan_in_free_form_header_fields_stays_out_of_info(tmp_path: Path) -> None:
+    write_rec(tmp_path, 2)
+    hp = tmp_path / "recording.json"
+    doc = json.loads(hp.read_text())
+    doc.update(sensor=float("nan"), created={"x": float("inf")}, color_format=7, meta=[float("nan")])
+    hp.write_text(json.dumps(doc))
+    info = RecordingSource(tmp_path).info()
+    assert info["sensor"] is None and info["created"] is None and info["color_format"] is None
+    json.dumps(info, allow_nan=False)
+
+
+@pytest.mark.parametrize(
+    "K",
+    [
+        Intrinsics(64, 48, 0.0, 61.0, 31.5, 23.5),
+        Intrinsics(64, 48, float("nan"), 61.0, 31.5, 23.5),
+        Intrinsics(64, 48, 60.0, 61.0, float("inf"), 23.5),
+        Intrinsics(0, 48, 60.0, 61.0, 31.5, 23.5),
+    ],
+)
+def test_writer_refuses_intrinsics_the_reader_would_refuse(tmp_path: Path, K: Intrinsics) -> None:
+    with pytest.raises(TorchfaceError, match="intrinsics"):
+        RecordingWriter(tmp_path, K)
+    assert not (tmp_path / "recording.json").exists()

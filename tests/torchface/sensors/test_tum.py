@@ -234,3 +234,89 @@ def test_shared_sample_reads() -> None:
         assert f.extra["groundtruth"].shape == (4, 4)
         valid = f.depth[f.depth > 0]
         assert valid.size > 0 and valid.min() > 0.3 and valid.max() < 2.0  # face ~0.86 m, wall 1.6 m
+
+
+# ---------------------------------------------------------------------------------------------
+# issue 19: metadata refused naming file, line and field; ground truth loses only its bad lines
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("0 61 31.5 23.5 64 48", r"camera.txt:2: intrinsics fx = 0.0"),
+        ("nan 61 31.5 23.5 64 48", r"camera.txt:2: intrinsics fx = nan"),
+        ("60 61 31.5 23.5 64.5 48", r"camera.txt:2: intrinsics width = 64.5"),
+        ("60 61 abc 23.5", r"camera.txt:2: expected 'fx fy cx cy \[width height\]': not numbers"),
+        ("60 61 31.5", r"camera.txt:2: expected .* got 3 values"),
+        ("# only a comment", r"camera.txt: no intrinsics line"),
+    ],
+)
+def test_bad_camera_txt_is_a_clear_error(tmp_path: Path, text: str, match: str) -> None:
+    write_tum(tmp_path, 1)
+    (tmp_path / "intrinsics.json").unlink()
+    (tmp_path / "camera.txt").write_text(f"# fx fy cx cy width height\n{text}\n")
+    with pytest.raises(SourceError, match=match):
+        TumSource(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "row, reason",
+    [
+        ("nan 0 0 0 0 0 0 1", "timestamp nan is not finite"),
+        ("{t} 0 0 1e300 0 0 0 1", "a translation that is not finite or beyond"),
+        ("{t} 0 0 0 1e200 1e200 0 1", "non-finite value or zero quaternion"),
+        ("{t} 0 0 0 0 0 0 0", "non-finite value or zero quaternion"),
+        ("{t} 0 0 0 0 0 0 \xff", "not UTF-8 text"),
+    ],
+)
+def test_bad_groundtruth_rows(tmp_path: Path, row: str, reason: str) -> None:
+    poses = write_tum(tmp_path, 3)
+    gt = tmp_path / "groundtruth.txt"
+    lines = gt.read_text().splitlines()
+    n = len(lines) - 1  # frame 1's row
+    lines[n - 1] = row.format(t=f"{stamp(1):.6f}")
+    gt.write_bytes("\n".join(lines).encode("latin-1") + b"\n")
+    src = TumSource(tmp_path)
+    [skip] = src.skipped
+    assert skip.file == str(gt) and skip.line == n and reason in skip.reason
+    assert src.gt_times.size == 2 and len(list(src)) == 3
+    np.testing.assert_allclose(src[2].extra["groundtruth"], poses[2], atol=1e-6)
+    with pytest.raises(SourceError, match=rf"groundtruth.txt:{n}: "):
+        read_tum_trajectory(gt)
+
+
+def test_groundtruth_linked_out_is_ignored_and_said_so(tmp_path: Path) -> None:
+    root = tmp_path / "take"
+    write_tum(root, 2)
+    gt = root / "groundtruth.txt"
+    gt.rename(tmp_path / "elsewhere.txt")
+    gt.symlink_to(tmp_path / "elsewhere.txt")
+    src = TumSource(root)
+    [skip] = src.skipped
+    assert (
+        skip.file == str(gt)
+        and "symbolic link leading out" in skip.reason
+        and "ground truth ignored" in skip.reason
+    )
+    assert src.gt_times.size == 0 and len(list(src)) == 2 and "groundtruth" not in src[0].extra
+
+
+def test_a_list_line_with_one_field_or_a_bad_time_is_named(tmp_path: Path) -> None:
+    write_tum(tmp_path, 3)
+    (tmp_path / "associations.txt").unlink()
+    p = tmp_path / "rgb.txt"
+    p.write_text(p.read_text() + "rgb/only-a-name.png\nsoon rgb/x.png\n")
+    src = TumSource(tmp_path)
+    n = len(p.read_text().splitlines())
+    got = {(s.line, s.reason) for s in src.skipped if s.file == str(p)}
+    assert got == {
+        (n - 1, "expected 'timestamp filename', got 1 field"),
+        (n, "expected 'timestamp filename': the timestamp is not a number"),
+    }
+    assert len(list(src)) == 3
+
+
+@pytest.mark.parametrize("scale", [0.0, float("nan"), -5000.0])
+def test_writer_refuses_a_depth_scale_the_reader_would_refuse(tmp_path: Path, scale: float) -> None:
+    with pytest.raises(SourceError, match="depth_scale"):
+        TumWriter(tmp_path, K, depth_scale=scale)
