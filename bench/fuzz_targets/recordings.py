@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 
 FORMATS = ("tum", "fakenect", "rec")
-SEED_VERSION = 1
+SEED_VERSION = 2  # 2: the planted folders are cached beside the seeds
 SEED_FRAMES = 3
 CASE_TIMEOUT_S = 60.0  # a guard against hangs only: a case takes tens of milliseconds
 SECRET = "TFZSECRET-5f3a9c0d"  # planted outside the recording; must never be read back
@@ -106,17 +106,20 @@ def _build_seeds(out: Path) -> None:
             rw.write((color, depth), timestamp=f.timestamp, segment="neutral" if i < 2 else None,
                      extra={"groundtruth": gt, "i": i})  # fmt: skip
     shutil.rmtree(vga)
-    (out / "COMPLETE").write_text(f"fuzz seeds v{SEED_VERSION}\n")
 
 
 def seed_recordings() -> dict[str, Path]:
-    """{format: folder} of the seed recordings, built on first use (a few seconds)."""
+    """{format: folder} of the seed recordings, built on first use (a few seconds); beside each,
+    ``outside-<format>`` holds its planted marker images and secrets."""
     root = _cache_root() / f"fuzz-recordings-v{SEED_VERSION}"
     if not (root / "COMPLETE").is_file():
         root.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".fuzz-recordings-", dir=root.parent))
         try:
             _build_seeds(tmp)
+            for fmt in FORMATS:
+                _make_outside(tmp / fmt, fmt, tmp / f"outside-{fmt}")
+            (tmp / "COMPLETE").write_text(f"fuzz seeds v{SEED_VERSION}\n")
             if root.exists():
                 shutil.rmtree(root, ignore_errors=True)  # a half-built one
             try:
@@ -127,6 +130,11 @@ def seed_recordings() -> dict[str, Path]:
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     return {fmt: root / fmt for fmt in FORMATS}
+
+
+def outside_folders(seeds: dict[str, Path]) -> dict[str, Path]:
+    """{format: the planted folder of that format's seed}."""
+    return {fmt: path.parent / f"outside-{fmt}" for fmt, path in seeds.items()}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -832,6 +840,9 @@ class Outcome:
     mutations: tuple[str, ...]
     detail: str
 
+    def describe(self) -> str:
+        return f"{self.fmt} {'+'.join(self.mutations)}: {self.detail}"
+
 
 def _judge(ctx: Ctx) -> tuple[str, str]:
     from torchface.errors import TorchfaceError
@@ -930,24 +941,23 @@ def run_case(seeds: dict[str, Path], outside: dict[str, Path], work: Path, seed:
 def run_cases(n: int, seed: int) -> list[Outcome]:
     """``n`` mutated recordings read and judged (see the module docstring)."""
     seeds = seed_recordings()
+    outside = outside_folders(seeds)
     with tempfile.TemporaryDirectory(prefix="fuzz-recordings-") as tmp:
-        work = Path(tmp)
-        outside = {}
-        for fmt in FORMATS:
-            outside[fmt] = work / f"outside-{fmt}"
-            _make_outside(seeds[fmt], fmt, outside[fmt])
-        out = [run_case(seeds, outside, work, seed, i) for i in range(n)]
+        out = [run_case(seeds, outside, Path(tmp), seed, i) for i in range(n)]
     for o in out:
         if o.kind == "failure":
-            log.warning("recordings fuzz failure (%s, %s): %s", o.fmt, ",".join(o.mutations), o.detail)
+            log.warning("recordings fuzz failure: %s", o.describe())
     return out
 
 
-def fuzz_recordings(n: int, seed: int) -> dict[str, int]:
-    """Counts ``{clean_error, handled, failure}`` of ``n`` mutated recordings (module docstring)."""
-    counts = {"clean_error": 0, "handled": 0, "failure": 0}
+def fuzz_recordings(n: int, seed: int) -> dict[str, Any]:
+    """``{clean_error, handled, failure}`` counts of ``n`` mutated recordings (module docstring),
+    and ``failures``: each failure's format, mutations and what happened."""
+    counts: dict[str, Any] = {"clean_error": 0, "handled": 0, "failure": 0, "failures": []}
     for o in run_cases(n, seed):
         counts[o.kind] += 1
+        if o.kind == "failure":
+            counts["failures"].append(o.describe())
     return counts
 
 

@@ -21,11 +21,7 @@ def seeds() -> dict[str, Path]:
 
 @pytest.fixture()
 def work(tmp_path: Path, seeds: dict[str, Path]) -> tuple[dict[str, Path], dict[str, Path], Path]:
-    outside = {}
-    for fmt in fz.FORMATS:
-        outside[fmt] = tmp_path / f"outside-{fmt}"
-        fz._make_outside(seeds[fmt], fmt, outside[fmt])
-    return seeds, outside, tmp_path
+    return seeds, fz.outside_folders(seeds), tmp_path
 
 
 @pytest.mark.parametrize("fmt", fz.FORMATS)
@@ -39,10 +35,15 @@ def test_seeds_read_cleanly(seeds: dict[str, Path], fmt: str) -> None:
 
 
 def test_fifty_mutated_recordings_without_a_failure(seeds: dict[str, Path]) -> None:
-    counts = fz.fuzz_recordings(50, seed=0)  # failures are logged with their mutation and detail
-    assert sum(counts.values()) == 50
-    assert counts["failure"] == 0, counts
+    counts = fz.fuzz_recordings(50, seed=0)
+    assert counts["clean_error"] + counts["handled"] + counts["failure"] == 50
+    assert counts["failure"] == 0, "\n".join(counts["failures"])
     assert counts["clean_error"] > 5 and counts["handled"] > 5, counts  # both paths exercised
+
+
+def test_one_input_per_call_as_bench_fuzz_runs_it() -> None:
+    counts = fz.fuzz_recordings(1, seed=12345)
+    assert counts["clean_error"] + counts["handled"] == 1 and counts["failures"] == []
 
 
 def test_cases_replay_alone(work) -> None:
