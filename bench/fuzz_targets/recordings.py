@@ -19,6 +19,7 @@ reads them. Outcomes:
 
 Valid, checked here independently of the readers' own checks: ``info`` is JSON without NaN or
 infinities; at least one frame; each frame's timestamp finite and not before the previous one;
+a TUM frame's ground truth, if any, a finite rigid transform;
 colour ``(H, W, 3)`` uint8 and depth ``(H, W)`` float32 of the intrinsics' size; depth finite or
 NaN, never negative; fx, fy finite in (0, 1e6], cx, cy finite; no frame that is a marker image
 planted outside the recording (uniform colour, or uniform non-zero depth: synth's Kinect noise
@@ -833,6 +834,19 @@ def _frame_problem(f: Any, prev_t: float) -> str | None:
     return None
 
 
+def _pose_problem(pose: Any) -> str | None:
+    """Why a TUM frame's ground-truth pose is not a finite rigid transform, or None."""
+    if pose is None:
+        return None
+    g = np.asarray(pose, dtype=np.float64)
+    if g.shape != (4, 4) or not np.isfinite(g).all():
+        return f"ground truth of shape {g.shape} or not finite"
+    R = g[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or not np.allclose(g[3], [0, 0, 0, 1]):
+        return "ground truth is not a rigid transform"
+    return None
+
+
 @dataclass(frozen=True)
 class Outcome:
     kind: str  # clean_error | handled | failure
@@ -869,6 +883,8 @@ def _judge(ctx: Ctx) -> tuple[str, str]:
                 try:
                     for f in src:
                         bad = _frame_problem(f, prev_t)
+                        if bad is None and ctx.fmt == "tum":  # the reader builds these from groundtruth.txt
+                            bad = _pose_problem(f.extra.get("groundtruth"))
                         if bad:
                             raise _Invalid(bad)
                         prev_t, n = f.timestamp, n + 1

@@ -67,7 +67,9 @@ from torchface.sensors.recording import (
 
 TUM_DEPTH_SCALE = 5000.0
 DEPTH_SCALE_RANGE = (1.0, 1e6)  # stored units per metre: 1 m to 1 um steps
-MAX_ABS_TRANSLATION = 1e6  # metres: beyond it a ground-truth translation is a corrupt number
+# metres or quaternion components: beyond it a ground-truth value is a corrupt number (and a
+# quaternion's norm would overflow)
+MAX_ABS_POSE_VALUE = 1e6
 
 
 # ----------------------------------------------------------------------------------------------
@@ -175,12 +177,11 @@ def read_tum_trajectory(
         if why is not None:
             bad(n, why)
             continue
-        qn = float(np.linalg.norm(vals[4:]))
-        if not all(math.isfinite(v) and abs(v) <= MAX_ABS_TRANSLATION for v in vals[1:4]):
-            bad(n, f"a translation that is not finite or beyond {MAX_ABS_TRANSLATION:g} m")
+        if not all(math.isfinite(v) and abs(v) <= MAX_ABS_POSE_VALUE for v in vals[1:]):
+            bad(n, f"a pose value that is not finite or beyond {MAX_ABS_POSE_VALUE:g}")
             continue
-        if not (math.isfinite(qn) and qn > 1e-9):
-            bad(n, "non-finite value or zero quaternion")
+        if math.hypot(*vals[4:]) < 1e-9:
+            bad(n, "a zero quaternion")
             continue
         if vals[0] < prev:
             bad(n, f"timestamp {vals[0]:.6f} is earlier than the previous {prev:.6f}")

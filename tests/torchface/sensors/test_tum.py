@@ -263,9 +263,10 @@ def test_bad_camera_txt_is_a_clear_error(tmp_path: Path, text: str, match: str) 
     "row, reason",
     [
         ("nan 0 0 0 0 0 0 1", "timestamp nan is not finite"),
-        ("{t} 0 0 1e300 0 0 0 1", "a translation that is not finite or beyond"),
-        ("{t} 0 0 0 1e200 1e200 0 1", "non-finite value or zero quaternion"),
-        ("{t} 0 0 0 0 0 0 0", "non-finite value or zero quaternion"),
+        ("{t} 0 0 1e300 0 0 0 1", "a pose value that is not finite or beyond"),
+        ("{t} 0 0 0 1e200 1e200 0 1", "a pose value that is not finite or beyond"),
+        ("{t} 0 0 0 0 0 inf 1", "a pose value that is not finite or beyond"),
+        ("{t} 0 0 0 0 0 0 0", "a zero quaternion"),
         ("{t} 0 0 0 0 0 0 \xff", "not UTF-8 text"),
     ],
 )
