@@ -43,6 +43,7 @@ import signal
 import sys
 import threading
 import time
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -393,7 +394,7 @@ def run(
 
     threads_before = torch.get_num_threads()
     torch.set_num_threads(max(1, cfg.threads))
-    latencies: list[float] = []
+    latencies = array("d")  # compact: a live run of hours tracks 10^5 frames
     window: list[tuple[float, float]] = []  # (done time, latency ms) of the last period
     tracked = 0
     state = "starting"

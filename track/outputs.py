@@ -32,7 +32,9 @@ import logging
 import os
 import socket
 import time
+from array import array
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -40,7 +42,7 @@ from typing import IO, Any
 import numpy as np
 import torch
 
-from torchface.io.atomic import atomic_write_text, remove_stale_temporaries
+from torchface.io.atomic import atomic_path, atomic_write_text, remove_stale_temporaries
 from torchface.io.livelink import LIVELINK_HEADER, livelink_rotations, livelink_row
 from torchface.models.names import mapping_for
 from torchface.sensors.tum import matrix_to_quat_xyzw
@@ -95,7 +97,7 @@ def table_row(t: float, w: np.ndarray) -> str:
     return ",".join([f"{t:.6f}", *(f"{v:.6f}" for v in w)])
 
 
-def timing_stats(values: list[float]) -> dict[str, float]:
+def timing_stats(values: Sequence[float]) -> dict[str, float]:
     """median, p95, mean of ``values`` (milliseconds), rounded to 3 decimals."""
     a = np.asarray(values, dtype=np.float64)
     return {"median": round(float(np.median(a)), 3), "p95": round(float(np.percentile(a, 95)), 3),
@@ -151,10 +153,12 @@ class ResultWriter:
         self.source, self.rig, self.prior, self.config = str(source), str(rig), prior, config
         self.rig_identity = rig_identity
         self._mapping = mapping_for(self.rig_names)
-        self._statuses: list[str] = []
-        self._has_pose: list[bool] = []
-        self._timings: list[dict[str, float]] = []
-        self._per_frame: list[dict[str, Any]] = []
+        # what diagnostics.json summarises, kept compact: a live run of hours writes 10^5 frames,
+        # whose per-frame entries are read back from the diagnostics stream at finish
+        self._frames = 0
+        self._status_counts: Counter[str] = Counter()
+        self._lost_after_first_lock = 0
+        self._timings: dict[str, array[float]] = {}
         self._posed = 0
         self.finished = False
         # the marker goes down before anything of the old result is removed: at every moment
@@ -196,7 +200,7 @@ class ResultWriter:
     @property
     def frames(self) -> int:
         """Frames written: each is readable with its pose and weights from now on."""
-        return len(self._statuses)
+        return self._frames
 
     def write(self, r: FrameResult) -> None:
         """Stream one frame's result (flushed; the diagnostics line last: module docstring)."""
@@ -217,10 +221,12 @@ class ResultWriter:
             self._posed += 1
         self._fd.write(json.dumps(d) + "\n")
         self._fd.flush()
-        self._statuses.append(r.status)
-        self._has_pose.append(r.has_pose)
-        self._timings.append(dict(r.timings_ms))
-        self._per_frame.append(d)
+        self._frames += 1
+        self._status_counts[r.status] += 1
+        if self._posed and not r.has_pose:
+            self._lost_after_first_lock += 1
+        for stage, ms in r.timings_ms.items():
+            self._timings.setdefault(stage, array("d")).append(ms)
         if r.status in ("lost", "recovered", "init"):
             log.info("frame %d (t=%.3f): %s %s", r.index, r.timestamp, r.status, r.reason)
 
@@ -248,15 +254,11 @@ class ResultWriter:
                 f.flush()
                 os.fsync(f.fileno())
         self.close()
-        counts = Counter(self._statuses)
-        stages = sorted({k for t in self._timings for k in t})
-        timings = {s: timing_stats([t.get(s, 0.0) for t in self._timings if s in t]) for s in stages}
+        counts = dict(self._status_counts)
+        timings = {s: timing_stats(self._timings[s]) for s in sorted(self._timings)}
         for s, st in timings.items():
             log.info("stage %-10s median %.2f ms, p95 %.2f ms", s, st["median"], st["p95"])
-        first = next((i for i, p in enumerate(self._has_pose) if p), None)
-        lost_after_start = (
-            sum(1 for p in self._has_pose[first or 0 :] if not p) if first is not None else self.frames
-        )
+        lost_after_start = self._lost_after_first_lock if self._posed else self.frames
         for name in STREAMS:
             os.replace(self.out / (name + PARTIAL_SUFFIX), self.out / name)
         meta = self.run_meta()
@@ -279,9 +281,8 @@ class ResultWriter:
             "source_skipped": list(skipped or []),
             **(extra or {}),
             "config": as_dict(self.config),
-            "per_frame": self._per_frame,
         }
-        diag_path = atomic_write_text(self.out / DIAGNOSTICS, json.dumps(diag, indent=1) + "\n")
+        diag_path = self._write_diagnostics(diag)
         _fsync_dir(self.out)  # the renames are down before the marker goes
         (self.out / INCOMPLETE).unlink()
         (self.out / PARTIAL_DIAGNOSTICS).unlink(missing_ok=True)
@@ -297,6 +298,26 @@ class ResultWriter:
             dict(counts),
             timings,
         )
+
+    def _write_diagnostics(self, diag: dict[str, Any]) -> Path:
+        """diagnostics.json, atomically: ``diag`` and, as ``per_frame``, the diagnostics stream's
+        entries copied line by line (never all in memory: a long live run has 10^5 of them)."""
+        head = json.dumps({**diag, "per_frame": []}, indent=1)
+        cut = head.rindex("[]")  # per_frame is the last key: its empty list closes the text
+        path = self.out / DIAGNOSTICS
+        with (
+            atomic_path(path) as tmp,
+            open(tmp, "w", encoding="utf-8") as f,
+            open(self.out / PARTIAL_DIAGNOSTICS, encoding="utf-8") as stream,
+        ):
+            f.write(head[:cut] + "[")
+            sep = "\n  "
+            for line in stream:
+                if line.strip():
+                    f.write(sep + line.strip())
+                    sep = ",\n  "
+            f.write("\n ]" + head[cut + 2 :] + "\n")
+        return path
 
     def __enter__(self) -> ResultWriter:
         return self
