@@ -941,12 +941,7 @@ def run_case(seeds: dict[str, Path], outside: dict[str, Path], work: Path, seed:
         for m in mutations:
             try:
                 ctx.notes.append(MUTATIONS[m][1](ctx))
-            except (
-                OSError,
-                ValueError,
-                KeyError,
-                IndexError,
-            ) as e:  # an earlier mutation left nothing to edit
+            except Exception as e:  # an earlier mutation left nothing to edit; no reader runs here
                 ctx.notes.append(f"{m}: not applicable ({type(e).__name__})")
         kind, detail = _judge(ctx)
     finally:

@@ -271,6 +271,7 @@ class Folder:
             raise SourceError(
                 f"{self.root}: cannot be opened ({getattr(e, 'strerror', None) or e})"
             ) from None
+        self._dirs: dict[Path, Path] = {}
 
     # what is wrong with a name itself (reported against the index line, not as a file)
     _EMPTY = "an empty file name"
@@ -289,14 +290,30 @@ class Folder:
             return self._ABSOLUTE
         if os.path.normpath(name).split(os.sep)[0] == "..":
             return self._UP
+        path = self.root / name
+        # each directory resolved once (a take has thousands of files in one or two folders),
+        # the file itself every time: a link there is resolved in full
+        real_dir = self._dirs.get(path.parent)
+        if real_dir is None:
+            try:
+                real_dir = path.parent.resolve()  # follows every link on the way
+            except (OSError, RuntimeError) as e:  # RuntimeError: a symbolic link loop (Python < 3.13)
+                return f"cannot be resolved ({getattr(e, 'strerror', None) or e})"
+            self._dirs[path.parent] = real_dir
+        out = "a symbolic link leading out of the recording's folder; refused"
+        if not real_dir.is_relative_to(self.real):
+            return out
+        real = real_dir / path.name
         try:
-            real = (self.root / name).resolve()  # follows every link on the way
-        except (OSError, RuntimeError) as e:  # RuntimeError: a symbolic link loop (Python < 3.13)
-            return f"cannot be resolved ({getattr(e, 'strerror', None) or e})"
-        if not real.is_relative_to(self.real):
-            return "a symbolic link leading out of the recording's folder; refused"
-        try:
-            st = os.stat(real)
+            st = os.lstat(real)
+            if stat.S_ISLNK(st.st_mode):
+                try:
+                    real = real.resolve()
+                except RuntimeError as e:
+                    return f"cannot be resolved ({e})"
+                if not real.is_relative_to(self.real):
+                    return out
+                st = os.stat(real)
         except FileNotFoundError:
             return "file named in the index is missing"
         except OSError as e:
