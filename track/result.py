@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from torchface.errors import TorchfaceError
-from torchface.io.table import read_weights_table
-from torchface.sensors.tum import quat_xyzw_to_matrix, read_tum_trajectory
+from torchface.io.table import WEIGHT_TOLERANCE, read_weights_table
+from torchface.sensors.tum import MAX_ABS_POSE_VALUE, quat_xyzw_to_matrix, read_tum_trajectory
 from track.outputs import (
     DIAGNOSTICS,
     DIAGNOSTICS_FORMAT,
@@ -230,6 +231,10 @@ def _load_incomplete(d: Path) -> TrackingResult:
                 raise ResultError(f"{poses}:{n}: not numbers") from None
             if len(vals) != 8:
                 raise ResultError(f"{poses}:{n}: expected 8 values, got {len(vals)}")
+            if not all(math.isfinite(v) and abs(v) <= MAX_ABS_POSE_VALUE for v in vals):
+                raise ResultError(f"{poses}:{n}: a value that is not finite or beyond {MAX_ABS_POSE_VALUE:g}")
+            if math.hypot(*vals[4:]) < 1e-9:
+                raise ResultError(f"{poses}:{n}: a zero quaternion")
             rows.append(vals)
     a = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
     P = np.tile(np.eye(4), (len(a), 1, 1))
@@ -240,12 +245,21 @@ def _load_incomplete(d: Path) -> TrackingResult:
     if not lines[0].startswith("time_s"):
         raise ResultError(f"{table}: line 1: expected a header starting with 'time_s'")
     names = tuple(lines[0].split(",")[1:])
-    try:
-        table_rows = [[float(v) for v in ln.split(",")] for ln in lines[1:] if ln]
-    except ValueError:
-        raise ResultError(f"{table}: a value is not a number") from None
-    if any(len(v) != len(names) + 1 for v in table_rows):
-        raise ResultError(f"{table}: a row has not {len(names) + 1} fields")
+    table_rows = []
+    for n, ln in enumerate(lines[1:], start=2):
+        if not ln:
+            continue
+        try:
+            vals = [float(v) for v in ln.split(",")]
+        except ValueError:
+            raise ResultError(f"{table}:{n}: a value is not a number") from None
+        if len(vals) != len(names) + 1:
+            raise ResultError(f"{table}:{n}: expected {len(names) + 1} fields, got {len(vals)}")
+        if not all(math.isfinite(v) for v in vals):
+            raise ResultError(f"{table}:{n}: a time or weight is not finite")
+        if any(not -WEIGHT_TOLERANCE <= v <= 1.0 + WEIGHT_TOLERANCE for v in vals[1:]):
+            raise ResultError(f"{table}:{n}: a weight outside [0, 1]")
+        table_rows.append(vals)
     tw = np.asarray(table_rows, dtype=np.float64).reshape(-1, len(names) + 1)
     # the streams may hold the pose and weights of one frame more than the diagnostics: a frame
     # counts once its diagnostics line is down; match_times keeps only the counted ones

@@ -26,3 +26,11 @@ def test_obj_reader_fuzz_has_no_failures() -> None:
     counts = fuzz_obj(300, seed=11)
     assert counts["failure"] == 0, counts["failures"][:5]
     assert counts["clean_error"] > 0 and counts["handled"] > 0  # the mutations reach both outcomes
+
+
+def test_result_reader_fuzz_has_no_failures() -> None:
+    from bench.fuzz_targets.results import fuzz_results
+
+    counts = fuzz_results(60, seed=5)
+    assert counts["failure"] == 0, counts["failures"][:5]
+    assert counts["clean_error"] > 0 and counts["handled"] > 0

@@ -19,7 +19,7 @@ from torchface.models.names import mapping_for
 from torchface.sensors.tum import read_tum_trajectory
 from track.config import TrackConfig
 from track.outputs import INCOMPLETE, PARTIAL_DIAGNOSTICS, PARTIAL_POSES, PARTIAL_WEIGHTS, ResultWriter
-from track.result import load_result
+from track.result import ResultError, load_result
 from track.tracker import FrameResult
 
 NAMES = ["jawOpen", "eyeBlinkLeft", "eyeBlinkRight"]
@@ -136,3 +136,31 @@ def test_a_rerun_replaces_the_old_result_before_writing(tmp_path: Path) -> None:
     assert not res.complete and res.meta["source"] == "new" and res.frames == 1
     assert not (tmp_path / "poses.txt").exists() and not (tmp_path / "diagnostics.json").exists()
     assert not leftover.exists()
+
+
+@pytest.mark.parametrize(
+    ("stream", "find", "replace", "what"),
+    [
+        (PARTIAL_POSES, " 0.700000000 ", " nan ", "not finite"),
+        (PARTIAL_POSES, " 0.700000000 ", " 1e300 ", "not finite or beyond"),
+        ("weights_rig.csv.partial", "100.066667", "nan", "not finite"),
+        ("weights_rig.csv.partial", ",0.", ",1.5", "a weight outside [0, 1]"),
+        ("weights_rig.csv.partial", ",0.", ",x", "a value is not a number"),
+    ],
+    ids=["nan-pose", "huge-pose", "nan-time", "weight-above-one", "not-a-number"],
+)
+def test_an_incomplete_result_with_damaged_streams_names_the_file_and_line(
+    tmp_path: Path, stream: str, find: str, replace: str, what: str
+) -> None:
+    w = ResultWriter(tmp_path, NAMES, "s", "r", None, TrackConfig())
+    for i in range(3):
+        w.write(_result(i))
+    w.close()
+    path = tmp_path / stream
+    lines = path.read_text().splitlines(keepends=True)
+    assert find in lines[-1]
+    lines[-1] = lines[-1].replace(find, replace, 1)
+    path.write_text("".join(lines))
+    with pytest.raises(ResultError) as e:
+        load_result(tmp_path)
+    assert f"{path}:{len(lines)}:" in str(e.value) and what in str(e.value)
