@@ -2,7 +2,8 @@
 
 ``KinectSource`` reads the device in this process; ``KinectProcessSource`` runs the same code in
 a child process (``python -m torchface.sensors.kinect``) and passes frames back over a pipe,
-which is how a fakenect replay is read: fakenect is selected by ``LD_LIBRARY_PATH``/``LD_PRELOAD``
+which is how the live commands read both a device (``kinect``: libfreenect's printed lines are
+captured there) and a fakenect replay: fakenect is selected by ``LD_LIBRARY_PATH``/``LD_PRELOAD``
 (``torchface.sensors.fakenect.fakenect_env``), dynamic-linker variables that only take effect
 when a process starts (``fakenect_replay_source(dir)`` does this).
 
