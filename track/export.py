@@ -26,8 +26,9 @@ A vertex of the animated mesh at a keyframe time is therefore ``C (R v(w) + t)``
 identity and sits at z < 0, its face (+z) toward the camera at the origin.
 
 CSV (Live Link Face layout, exactly as the app writes its takes; the tracker's own
-``weights.csv`` is the same file): ``torchface.io.livelink.write_livelink_csv`` —
-``Timecode`` (60 fps base, starting at the take's first timestamp modulo a day),
+``weights.csv`` is the same file, line for line: both write ``track.outputs.livelink_result_row``
+of the stored values, lost frames holding the last tracked ones) —
+``Timecode`` (60 fps base, each frame's timestamp modulo a day),
 ``BlendShapeCount`` (61), the 52 ARKit shapes mapped from the rig by
 ``torchface.models.names.mapping_for``, then ``HeadYaw``, ``HeadPitch``, ``HeadRoll`` from the
 tracked pose (``livelink.head_yaw_pitch_roll``: radians, the app's Unreal rotator convention;
@@ -175,7 +176,7 @@ def _rig_for(result_names: tuple[str, ...], spec: str) -> Any:
 
 def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -> ExportResult:
     """Export ``cfg.result`` as ``cfg.format`` to ``cfg.out`` (module docstring); writes the report."""
-    from torchface.models.names import ARKIT52, mapping_for
+    from torchface.models.names import mapping_for
     from torchface.models.retarget import retarget_map
     from track.result import load_result
     from track.rig_record import RigMismatchError, check_result_rig
@@ -242,14 +243,13 @@ def run(cfg: ExportConfig, progress: Callable[[int, int], None] | None = None) -
     times = res.times - res.times[0]
 
     if cfg.format == "csv":
-        from torchface.io.livelink import write_livelink_csv
+        from torchface.io.atomic import atomic_write_text
+        from torchface.io.livelink import LIVELINK_HEADER
+        from track.outputs import livelink_result_row
 
-        arkit = weights @ mapping.to_arkit.numpy().T  # a = x @ to_arkit^T, (T, 52)
-        # head columns from the pose; the writer takes the eye columns from the gaze shapes
-        write_livelink_csv(
-            cfg.out, times, arkit, ARKIT52, fps=res.fps, extra=head_euler(poses),
-            start_s=float(res.times[0]) % 86400.0,
-        )  # fmt: skip
+        # the tracker's weights.csv line for line: the same function on the same stored values
+        rows = [livelink_result_row(t, w, P[:3, :3], mapping) for t, w, P in zip(res.times, weights, poses)]
+        atomic_write_text(cfg.out, "\n".join([LIVELINK_HEADER, *rows]) + "\n")
     elif cfg.format == "glb":
         from torchface.io.gltf import GltfAnimation, export_glb
 

@@ -40,12 +40,11 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-import torch
 
 from torchface.io.atomic import atomic_path, atomic_write_text, remove_stale_temporaries
 from torchface.io.livelink import LIVELINK_HEADER, livelink_rotations, livelink_row
-from torchface.models.names import mapping_for
-from torchface.sensors.tum import matrix_to_quat_xyzw
+from torchface.models.names import ShapeMapping, mapping_for
+from torchface.sensors.tum import matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from track.config import TrackConfig, as_dict
 from track.tracker import FrameResult
 
@@ -95,6 +94,21 @@ def table_header(names: list[str]) -> str:
 def table_row(t: float, w: np.ndarray) -> str:
     """One row of ``weights_rig.csv``, as ``torchface.io.table.write_weights_table`` writes it."""
     return ",".join([f"{t:.6f}", *(f"{v:.6f}" for v in w)])
+
+
+def livelink_result_row(
+    t: float, rig_weights: np.ndarray, rotation: np.ndarray, mapping: ShapeMapping
+) -> str:
+    """The Live Link Face CSV line of one result frame: the tracker's ``weights.csv`` and
+    ``export --format csv`` both write this, from the values as stored in the result (time to 6
+    decimals, ``weights_rig.csv``'s weights, ``poses.txt``'s quaternion), so they are one file.
+
+    t: seconds (the timecode is its time of day); rig_weights: (m,) in the mapping's rig order;
+    rotation: (3, 3) ``cam_from_head`` rotation
+    """
+    w = np.clip(np.asarray(rig_weights, dtype=np.float64), 0.0, 1.0)
+    arkit = w @ mapping.to_arkit.double().numpy().T  # a = x @ to_arkit^T, (52,)
+    return livelink_row(t % 86400.0, arkit, livelink_rotations(rotation, arkit))
 
 
 def timing_stats(values: Sequence[float]) -> dict[str, float]:
@@ -160,6 +174,10 @@ class ResultWriter:
         self._lost_after_first_lock = 0
         self._timings: dict[str, array[float]] = {}
         self._posed = 0
+        # weights.csv holds lost frames like export: (rig weights, rotation) of the last tracked
+        # frame, and the times of the frames lost before the first one
+        self._held: tuple[np.ndarray, np.ndarray] | None = None
+        self._leading_lost: list[float] = []
         self.finished = False
         # the marker goes down before anything of the old result is removed: at every moment
         # the folder is the old whole result, an incomplete one, or the new whole result
@@ -206,19 +224,29 @@ class ResultWriter:
         """Stream one frame's result (flushed; the diagnostics line last: module docstring)."""
         d = r.as_dict()
         if r.has_pose:
-            self._fp.write(pose_line(r) + "\n")
+            line = pose_line(r)
+            self._fp.write(line + "\n")
             self._fp.flush()
             if r.weights is not None:
-                w = r.weights.double().numpy()
-                arkit = self._mapping.rig_to_arkit(torch.from_numpy(w[None])).numpy()[0]
-                assert r.cam_from_head is not None  # has_pose
-                rot = livelink_rotations(r.cam_from_head.rotation.double().numpy(), arkit)
-                # Live Link timecodes are time of day: a frame's at its own timestamp
-                self._fw.write(livelink_row(r.timestamp % 86400.0, arkit, rot) + "\n")
-                self._fr.write(table_row(r.timestamp, w) + "\n")
+                row = table_row(r.timestamp, r.weights.double().numpy())
+                self._fr.write(row + "\n")
+                # the Live Link row from the values as stored, as export computes it from them
+                stored = [float(v) for v in row.split(",")]
+                rotation = quat_xyzw_to_matrix(np.array([float(v) for v in line.split()[4:8]]))
+                self._held = (np.array(stored[1:]), rotation)
+                for t in [*self._leading_lost, stored[0]]:
+                    self._fw.write(livelink_result_row(t, *self._held, self._mapping) + "\n")
+                self._leading_lost.clear()
                 self._fw.flush()
                 self._fr.flush()
             self._posed += 1
+        elif self._held is None:  # lost before the first lock: its row waits for the first pose
+            self._leading_lost.append(float(f"{r.timestamp:.6f}"))
+        else:  # lost: the app's CSV goes on at the frame rate; the last tracked values hold
+            self._fw.write(
+                livelink_result_row(float(f"{r.timestamp:.6f}"), *self._held, self._mapping) + "\n"
+            )
+            self._fw.flush()
         self._fd.write(json.dumps(d) + "\n")
         self._fd.flush()
         self._frames += 1

@@ -579,9 +579,10 @@ def test_an_incomplete_result_is_refused_unless_allowed(setup: dict) -> None:
     assert len(read_livelink_csv(out)) == 3
 
 
-def test_the_trackers_weights_csv_and_exports_csv_are_one_format(setup: dict) -> None:
-    # the same frames, written by the tracker's ResultWriter and by export --format csv
-    from torchface.io.livelink import LIVELINK_EXTRA, read_livelink_csv
+def test_the_trackers_weights_csv_and_exports_csv_are_one_file(setup: dict) -> None:
+    # the same frames, written by the tracker's ResultWriter and by export --format csv: frames
+    # lost before the first lock and in the middle, full-precision weights and poses
+    from torchface.io.livelink import read_livelink_csv
     from track.config import TrackConfig
     from track.outputs import ResultWriter
     from track.tracker import FrameResult
@@ -589,21 +590,24 @@ def test_the_trackers_weights_csv_and_exports_csv_are_one_format(setup: dict) ->
     folder = setup["root"] / "both"
     names = list(setup["rig"].names)
     rng = np.random.default_rng(5)
+    lost = {0, 1, 4, 5}
     w = ResultWriter(folder, names, "tum:x", setup["rig_path"], None, TrackConfig())
-    for k in range(6):
-        pose = head_pose(8.0 * k - 20, 3.0 * k, -2.0 * k)
-        weights = torch.from_numpy(np.round(rng.uniform(0, 1, len(names)), 6))
-        w.write(FrameResult(index=k, timestamp=3600.5 + k / 30, status="tracking", cam_from_head=pose,
-                            cam_from_head_raw=pose, weights=weights, rmse_m=0.001, inlier_ratio=0.9,
-                            iterations=2, converged=True))  # fmt: skip
+    for k in range(9):
+        pose = None if k in lost else head_pose(8.0 * k - 20, 3.0 * k, -2.0 * k)
+        weights = None if k in lost else torch.from_numpy(rng.uniform(0, 1, len(names)))
+        w.write(FrameResult(index=k, timestamp=3600.5 + k / 30, status="lost" if k in lost else "tracking",
+                            cam_from_head=pose, cam_from_head_raw=pose, weights=weights, rmse_m=0.001,
+                            inlier_ratio=0.9, iterations=2, converged=k not in lost))  # fmt: skip
     outputs = w.finish(fps=30.0, wall_s=1.0)
     exported = setup["root"] / "both.csv"
     run(ExportConfig(result=folder, rig=setup["rig_path"], format="csv", out=str(exported)))
-    ours, theirs = outputs.weights.read_text().splitlines(), exported.read_text().splitlines()
-    assert ours[0] == theirs[0] and len(ours) == len(theirs) == 7
-    assert [x.split(",")[:2] for x in ours] == [x.split(",")[:2] for x in theirs]  # timecodes, counts
-    a, b = read_livelink_csv(outputs.weights), read_livelink_csv(exported)
-    np.testing.assert_allclose(a.weights, b.weights, atol=1e-9)
-    for n in LIVELINK_EXTRA:  # head from the pose (9 decimals on disk), eyes from the weights
-        np.testing.assert_allclose(a.extra[n], b.extra[n], atol=1e-7)
-    assert np.ptp(a.extra["HeadYaw"]) > 0.5 and np.ptp(a.extra["LeftEyeYaw"]) > 0.1
+    assert outputs.weights.read_bytes() == exported.read_bytes()
+    take = read_livelink_csv(outputs.weights)
+    assert len(take) == 9  # a row a frame, as the app writes at its frame rate
+    # lost frames hold the last tracked values (the first tracked frame's before it)
+    np.testing.assert_array_equal(take.weights[0], take.weights[2])
+    np.testing.assert_array_equal(take.weights[1], take.weights[2])
+    np.testing.assert_array_equal(take.weights[4], take.weights[3])
+    np.testing.assert_array_equal(take.weights[5], take.weights[3])
+    assert not np.array_equal(take.weights[6], take.weights[3])
+    assert np.ptp(take.extra["HeadYaw"]) > 0.5 and np.ptp(take.extra["LeftEyeYaw"]) > 0.1

@@ -49,7 +49,8 @@ def test_writer_round_trip(tmp_path: Path) -> None:
     partial = (tmp_path / PARTIAL_POSES).read_text().splitlines()
     assert len([x for x in partial if not x.startswith("#")]) == 4
     assert len((tmp_path / PARTIAL_DIAGNOSTICS).read_text().splitlines()) == 5
-    assert len(read_livelink_csv(tmp_path / PARTIAL_WEIGHTS)) == 4  # weights stream like poses
+    # weights stream like poses; the Live Link CSV has a row a frame, the lost one holding
+    assert len(read_livelink_csv(tmp_path / PARTIAL_WEIGHTS)) == 5
     out = w.finish(fps=30.0, wall_s=1.5, skipped=["a: b"], extra={"live": {"dropped": 3}})
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "diagnostics.json", "poses.txt", "weights.csv", "weights_rig.csv"
@@ -65,13 +66,14 @@ def test_writer_round_trip(tmp_path: Path) -> None:
     assert names == tuple(NAMES) and np.allclose(t2, times)
     assert np.allclose(W, np.stack([r.weights.numpy() for r in kept if r.weights is not None]), atol=1e-6)
     take = read_livelink_csv(out.weights)
-    expected = mapping_for(NAMES).rig_to_arkit(torch.from_numpy(W)).numpy()
+    held = [0, 1, 1, 2, 3]  # frame 2 is lost: it holds frame 1's values
+    expected = mapping_for(NAMES).rig_to_arkit(torch.from_numpy(W)).numpy()[held]
     assert np.allclose(take.weights, expected, atol=1e-4)
     # the app's layout, with the head's rotation from the tracked pose
     assert out.weights.read_text().splitlines()[0] == LIVELINK_HEADER
     head = np.stack([take.extra[n] for n in LIVELINK_EXTRA[:3]], axis=1)
     R = np.stack([r.cam_from_head.rotation.numpy() for r in kept if r.cam_from_head is not None])
-    np.testing.assert_allclose(head, head_yaw_pitch_roll(R), atol=1e-9)
+    np.testing.assert_allclose(head, head_yaw_pitch_roll(R)[held], atol=1e-8)
     assert take.start_s == pytest.approx(100.0, abs=1e-4)  # timecode: the frames' own times
     diag = json.loads(out.diagnostics.read_text())
     assert diag["frames"] == 5 and diag["frames_with_pose"] == 4 and diag["lost_after_first_lock"] == 1
