@@ -538,6 +538,8 @@ def _coerce(tp: Any, value: Any, where: str, default: Any, ctx: _Ctx, meta: Mapp
         most = meta.get("max_items")
         if most is not None and len(value) > most:
             raise ctx.fail(where, f"expected at most {most} items, got {len(value)}")
+        # the items carry the field's range down, not its item count (a list of lists)
+        meta = {k: v for k, v in meta.items() if k != "max_items"}
     if origin in (list, tuple):
         if origin is tuple and not (len(args) == 2 and args[1] is Ellipsis):
             if len(value) != len(args):

@@ -245,10 +245,12 @@ class Recorder:
 
 class StreamSink:
     """Streams each result's weights and head pose through a sender (``VmcSender``,
-    ``LiveLinkSender``); a frame the kernel refused is counted by the sender and logged."""
+    ``LiveLinkSender``), a lost frame holding the last tracked values; a frame the kernel
+    refused is counted by the sender and logged."""
 
     def __init__(self, sender: Any) -> None:
         self.sender = sender
+        self._held: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def vmc(cls, target: str, rig_names: list[str]) -> StreamSink:
@@ -266,14 +268,16 @@ class StreamSink:
         return cls(LiveLinkSender(host, port, rig_names, subject=subject))
 
     def __call__(self, result: Any, frame: Frame) -> None:
-        if result.weights is None:
-            return
-        pose = None
-        if result.cam_from_head is not None:
+        if result.weights is not None and result.cam_from_head is not None:
             pose = np.eye(4)
             pose[:3, :3] = result.cam_from_head.rotation.double().numpy()
             pose[:3, 3] = result.cam_from_head.translation.double().numpy()
-        self.sender.send_frame(result.weights.double().numpy(), pose, result.timestamp)
+            self._held = (result.weights.double().numpy(), pose)
+        if self._held is None:  # nothing tracked yet: nothing to show
+            return
+        # a lost frame repeats the last tracked one, as export's replay and weights.csv do: the
+        # receiver keeps getting frames at the sensor's rate
+        self.sender.send_frame(*self._held, result.timestamp)
 
     def close(self) -> None:
         s = self.sender

@@ -41,6 +41,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from torchface.errors import TorchfaceError
 from torchface.io.atomic import atomic_path, atomic_write_text, remove_stale_temporaries
 from torchface.io.livelink import LIVELINK_HEADER, livelink_rotations, livelink_row
 from torchface.models.names import ShapeMapping, mapping_for
@@ -180,7 +181,11 @@ class ResultWriter:
         self._leading_lost: list[float] = []
         self.finished = False
         # the marker goes down before anything of the old result is removed: at every moment
-        # the folder is the old whole result, an incomplete one, or the new whole result
+        # the folder is the old whole result, an incomplete one, or the new whole result. An
+        # older killed run's frames go first (its diagnostics stream, without which none of its
+        # frames counts), so the new marker never stands over the old run's frames
+        (self.out / PARTIAL_DIAGNOSTICS).unlink(missing_ok=True)
+        _fsync_dir(self.out)
         atomic_write_text(self.out / INCOMPLETE, json.dumps(self.run_meta(), indent=1) + "\n")
         for p in leftovers(self.out):
             p.unlink()
@@ -330,21 +335,23 @@ class ResultWriter:
     def _write_diagnostics(self, diag: dict[str, Any]) -> Path:
         """diagnostics.json, atomically: ``diag`` and, as ``per_frame``, the diagnostics stream's
         entries copied line by line (never all in memory: a long live run has 10^5 of them)."""
-        head = json.dumps({**diag, "per_frame": []}, indent=1)
-        cut = head.rindex("[]")  # per_frame is the last key: its empty list closes the text
+        if "per_frame" in diag:
+            raise TorchfaceError("diagnostics: 'per_frame' is written from the diagnostics stream")
+        head = json.dumps(diag, indent=1)
+        cut = len(head) - 2  # before the closing "\n}": per_frame is appended as the last key
         path = self.out / DIAGNOSTICS
         with (
             atomic_path(path) as tmp,
             open(tmp, "w", encoding="utf-8") as f,
             open(self.out / PARTIAL_DIAGNOSTICS, encoding="utf-8") as stream,
         ):
-            f.write(head[:cut] + "[")
+            f.write(head[:cut] + ',\n "per_frame": [')
             sep = "\n  "
             for line in stream:
                 if line.strip():
                     f.write(sep + line.strip())
                     sep = ",\n  "
-            f.write("\n ]" + head[cut + 2 :] + "\n")
+            f.write("\n ]" + head[cut:] + "\n")
         return path
 
     def __enter__(self) -> ResultWriter:

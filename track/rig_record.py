@@ -20,6 +20,7 @@ tell), rather than refusing results that worked before.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 from typing import Any
 
@@ -42,9 +43,13 @@ def rig_hash(rig: Rig) -> str:
     # shapes in name order: the same rig with its shapes listed in another order is the same rig
     order = sorted(range(rig.num_shapes), key=lambda k: rig.names[k])
     h = hashlib.sha256()
-    h.update("\n".join(rig.names[k] for k in order).encode("utf-8"))
     deltas = rig.deltas[order] if order else rig.deltas
-    for t, dtype in ((rig.neutral, "<f4"), (deltas, "<f4"), (rig.triangles, "<i8")):
+    arrays = ((rig.neutral, "<f4"), (deltas, "<f4"), (rig.triangles, "<i8"))
+    # names and shapes as JSON first: no two different rigs give the same byte stream (a name
+    # holding the separator, or arrays of other shapes whose bytes happen to line up)
+    layout = {"names": [rig.names[k] for k in order], "shapes": [list(t.shape) for t, _ in arrays]}
+    h.update(json.dumps(layout).encode("utf-8"))
+    for t, dtype in arrays:
         h.update(np.ascontiguousarray(t.detach().cpu().numpy(), dtype=dtype).tobytes())
     return h.hexdigest()
 

@@ -441,3 +441,34 @@ def test_kinect_without_a_device_is_one_message_and_writes_nothing(
     assert len(lines) == 1, lines
     assert "Kinect 0: no Kinect v1 camera on the USB bus" in lines[0] and "`torchface devices`" in lines[0]
     assert not out.exists() and not rec.exists()
+
+
+def test_stream_sink_holds_the_last_tracked_frame_through_lost_ones() -> None:
+    import torch
+
+    from torchface.geometry.transforms import Rigid
+    from track.live import StreamSink
+    from track.tracker import FrameResult
+
+    sent: list[tuple[np.ndarray, np.ndarray, float]] = []
+
+    class Sender:
+        def send_frame(self, weights: np.ndarray, pose: np.ndarray, timestamp: float) -> bool:
+            sent.append((weights, pose, timestamp))
+            return True
+
+    def result(k: int, lost: bool) -> FrameResult:
+        pose = None if lost else Rigid(torch.eye(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 0.5 + k]))
+        w = None if lost else torch.full((2,), 0.1 * k)
+        status = "lost" if lost else "tracking"
+        return FrameResult(index=k, timestamp=k / 30, status=status, cam_from_head=pose,
+                           cam_from_head_raw=pose, weights=w, rmse_m=0.0, inlier_ratio=1.0,
+                           iterations=1, converged=not lost)  # fmt: skip
+
+    sink = StreamSink(Sender())
+    for k, lost in enumerate([True, False, True, True, False]):
+        sink(result(k, lost), None)  # type: ignore[arg-type]
+    assert [t for _, _, t in sent] == [1 / 30, 2 / 30, 3 / 30, 4 / 30]  # nothing before the first lock
+    np.testing.assert_allclose(sent[1][0], sent[0][0])  # lost frames repeat frame 1
+    np.testing.assert_allclose(sent[2][1], sent[0][1])
+    np.testing.assert_allclose(sent[3][1][:3, 3], [0.0, 0.0, 4.5])

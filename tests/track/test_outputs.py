@@ -12,6 +12,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from torchface.errors import TorchfaceError
 from torchface.geometry.transforms import Rigid
 from torchface.io.livelink import LIVELINK_EXTRA, LIVELINK_HEADER, head_yaw_pitch_roll, read_livelink_csv
 from torchface.io.table import read_weights_table
@@ -166,3 +167,33 @@ def test_an_incomplete_result_with_damaged_streams_names_the_file_and_line(
     with pytest.raises(ResultError) as e:
         load_result(tmp_path)
     assert f"{path}:{len(lines)}:" in str(e.value) and what in str(e.value)
+
+
+def test_a_run_killed_as_it_starts_over_a_killed_run_never_shows_the_old_frames(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import track.outputs as outputs
+
+    old = ResultWriter(tmp_path, NAMES, "old", "r", None, TrackConfig())
+    for i in range(3):
+        old.write(_result(i))
+    old.close()  # killed: its marker and streams stay
+
+    class Killed(Exception):
+        pass
+
+    def killed_here(out: Path) -> list[Path]:
+        raise Killed  # the new run dies right after its marker went down
+
+    monkeypatch.setattr(outputs, "leftovers", killed_here)
+    with pytest.raises(Killed):
+        ResultWriter(tmp_path, NAMES, "new", "r", None, TrackConfig())
+    res = load_result(tmp_path)
+    assert res.meta["source"] == "new" and res.frames == 0  # not the old run's 3 frames as the new one's
+
+
+def test_diagnostics_refuse_a_per_frame_key_in_extra(tmp_path: Path) -> None:
+    w = ResultWriter(tmp_path, NAMES, "s", "r", None, TrackConfig())
+    w.write(_result(0))
+    with pytest.raises(TorchfaceError, match="per_frame"):
+        w.finish(fps=30.0, wall_s=1.0, extra={"per_frame": []})

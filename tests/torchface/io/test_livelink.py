@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -272,6 +273,30 @@ def test_eye_columns_match_the_apps(name: str) -> None:
         rms = float(np.sqrt(np.mean(err**2)))
         assert rms < 0.008, f"{col}: rms {rms:.4f} rad"
         assert rms < 0.2 * float(np.std(take.extra[col])) or np.std(take.extra[col]) < 0.02
+
+
+@pytest.mark.parametrize("held_out", TAKES)
+def test_the_eye_model_fitted_on_two_takes_predicts_the_third(held_out: str) -> None:
+    # EYE_* were fitted on all three takes, so the test above is in-sample; here the same linear
+    # model (yaw from In/Out, pitch from Down/Up, one rest angle) is fitted on two takes of
+    # other people and sessions and must predict the third's eye columns
+    takes = {n: read_livelink_csv(shared_data("arkit-takes", n)) for n in TAKES}
+
+    def design(take: Any, side: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        col = {n: take.weights[:, j] for j, n in enumerate(ARKIT52)}
+        sign = 1.0 if side == "Left" else -1.0  # toward the subject's right is positive
+        yaw_x = sign * np.stack([col[f"eyeLookIn{side}"], -col[f"eyeLookOut{side}"], -np.ones(len(take))], 1)
+        pitch_x = np.stack([col[f"eyeLookDown{side}"], -col[f"eyeLookUp{side}"]], 1)
+        return yaw_x, take.extra[f"{side}EyeYaw"], pitch_x, take.extra[f"{side}EyePitch"]
+
+    rows = [design(takes[n], side) for n in TAKES if n != held_out for side in ("Left", "Right")]
+    k_yaw = np.linalg.lstsq(np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows]))[0]
+    k_pitch = np.linalg.lstsq(np.concatenate([r[2] for r in rows]), np.concatenate([r[3] for r in rows]))[0]
+    for side in ("Left", "Right"):
+        yaw_x, yaw, pitch_x, pitch = design(takes[held_out], side)
+        for pred, truth, what in ((yaw_x @ k_yaw, yaw, "yaw"), (pitch_x @ k_pitch, pitch, "pitch")):
+            rms = float(np.sqrt(np.mean((pred - truth) ** 2)))
+            assert rms < 0.2 * float(np.std(truth)) or np.std(truth) < 0.02, f"{side} {what}: rms {rms:.4f}"
 
 
 def test_eye_signs() -> None:
