@@ -156,12 +156,13 @@ def main() -> None:
     chosen = {k: v for k, v in found.items() if not args.only or k in args.only}
     if not chosen:
         raise SystemExit(f"no fuzz target named {args.only}; there are: {', '.join(sorted(found))}")
-    per_target = max(1, args.inputs // len(chosen))
     rows = []
     problems: dict[str, list[str]] = {}
-    for name, spec in sorted(chosen.items()):
+    for k, (name, spec) in enumerate(sorted(chosen.items())):
         t0 = time.perf_counter()
-        seeds = list(range(args.seed, args.seed + per_target))
+        # the inputs shared out, the first targets taking the remainder: --inputs in all
+        n = max(1, args.inputs // len(chosen) + (1 if k < args.inputs % len(chosen) else 0))
+        seeds = list(range(args.seed, args.seed + n))
         out = run_target(spec, seeds, args.hang, args.memory)
         rows.append({"target": name, **out["row"], "wall_s": round(time.perf_counter() - t0, 1)})
         problems[name] = out["problems"]

@@ -49,7 +49,6 @@ import functools
 import math
 import os
 import re
-import reprlib
 import types
 import typing
 from collections.abc import Callable, Iterable, Mapping
@@ -64,7 +63,7 @@ import yaml.reader
 import yaml.resolver
 import yaml.scanner
 
-from torchface.errors import TorchfaceError
+from torchface.errors import TorchfaceError, abbrev
 
 T = TypeVar("T")
 
@@ -152,35 +151,6 @@ def ranged_items(
     if max_items is not None:
         meta["max_items"] = max_items
     return dataclasses.field(default_factory=factory, metadata=meta)
-
-
-class _Short(reprlib.Repr):
-    def __init__(self) -> None:
-        super().__init__()
-        self.maxlevel, self.maxstring, self.maxother, self.maxlong = 2, 40, 40, 24
-        self.maxlist = self.maxtuple = self.maxdict = self.maxset = self.maxfrozenset = 4
-
-    def repr_int(self, x: int, level: int) -> str:
-        if x.bit_length() > 256:  # repr() refuses ints beyond 4300 digits
-            return f"<an integer of about {int(x.bit_length() * math.log10(2)) + 1} digits>"
-        return super().repr_int(x, level)
-
-
-_SHORT = _Short()
-
-
-def abbrev(value: Any, limit: int = 60) -> str:
-    """``repr(value)`` cut to about ``limit`` characters (nested and long values shortened with
-    ``...``), for error messages: a bad value of a megabyte must not make a megabyte message.
-
-    >>> abbrev(list(range(100))), abbrev("x" * 100)
-    ('[0, 1, 2, 3, ...]', "'xxxxxxxxxxxxxxxxx...xxxxxxxxxxxxxxxxxx'")
-    """
-    try:
-        text = _SHORT.repr(value)
-    except Exception:  # a value whose repr fails is still named by its type
-        text = f"<{type(value).__name__}>"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _key(k: Any) -> str:

@@ -6,6 +6,10 @@ what was wrong with it, so that a command-line user can act on it without a trac
 
 from __future__ import annotations
 
+import math
+import reprlib
+from typing import Any
+
 
 class TorchfaceError(ValueError):
     """Base class of every error torchface raises for bad input."""
@@ -52,3 +56,33 @@ def check_trailing(name: str, value: object, trailing: tuple[int | None, ...]) -
     if tail is None or not all(e is None or e == a for e, a in zip(trailing, tail)):
         want = "(..., " + ", ".join("*" if e is None else str(e) for e in trailing) + ")"
         raise ShapeError(f"{name}: expected shape {want}, got {actual}")
+
+
+# ------------------------------------------------------------------------ message helpers
+class _Short(reprlib.Repr):
+    def __init__(self) -> None:
+        super().__init__()
+        self.maxlevel, self.maxstring, self.maxother, self.maxlong = 2, 40, 40, 24
+        self.maxlist = self.maxtuple = self.maxdict = self.maxset = self.maxfrozenset = 4
+
+    def repr_int(self, x: int, level: int) -> str:
+        if x.bit_length() > 256:  # repr() refuses ints beyond 4300 digits
+            return f"<an integer of about {int(x.bit_length() * math.log10(2)) + 1} digits>"
+        return super().repr_int(x, level)
+
+
+_SHORT = _Short()
+
+
+def abbrev(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to about ``limit`` characters (nested and long values shortened with
+    ``...``), for error messages: a bad value of a megabyte must not make a megabyte message.
+
+    >>> abbrev(list(range(100))), abbrev("x" * 100)
+    ('[0, 1, 2, 3, ...]', "'xxxxxxxxxxxxxxxxx...xxxxxxxxxxxxxxxxxx'")
+    """
+    try:
+        text = _SHORT.repr(value)
+    except Exception:  # a value whose repr fails is still named by its type
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchface.errors import ShapeError, TorchfaceError
+from torchface.errors import ShapeError, TorchfaceError, abbrev
 from torchface.io.atomic import atomic_path
 from torchface.io.npz import NpzLimits, NpzReader
 from torchface.io.safe_json import read_json_file
@@ -120,10 +120,10 @@ def parse_timecode(text: str) -> tuple[int, int, int, float]:
     """
     m = _TIMECODE.match(text.strip())
     if not m:
-        raise TorchfaceError(f"timecode {text!r} is not HH:MM:SS:FF.fff")
+        raise TorchfaceError(f"timecode {abbrev(text)} is not HH:MM:SS:FF.fff")
     h, mi, s, f = (int(m.group(i)) for i in range(1, 5))
     if mi >= 60 or s >= 60:
-        raise TorchfaceError(f"timecode {text!r} has minutes or seconds >= 60")
+        raise TorchfaceError(f"timecode {abbrev(text)} has minutes or seconds >= 60")
     frac = float("0." + m.group(5)) if m.group(5) else 0.0
     return h, mi, s, f + frac
 
@@ -405,10 +405,10 @@ def read_livelink_csv(path: str | os.PathLike[str]) -> Take:
             try:
                 v = float(cell)
             except ValueError:
-                bad = f"column {names_by_col[int(i)]}: {cell!r} is not a number"
+                bad = f"column {names_by_col[int(i)]}: {abbrev(cell)} is not a number"
                 break
             if not math.isfinite(v):
-                bad = f"column {names_by_col[int(i)]}: {cell!r} is not finite"
+                bad = f"column {names_by_col[int(i)]}: {abbrev(cell)} is not finite"
                 break
             vals.append(v)
         if bad is not None:

@@ -370,8 +370,9 @@ def _csv(tmp_path: Path, T: int = 30) -> Path:
         ("9" * (200 << 10), "line of .* characters, longer than"),
         ("0.1\x00", "is not a number"),
         ("9" * 400 + ":00:00:00.000", "is not HH:MM:SS:FF.fff"),
+        ("0.1" + "\x10" * 5000, "is not a number"),
     ],
-    ids=["field-over-128KiB", "nul", "400-digit-hour"],
+    ids=["field-over-128KiB", "nul", "400-digit-hour", "long-junk-cell"],
 )
 def test_damaged_line_is_skipped_and_the_rest_read(tmp_path: Path, cell: str, reason: str) -> None:
     p = _csv(tmp_path)
@@ -384,6 +385,7 @@ def test_damaged_line_is_skipped_and_the_rest_read(tmp_path: Path, cell: str, re
     assert len(take) == 29
     assert [(s.line, s.file) for s in take.skipped] == [(6, str(p))]
     assert __import__("re").search(reason, take.skipped[0].reason), take.skipped[0].reason
+    assert len(take.skipped[0].reason) < 200  # the bad value abbreviated, never echoed whole
     # line numbers after the damaged line still match the file's
     assert take.times.shape == (29,)
 
