@@ -1,6 +1,6 @@
 """Expression fitting: blendshape weights of one frame by a MAP fit with the head pose fixed.
 
-The energy (DESIGN.md, "The tracking objective") over weights x (B, m) in [0, 1]:
+The energy (the MAP objective of Weise, Bouaziz, Li and Pauly 2011) over weights x (B, m) in [0, 1]:
 
 - geometry: ``sum_v w_v (n_v . (v(x) - q_v))^2 / sigma_geo^2``, point-to-plane from each posed
   model vertex ``v(x) = R (neutral_v + sum_k x_k delta_kv) + t`` to its projective
