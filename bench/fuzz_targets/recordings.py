@@ -383,9 +383,12 @@ def m_intrinsics_value(ctx: Ctx) -> str:
         bad = [b for b in bad if b not in (0, 0.0, -1.0)]
     if key in ("width", "height"):
         bad += [1.5, 10**400]
+    camera_txt = ctx.fmt == "tum" and ctx.rng.random() < 0.4  # "fx fy cx cy width height"
+    if camera_txt:  # a text file: the string "525" is the number 525 there, not a wrong type
+        bad = [b for b in bad if not isinstance(b, str)]
     value = ctx.pick(bad)
     ctx.expect_error = True
-    if ctx.fmt == "tum" and ctx.rng.random() < 0.4:  # camera.txt: "fx fy cx cy width height"
+    if camera_txt:
         p, doc, K = _intrinsics_json(ctx)
         K = {**K, key: value}
         _remove(p)
