@@ -50,6 +50,31 @@ def report(
     return path
 
 
+def rss_mb(pid: int) -> float:
+    """Resident memory of process ``pid`` in MB (0 when it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+def fakenect_take(work: Path, frames: int) -> Path:
+    """``work/take-<frames>``: a synthetic take of the default rig in libfreenect's record layout
+    (``torchface synth --format fakenect``), made once."""
+    import subprocess
+    import sys
+
+    take = work / f"take-{frames}"
+    if not (take / "INDEX.txt").is_file():
+        cmd = [sys.executable, "-m", "torchface.cli", "synth", "--rig", "default", "--out", str(take)]
+        cmd += ["--format", "fakenect", "--frames", str(frames), "--overwrite"]
+        subprocess.run(cmd, check=True)
+    return take
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.2f}"

@@ -31,7 +31,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench._common import report  # noqa: E402
+from bench._common import report, rss_mb  # noqa: E402
 
 Target = Callable[[int, int], dict[str, Any]]
 
@@ -72,16 +72,6 @@ def _worker(spec: str, seeds: mp.Queue, results: mp.Queue) -> None:
         results.put((seed, counts, time.perf_counter() - t0))
 
 
-def _rss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return 0.0
-
-
 def run_target(spec: str, seeds: list[int], hang_s: float, memory_mb: float) -> dict[str, Any]:
     """Feed ``seeds`` one at a time to a watched worker of ``spec``; the counts and what went wrong."""
     ctx = mp.get_context("spawn")
@@ -110,7 +100,7 @@ def run_target(spec: str, seeds: list[int], hang_s: float, memory_mb: float) -> 
                     try:
                         outcome = q_out.get(timeout=0.2)
                     except Exception:  # queue.Empty: check the worker's health
-                        rss = _rss_mb(proc.pid or 0)
+                        rss = rss_mb(proc.pid or 0)
                         peak = max(peak, rss)
                         if rss > memory_mb:
                             killed = "memory"

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -29,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from bench._common import report  # noqa: E402
+from bench._common import fakenect_take, report  # noqa: E402
 
 VARIANTS: dict[str, tuple[list[str], bool]] = {
     "full": ([], False),
@@ -45,11 +44,7 @@ def main() -> None:
     ap.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "torchface-bench-live"))
     args = ap.parse_args()
     work = Path(args.work)
-    take = work / f"take-{args.frames}"
-    if not (take / "INDEX.txt").is_file():
-        cmd = [sys.executable, "-m", "torchface.cli", "synth", "--rig", "default", "--out", str(take)]
-        cmd += ["--format", "fakenect", "--frames", str(args.frames), "--overwrite"]
-        subprocess.run(cmd, check=True)
+    take = fakenect_take(work, args.frames)
 
     from track.config import load_config
     from track.live import LiveConfig, run

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 import tempfile
 import threading
@@ -32,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from bench._common import report  # noqa: E402
+from bench._common import fakenect_take, report, rss_mb  # noqa: E402
 
 FPS = 30.0
 
@@ -69,17 +68,6 @@ def looping_take(take: Path, out: Path, seconds: float) -> int:
     return total
 
 
-def rss_mb(pid: int) -> float:
-    """Resident memory of ``pid`` in MB (0 when it is gone)."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return 0.0
-
-
 def children(pid: int) -> list[int]:
     out: list[int] = []
     for task in Path(f"/proc/{pid}/task").glob("*"):
@@ -99,11 +87,7 @@ def main() -> None:
     ap.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "torchface-bench-soak"))
     args = ap.parse_args()
     work = Path(args.work)
-    take = work / f"take-{args.frames}"
-    if not (take / "INDEX.txt").is_file():
-        cmd = [sys.executable, "-m", "torchface.cli", "synth", "--rig", "default", "--out", str(take)]
-        cmd += ["--format", "fakenect", "--frames", str(args.frames), "--overwrite"]
-        subprocess.run(cmd, check=True)
+    take = fakenect_take(work, args.frames)
     seconds = args.minutes * 60.0
     # a few seconds more on disk than the run takes: the run ends by time, not by the source's end
     loop = work / "loop"

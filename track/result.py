@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from torchface.errors import TorchfaceError
-from torchface.io.table import WEIGHT_TOLERANCE, read_weights_table
+from torchface.io.table import parse_weights_row, read_weights_table
 from torchface.sensors.tum import MAX_ABS_POSE_VALUE, quat_xyzw_to_matrix, read_tum_trajectory
 from track.outputs import (
     DIAGNOSTICS,
@@ -129,12 +129,7 @@ def load_result(outdir: str | os.PathLike[str]) -> TrackingResult:
     for name in (POSES, WEIGHTS_RIG, DIAGNOSTICS):
         if not (d / name).is_file():
             raise ResultError(f"{d / name}: missing; is {d} a torchface-track result?")
-    try:
-        diag = json.loads((d / DIAGNOSTICS).read_text())
-    except (OSError, ValueError) as e:
-        raise ResultError(f"{d / DIAGNOSTICS}: not readable JSON ({e})") from e
-    if not isinstance(diag, dict) or diag.get("format") != DIAGNOSTICS_FORMAT:
-        raise ResultError(f"{d / DIAGNOSTICS}: not a torchface-track diagnostics file")
+    diag = _read_json(d / DIAGNOSTICS, DIAGNOSTICS_FORMAT, "diagnostics file")
     per_frame = diag.get("per_frame")
     if not isinstance(per_frame, list):
         raise ResultError(f"{d / DIAGNOSTICS}: field 'per_frame' missing or not a list")
@@ -207,13 +202,19 @@ def _stream(d: Path, name: str) -> Path:
     return d / name
 
 
-def _load_incomplete(d: Path) -> TrackingResult:
+def _read_json(path: Path, fmt: str, what: str) -> dict[str, Any]:
+    """A result's JSON file whose ``format`` is ``fmt``; ``ResultError`` naming it otherwise."""
     try:
-        meta = json.loads((d / INCOMPLETE).read_text())
+        doc = json.loads(path.read_text())
     except (OSError, ValueError) as e:
-        raise ResultError(f"{d / INCOMPLETE}: not readable JSON ({e})") from e
-    if not isinstance(meta, dict) or meta.get("format") != INCOMPLETE_FORMAT:
-        raise ResultError(f"{d / INCOMPLETE}: not a torchface-track run marker")
+        raise ResultError(f"{path}: not readable JSON ({e})") from e
+    if not isinstance(doc, dict) or doc.get("format") != fmt:
+        raise ResultError(f"{path}: not a torchface-track {what}")
+    return doc
+
+
+def _load_incomplete(d: Path) -> TrackingResult:
+    meta = _read_json(d / INCOMPLETE, INCOMPLETE_FORMAT, "run marker")
     diag_file = d / PARTIAL_DIAGNOSTICS
     per_frame = []
     for n, line in enumerate(_whole_lines(diag_file), start=1):
@@ -247,19 +248,8 @@ def _load_incomplete(d: Path) -> TrackingResult:
     names = tuple(lines[0].split(",")[1:])
     table_rows = []
     for n, ln in enumerate(lines[1:], start=2):
-        if not ln:
-            continue
-        try:
-            vals = [float(v) for v in ln.split(",")]
-        except ValueError:
-            raise ResultError(f"{table}:{n}: a value is not a number") from None
-        if len(vals) != len(names) + 1:
-            raise ResultError(f"{table}:{n}: expected {len(names) + 1} fields, got {len(vals)}")
-        if not all(math.isfinite(v) for v in vals):
-            raise ResultError(f"{table}:{n}: a time or weight is not finite")
-        if any(not -WEIGHT_TOLERANCE <= v <= 1.0 + WEIGHT_TOLERANCE for v in vals[1:]):
-            raise ResultError(f"{table}:{n}: a weight outside [0, 1]")
-        table_rows.append(vals)
+        if ln:
+            table_rows.append(parse_weights_row(ln.split(","), len(names), f"{table}:{n}", ResultError))
     tw = np.asarray(table_rows, dtype=np.float64).reshape(-1, len(names) + 1)
     # the streams may hold the pose and weights of one frame more than the diagnostics: a frame
     # counts once its diagnostics line is down; match_times keeps only the counted ones

@@ -43,6 +43,24 @@ WEIGHT_TOLERANCE = 1e-6
 """How far outside [0, 1] a stored weight may be (six decimals are written)."""
 
 
+def parse_weights_row(
+    fields: Sequence[str], m: int, where: str, error: type[TorchfaceError] = WeightsTableError
+) -> list[float]:
+    """The numbers of one row ``time, w_1..w_m``, checked: ``m + 1`` fields, all numbers, finite,
+    the weights in [0, 1]. Raises ``error`` with ``where`` (file and line) in front."""
+    if len(fields) != m + 1:
+        raise error(f"{where}: expected {m + 1} fields, got {len(fields)}")
+    try:
+        values = [float(v) for v in fields]
+    except ValueError:
+        raise error(f"{where}: a value is not a number") from None
+    if not all(math.isfinite(v) for v in values):
+        raise error(f"{where}: a time or weight is not finite")
+    if any(not -WEIGHT_TOLERANCE <= v <= 1.0 + WEIGHT_TOLERANCE for v in values[1:]):
+        raise error(f"{where}: a weight outside [0, 1]")
+    return values
+
+
 def read_weights_table(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
     """(times (T,), weights (T, m), names) of a table written by ``write_weights_table``.
 
@@ -67,18 +85,8 @@ def read_weights_table(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.nda
     if not rows or rows[0][:1] != ["time_s"]:
         raise WeightsTableError(f"{path}: line 1: expected a header starting with 'time_s'")
     names = tuple(rows[0][1:])
-    data = []
-    for i, row in enumerate(rows[1:], start=2):
-        if len(row) != len(names) + 1:
-            raise WeightsTableError(f"{path}: line {i}: expected {len(names) + 1} fields, got {len(row)}")
-        try:
-            values = [float(v) for v in row]
-        except ValueError:
-            raise WeightsTableError(f"{path}: line {i}: a value is not a number") from None
-        if not all(math.isfinite(v) for v in values):
-            raise WeightsTableError(f"{path}: line {i}: a time or weight is not finite")
-        if any(not -WEIGHT_TOLERANCE <= v <= 1.0 + WEIGHT_TOLERANCE for v in values[1:]):
-            raise WeightsTableError(f"{path}: line {i}: a weight outside [0, 1]")
-        data.append(values)
+    data = [
+        parse_weights_row(row, len(names), f"{path}: line {i}") for i, row in enumerate(rows[1:], start=2)
+    ]
     arr = np.asarray(data, dtype=np.float64).reshape(-1, len(names) + 1)
     return arr[:, 0], arr[:, 1:], names
