@@ -242,7 +242,11 @@ def test_kill_9_leaves_the_recording_readable(slow_take: Path, tmp_path: Path) -
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 90
-        while _count_lines(rec / "frames.jsonl") < 4 and proc.poll() is None and time.monotonic() < deadline:
+        # the recorder runs ahead of the tracker (more so on a loaded machine): wait for both
+        def started() -> bool:
+            return _count_lines(rec / "frames.jsonl") >= 4 and _count_lines(out / "poses.txt.partial") >= 1
+
+        while not started() and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.05)
         assert proc.poll() is None, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
         proc.send_signal(signal.SIGKILL)
