@@ -31,10 +31,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import report  # noqa: E402
+from torchface.calibration.protocol import load_protocol  # noqa: E402
 from torchface.models import open_rig  # noqa: E402
 from torchface.models.rig import Rig  # noqa: E402
 from torchface.synth.user import held_out_performance, performed_weights, synthetic_user  # noqa: E402
-from train.calibrate.protocol import load_protocol  # noqa: E402
 from train.rig import build_user_rig, load_config  # noqa: E402
 
 ICT = Path(__file__).resolve().parents[2] / "shared" / "data" / "ict-facekit"

@@ -36,11 +36,11 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import report  # noqa: E402
+from torchface.calibration.protocol import Protocol, load_protocol, script_for  # noqa: E402
 from torchface.models import open_rig  # noqa: E402
 from torchface.models.rig import Rig  # noqa: E402
 from torchface.sensors.recording import RecordingSource  # noqa: E402
 from torchface.synth.capture import CaptureSynthConfig, synthesize_capture  # noqa: E402
-from train.calibrate.protocol import Protocol, load_protocol, script_for  # noqa: E402
 from train.calibrate.scan import aggregate_capture, sample_offsets, surface_distance  # noqa: E402
 
 GATE_M = 0.004

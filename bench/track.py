@@ -214,7 +214,7 @@ def user_rows(work: Path, frames: int) -> None:
     """Calibration pays off: the demo's pipeline (synthetic user from the default rig, its protocol
     capture, the user rig, a held-out performance) with the performance tracked by the user rig
     and by the template; figures against the user's true meshes and weights."""
-    from track.demo import DemoConfig, run
+    from train.demo import DemoConfig, run
 
     res = run(DemoConfig(out=work / "user", frames=frames, video=False, capture_frames=12), report=print)
     rows = []

@@ -1,4 +1,4 @@
-# The calibration capture protocol (train/calibrate/protocol.py: Protocol). `torchface-track capture`
+# The calibration capture protocol (torchface/calibration/protocol.py: Protocol). `torchface-track capture`
 # shows each expression's instruction, counts down `countdown_s`, then records `hold_s` seconds
 # labelled with the expression's `name` while the person holds it and slowly turns the head as
 # `head_turn` says. `weights` are the expression's generic ARKit weights (names from ARKit's 52;

@@ -2,7 +2,7 @@
 
 ``torchface-track capture --source SRC --out REC [--protocol configs/capture.yaml]``
 
-For each expression of the protocol (``train/calibrate/protocol.py``) the person sees its
+For each expression of the protocol (``torchface/calibration/protocol.py``) the person sees its
 instruction and the head-turn guidance, a countdown of ``countdown_s`` seconds, then holds the
 expression for ``hold_s`` seconds while slowly turning the head. Every frame goes into one
 ``rec:`` recording (crash-safe: ``RecordingWriter``; a kill leaves every written frame readable):
@@ -145,8 +145,8 @@ def run(
     progress: Callable[[int, int], None] | None = None,
 ) -> CaptureResult:
     """Record (or re-record from a replay) the protocol into ``cfg.out`` (module docstring)."""
+    from torchface.calibration.protocol import load_protocol
     from torchface.sensors.recording import RecordingWriter
-    from train.calibrate.protocol import load_protocol
 
     protocol = load_protocol(cfg.protocol)
     say = prompt or (lambda msg: log.info("%s", msg))

@@ -1,4 +1,4 @@
-"""``torchface-track``: the demo, tracking (batch and live), calibration capture, QA and export.
+"""``torchface-track``: tracking (batch and live), calibration capture, QA and export.
 
 Run ``torchface-track COMMAND --help`` for a command's options.
 """
@@ -12,22 +12,6 @@ from pathlib import Path
 from typing import Any
 
 from torchface.cli_common import Parser, add_common, run_cli
-
-
-def _demo(args: argparse.Namespace) -> None:
-    from track.demo import DemoConfig, run
-
-    print(f"torchface demo on rig '{args.rig}', writing to {args.out}/")
-    cfg = DemoConfig(out=Path(args.out), rig=args.rig, frames=args.frames, calibrate=not args.no_calibrate,
-                     capture_frames=args.capture_frames, video=not args.no_video)  # fmt: skip
-    result = run(cfg, report=print)
-    s = result.summary
-    print(
-        f"rig: {s['vertices']} vertices, {s['triangles']} triangles, {s['shapes']} shapes, "
-        f"bbox {' x '.join(f'{x * 100:.1f}' for x in s['bbox_m'])} cm"
-    )
-    for name, path in result.outputs.items():
-        print(f"  {name}: {path}")
 
 
 def _batch(args: argparse.Namespace) -> None:
@@ -139,14 +123,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="torchface-track", description=__doc__)
     add_common(parser)
     sub = parser.add_subparsers(metavar="COMMAND")
-    p = sub.add_parser("demo", help="the end-to-end demo on the embedded default rig")
-    p.add_argument("--out", default="demo-out", help="output folder")
-    p.add_argument("--rig", default="default", help="rig file, or 'default' for the embedded rig")
-    p.add_argument("--frames", type=int, default=120, help="frames of the synthetic performance")
-    p.add_argument("--capture-frames", type=int, default=10, help="frames per calibration expression")
-    p.add_argument("--no-calibrate", action="store_true", help="track the template's own take (no user rig)")
-    p.add_argument("--no-video", action="store_true", help="skip the QA video and summary picture")
-    p.set_defaults(handler=_demo)
     p = sub.add_parser(
         "batch", help="track a recording: poses.txt, weights.csv, weights_rig.csv, diagnostics.json"
     )

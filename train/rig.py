@@ -332,8 +332,8 @@ def aggregate(capture: Any, protocol: Any, template: Rig, cfg: RigConfig) -> tup
 
 def run(cfg: RigConfig, progress: Progress | None = None) -> RigResult:
     """The calibration stage: ``cfg.capture`` + ``cfg.template`` -> ``cfg.out`` (+ report, picture)."""
+    from torchface.calibration.protocol import load_protocol
     from torchface.models import open_rig
-    from train.calibrate.protocol import load_protocol
 
     for key in ("capture", "template", "out"):
         if not getattr(cfg, key):

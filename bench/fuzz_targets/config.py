@@ -300,7 +300,7 @@ def _loader(kind: str) -> Callable[[Path | None, tuple[str, ...]], Any]:
 
         return lambda p, o: track(p, list(o))
     if kind == "capture":
-        from train.calibrate.protocol import load_protocol
+        from torchface.calibration.protocol import load_protocol
 
         return lambda p, o: load_protocol(p)
     from train.prior import load_config as prior

@@ -484,8 +484,8 @@ CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 
 def _roots() -> dict[str, type[Any]]:
+    from torchface.calibration.protocol import _ProtocolFile
     from track.config import TrackConfig
-    from train.calibrate.protocol import _ProtocolFile
     from train.prior import PriorConfig
     from train.rig import RigConfig
 
@@ -558,7 +558,7 @@ def _data(kind: str, path: tuple[str, ...], tp: Any, value: Any) -> tuple[dict[s
 
 
 def _fill_kind(kind: str, data: dict[str, Any]) -> Any:
-    from train.calibrate.protocol import ProtocolError
+    from torchface.calibration.protocol import ProtocolError
 
     return fill(
         _roots()[kind], data, source=f"{kind}.yaml", error=ProtocolError if kind == "capture" else ConfigError
@@ -663,9 +663,9 @@ def test_the_shipped_yaml_documents_each_range_beside_its_key(kind: str) -> None
 
 
 def test_all_shipped_configs_load() -> None:
+    from torchface.calibration.protocol import load_protocol
     from track.config import TrackConfig
     from track.config import load_config as load_track
-    from train.calibrate.protocol import load_protocol
     from train.prior import PriorConfig
     from train.prior import load_config as load_prior_cfg
     from train.rig import RigConfig

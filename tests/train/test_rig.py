@@ -108,8 +108,8 @@ def test_cli_on_a_synthetic_capture(tmp_path: Path) -> None:
         import_pyrender()
     except ImportError as e:
         pytest.skip(f"needs the 'render' extra ({e})")
+    from torchface.calibration.protocol import load_protocol, script_for
     from torchface.synth.capture import CaptureSynthConfig, synthesize_capture
-    from train.calibrate.protocol import load_protocol, script_for
     from train.cli import main
 
     proto = tmp_path / "protocol.yaml"

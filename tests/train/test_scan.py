@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from torchface.calibration.protocol import protocol_from_dict, script_for
 from torchface.geometry.camera import Intrinsics
 from torchface.models import open_rig
 from torchface.render.offscreen import import_pyrender
 from torchface.sensors.recording import RecordingSource, RecordingWriter
 from torchface.synth.capture import CaptureSynthConfig, synthesize_capture
-from train.calibrate.protocol import protocol_from_dict, script_for
 from train.calibrate.scan import (
     AggregateConfig,
     ScanError,

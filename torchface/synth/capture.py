@@ -5,7 +5,7 @@ The performance: expression ``e`` (the performing rig's *own* weights, row ``e``
 ``period_s`` sweep, pitch at twice that rate, a little roll and translation). Before each
 expression a countdown of ``countdown_s`` seconds passes; with ``gaps=True`` its frames are
 rendered too (neutral face, facing the camera, unlabelled), else the recording simply has no
-frames there. Timestamps follow the schedule of ``train/calibrate/protocol.py``: hold ``e``
+frames there. Timestamps follow the schedule of ``torchface/calibration/protocol.py``: hold ``e``
 starts at ``sum_{j<e} (countdown + hold_j) + countdown`` seconds.
 
 Rendering reuses the pieces of ``torchface.synth.sequence``: ``Renderer.render_rig``, a flat
@@ -59,7 +59,7 @@ WALL_RGB = np.array([150, 150, 140], np.uint8)
 
 @dataclass(frozen=True)
 class CaptureScript:
-    """What is performed, as plain data (``train.calibrate.protocol.Protocol.script`` builds one).
+    """What is performed, as plain data (``torchface.calibration.protocol.Protocol.script`` builds one).
 
     labels: (E,) segment names, unique
     weights: (E, m) the performing rig's own weights of each expression, in [0, 1]

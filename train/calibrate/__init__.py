@@ -1,1 +1,1 @@
-"""Calibration: the capture protocol, scan aggregation and the user's own rig."""
+"""Calibration: scan aggregation and the user's own rig."""

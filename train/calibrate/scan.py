@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from torchface.calibration.protocol import NEUTRAL, Protocol
 from torchface.errors import TorchfaceError
 from torchface.geometry.camera import Intrinsics
 from torchface.geometry.transforms import Rigid
@@ -52,7 +53,6 @@ from torchface.registration.detect import DetectOptions, coarse_pose, detect_fac
 from torchface.registration.icp import IcpOptions, RegionWeights, icp_projective, region_weights, subsample
 from torchface.sensors.frame import Frame
 from torchface.synth.trajectory import R0_CAM_FROM_HEAD
-from train.calibrate.protocol import NEUTRAL, Protocol
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,7 @@
-"""The demo on the embedded default rig: the whole system, end to end, on synthetic data.
+"""``torchface-demo``: the whole system, end to end, on synthetic data and the embedded default rig.
+
+It runs train stages (the prior, the user's rig) and then tracks, so it lives in ``train/``,
+which may import ``track/`` (never the other way round).
 
 Stages (each logged and reported with its wall time), all under ``cfg.out``:
 
@@ -25,15 +28,17 @@ Stages (each logged and reported with its wall time), all under ``cfg.out``:
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchface.cli_common import Parser, add_common, run_cli
 from torchface.errors import TorchfaceError
 from torchface.io.atomic import atomic_write_text
 
@@ -167,10 +172,10 @@ def _calibrate(
     cfg: DemoConfig, template: Any, out: Path, result: DemoResult, report: Callable[[str], None]
 ) -> tuple[Any, str]:
     """Stages 3-5: the synthetic user, its capture and its rig; returns (true user rig, user rig path)."""
+    from torchface.calibration.protocol import load_protocol, script_for
     from torchface.models.rig import save_rig
     from torchface.synth.capture import CaptureSynthConfig, synthesize_capture
     from torchface.synth.user import performed_weights, synthetic_user
-    from train.calibrate.protocol import load_protocol, script_for
     from train.rig import RigConfig
     from train.rig import run as build_rig
 
@@ -223,3 +228,39 @@ def _report_figures(result: DemoResult, report: Callable[[str], None]) -> None:
             f"{t['arkit_mae']:.3f}"
         )
     report(f"demo wall time {result.timings_s['total']:.0f} s")
+
+
+# ------------------------------------------------------------------------------ the command
+def _main(args: argparse.Namespace) -> None:
+    print(f"torchface demo on rig '{args.rig}', writing to {args.out}/")
+    cfg = DemoConfig(out=Path(args.out), rig=args.rig, frames=args.frames, calibrate=not args.no_calibrate,
+                     capture_frames=args.capture_frames, video=not args.no_video)  # fmt: skip
+    result = run(cfg, report=print)
+    s = result.summary
+    print(
+        f"rig: {s['vertices']} vertices, {s['triangles']} triangles, {s['shapes']} shapes, "
+        f"bbox {' x '.join(f'{x * 100:.1f}' for x in s['bbox_m'])} cm"
+    )
+    for name, path in result.outputs.items():
+        print(f"  {name}: {path}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="torchface-demo", description=__doc__)
+    add_common(p)
+    p.add_argument("--out", default="demo-out", help="output folder")
+    p.add_argument("--rig", default="default", help="rig file, or 'default' for the embedded rig")
+    p.add_argument("--frames", type=int, default=120, help="frames of the synthetic performance")
+    p.add_argument("--capture-frames", type=int, default=10, help="frames per calibration expression")
+    p.add_argument("--no-calibrate", action="store_true", help="track the template's own take (no user rig)")
+    p.add_argument("--no-video", action="store_true", help="skip the QA video and summary picture")
+    p.set_defaults(handler=_main)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli(build_parser(), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import yaml
 
+from torchface.calibration.protocol import DEFAULT_PROTOCOL, ProtocolError, load_protocol, protocol_from_dict
 from torchface.models.names import ARKIT52
-from train.calibrate.protocol import DEFAULT_PROTOCOL, ProtocolError, load_protocol, protocol_from_dict
 
 
 def small(**top: object) -> dict:
@@ -117,7 +117,7 @@ def test_schedule_and_assignment() -> None:
 
 
 def test_text_is_stripped_and_empty_weights_are_none() -> None:
-    from train.calibrate.protocol import protocol_from_dict as from_dict
+    from torchface.calibration.protocol import protocol_from_dict as from_dict
 
     p = from_dict(
         {"expressions": [{"name": " neutral ", "instruction": "Relax.\n", "weights": None, "hold_s": 2.0}]},

@@ -1,4 +1,5 @@
-"""The README's first command: the demo runs on the embedded default and writes its artifacts."""
+"""The README's first command (``torchface-demo``): the demo runs on the embedded default rig
+and writes its artifacts."""
 
 from __future__ import annotations
 
@@ -17,9 +18,9 @@ except ImportError as e:
 def test_demo_writes_what_it_prints(tmp_path, capsys) -> None:
     from torchface.io.gltf import read_glb_summary
     from torchface.sensors.sources import open_source
-    from track.cli import main
+    from train.demo import main
 
-    assert main(["demo", "--out", str(tmp_path), "--frames", "4", "--no-calibrate"]) == 0
+    assert main(["--out", str(tmp_path), "--frames", "4", "--no-calibrate"]) == 0
     printed = capsys.readouterr().out
     summary = json.loads((tmp_path / "demo.json").read_text())
     assert summary["rig"]["shapes"] == 52

@@ -1,0 +1,1 @@
+"""Calibration: the capture protocol (what the person performs, and when)."""
