@@ -9,8 +9,13 @@ Artifacts in ``cfg.out`` (names fixed):
   rules, head yaw/pitch/roll from the pose and eye yaw/pitch from the gaze shapes; timecode the
   frame's timestamp as time of day; one row per frame with a pose;
 - ``weights_rig.csv``: the same frames in the rig's own shape names (``torchface.io.table``);
-- ``diagnostics.json``: the run (source, rig, config, status counts, stage timings) and one
-  entry per frame (status, residual RMS, inlier ratio, iterations, timings, reason).
+- ``diagnostics.json``: the run (source, rig, config, status counts, stage timings, frames the
+  source skipped, ``first_result_s``: seconds from the process's start to the first tracked
+  frame) and one entry per frame (status, residual RMS, inlier ratio, iterations, timings, reason).
+
+Frames are read and decoded a few ahead in a reader thread (``torchface.sensors.prefetch``)
+while the tracker works on the current one; a frame whose files cannot be decoded is skipped
+and listed in the diagnostics, as without the thread.
 
 While running, the folder holds an incomplete result: ``incomplete.json`` (the run's settings)
 and ``poses.txt.partial``, ``weights.csv.partial``, ``weights_rig.csv.partial`` and
@@ -31,6 +36,7 @@ without ``--rig``): the tracker carries it through the name mapping
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,6 +44,7 @@ from pathlib import Path
 
 import torch
 
+from torchface.sensors.prefetch import PrefetchSource
 from torchface.sensors.sources import open_source
 from track.config import TrackConfig
 from track.outputs import Outputs, ResultWriter
@@ -46,7 +53,17 @@ from track.tracker import FrameResult, open_tracker
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BatchConfig", "BatchResult", "run"]
+__all__ = ["BatchConfig", "BatchResult", "process_age_s", "run"]
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux: /proc), or None where that is unknown."""
+    try:
+        ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])  # field 22
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return round(uptime - ticks / os.sysconf("SC_CLK_TCK"), 3)
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 @dataclass(frozen=True)
@@ -86,8 +103,11 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
         rig = tracker.rig
         out = Path(cfg.out)
         out.mkdir(parents=True, exist_ok=True)
-        src = open_source(cfg.source)
+        # frames are read and decoded in a thread, a few ahead, while the tracker works
+        # (torchface.sensors.prefetch): the decoders release the GIL, so they overlap
+        src = PrefetchSource(open_source(cfg.source), max_frames=cfg.max_frames)
         results: list[FrameResult] = []
+        first_result_s: float | None = None
         try:
             try:
                 total = len(src)  # type: ignore[arg-type]
@@ -99,9 +119,9 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
                 out, list(rig.names), str(cfg.source), str(cfg.rig), cfg.prior, cfg.track, rig_identity(rig)
             ) as writer:
                 for frame in src:
-                    if cfg.max_frames is not None and len(results) >= cfg.max_frames:
-                        break
                     r = tracker.process(frame)
+                    if not results and (first_result_s := process_age_s()) is not None:
+                        log.info("first frame tracked %.2f s after the process started", first_result_s)
                     results.append(r)
                     writer.write(r)
                     if progress is not None:
@@ -114,8 +134,10 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
 
     fps = float(getattr(src, "fps", 0.0)) or 30.0
     # max_frames in the diagnostics: a run cut short is not a finished result of the whole take
+    # first_result_s: start-up as a user waits for it, from the process's start to the first
+    # result (bench/startup.py); in a worker of track.many, from the worker's start
     o = writer.finish(fps=fps, wall_s=time.perf_counter() - t0, skipped=skipped,
-                      extra={"max_frames": cfg.max_frames})  # fmt: skip
+                      extra={"max_frames": cfg.max_frames, "first_result_s": first_result_s})  # fmt: skip
     log.info(
         "tracked %d frames (%s) in %.1f s -> %s", o.frames, o.status_counts, time.perf_counter() - t0, out
     )

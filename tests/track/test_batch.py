@@ -185,3 +185,84 @@ def test_the_set_up_runs_on_the_configured_threads(
         assert seen == [1] and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def _frame_reader_threads() -> list[str]:
+    import threading
+
+    return [t.name for t in threading.enumerate() if t.name == "frame-reader"]
+
+
+def test_frames_are_decoded_in_the_reader_thread_with_the_same_results(
+    recording: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Prefetching changes where frames are decoded, not what is tracked: the results equal a
+    tracker fed the frames one by one in this thread, and the reader is gone afterwards."""
+    import threading
+
+    import track.batch as batch
+    from torchface.sensors.sources import open_source
+    from torchface.sensors.tum import TumSource
+    from track.tracker import open_tracker
+
+    rec, rig_path = recording
+    decoded_in: list[str] = []
+    real = TumSource._decode
+
+    def spy(self: TumSource, *args: object) -> object:
+        decoded_in.append(threading.current_thread().name)
+        return real(self, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(TumSource, "_decode", spy)
+    cfg = batch.BatchConfig(source=f"tum:{rec}", rig=str(rig_path), out=tmp_path / "o", max_frames=6)
+    res = batch.run(cfg)
+    assert decoded_in == ["frame-reader"] * 6  # nothing past --max-frames was decoded
+    assert _frame_reader_threads() == []
+    tracker = open_tracker(str(rig_path), None, batch.BatchConfig("", "", tmp_path).track)
+    src = open_source(f"tum:{rec}")
+    want = [tracker.process(src[i]) for i in range(6)]
+    assert [r.status for r in res.results] == [r.status for r in want]
+    for r, w in zip(res.results, want, strict=True):
+        assert r.index == w.index and r.timestamp == w.timestamp
+        assert r.weights is not None and w.weights is not None
+        np.testing.assert_array_equal(r.weights.numpy(), w.weights.numpy())
+        assert r.cam_from_head is not None and w.cam_from_head is not None
+        t, tw = r.cam_from_head.translation.numpy(), w.cam_from_head.translation.numpy()
+        np.testing.assert_array_equal(t, tw)
+    diag = json.loads((tmp_path / "o" / "diagnostics.json").read_text())
+    assert diag["frames"] == 6 and diag["max_frames"] == 6
+    first = diag["first_result_s"]
+    assert first is None or first > 0  # seconds since this (long-running) test process started
+
+
+def test_a_broken_frame_is_skipped_and_reported(recording: tuple[Path, Path], tmp_path: Path) -> None:
+    import shutil
+
+    rec, rig_path = recording
+    broken = tmp_path / "rec"
+    shutil.copytree(rec, broken)
+    victim = sorted((broken / "rgb").iterdir())[4]
+    victim.write_bytes(victim.read_bytes()[:100])  # truncated mid-file
+    out = tmp_path / "out"
+    assert main(["batch", "--source", f"tum:{broken}", "--rig", str(rig_path), "--out", str(out)]) == 0
+    diag = json.loads((out / "diagnostics.json").read_text())
+    assert diag["frames"] == 9 and [f["index"] for f in diag["per_frame"]] == [0, 1, 2, 3, 5, 6, 7, 8, 9]
+    assert len(diag["source_skipped"]) == 1 and victim.name in diag["source_skipped"][0]
+    assert _frame_reader_threads() == []
+
+
+def test_a_reader_error_is_one_line_naming_the_recording(
+    recording: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    rec, rig_path = recording
+    broken = tmp_path / "rec"
+    shutil.copytree(rec, broken)
+    for png in (broken / "depth").iterdir():
+        png.write_bytes(b"not a png")
+    code = main(["batch", "--source", f"tum:{broken}", "--rig", str(rig_path), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "could be decoded" in err and str(broken) in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert _frame_reader_threads() == []

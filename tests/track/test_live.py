@@ -242,6 +242,7 @@ def test_kill_9_leaves_the_recording_readable(slow_take: Path, tmp_path: Path) -
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 90
+
         # the recorder runs ahead of the tracker (more so on a loaded machine): wait for both
         def started() -> bool:
             return _count_lines(rec / "frames.jsonl") >= 4 and _count_lines(out / "poses.txt.partial") >= 1
