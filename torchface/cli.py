@@ -10,10 +10,14 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from torchface.cli_common import Parser, Progress, add_common, print_json, run_cli
-from torchface.models import open_rig, save_rig
+
+# the commands import the library inside their functions: importing torch takes about a second,
+# which ``torchface --help`` need not wait for
 
 
 def _model_info(args: argparse.Namespace) -> None:
+    from torchface.models import open_rig
+
     info = open_rig(args.rig).summary()
     if args.json:
         print_json(info)
@@ -31,6 +35,7 @@ def _model_info(args: argparse.Namespace) -> None:
 
 def _model_import_ict(args: argparse.Namespace) -> None:
     from torchface.io.ict import import_ict
+    from torchface.models import save_rig
 
     rig = import_ict(args.kit_dir, whole_head=args.whole_head, include_extra_targets=args.extra_targets)
     save_rig(rig, args.out)
@@ -39,6 +44,7 @@ def _model_import_ict(args: argparse.Namespace) -> None:
 
 def _model_export(args: argparse.Namespace) -> None:
     from torchface.io.gltf import export_glb
+    from torchface.models import open_rig
 
     if Path(args.out).suffix.lower() != ".glb":
         raise SystemExit(f"torchface model export: --out must end in .glb, got {args.out}")
@@ -47,6 +53,7 @@ def _model_export(args: argparse.Namespace) -> None:
 
 
 def _model_render_sheet(args: argparse.Namespace) -> None:
+    from torchface.models import open_rig
     from torchface.render.sheet import render_sheet
 
     rig = open_rig(args.rig)
@@ -57,6 +64,7 @@ def _model_render_sheet(args: argparse.Namespace) -> None:
 
 
 def _synth(args: argparse.Namespace) -> None:
+    from torchface.models import open_rig
     from torchface.synth.sequence import SynthConfig, synthesize
 
     cfg = SynthConfig(

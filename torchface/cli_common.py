@@ -114,12 +114,58 @@ def _fill(text: str, width: int, first: str, rest: str) -> str:
 
 
 class _SubParsers(argparse._SubParsersAction):  # type: ignore[type-arg]
-    """Subcommands whose own help page starts with their one-line help when they have no description."""
+    """Subcommands whose own help page starts with their one-line help when they have no
+    description, and which may be declared lazily (``add_lazy_parser``)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._loaders: dict[str, Callable[[argparse.ArgumentParser], None]] = {}
 
     def add_parser(self, name: str, **kwargs: Any) -> argparse.ArgumentParser:
         if kwargs.get("description") is None and kwargs.get("help"):
             kwargs["description"] = kwargs["help"]
         return super().add_parser(name, **kwargs)
+
+    def add_lazy_parser(
+        self, name: str, loader: Callable[[argparse.ArgumentParser], None], **kwargs: Any
+    ) -> argparse.ArgumentParser:
+        """A subcommand listed (name, help) at once, whose options ``loader(parser)`` declares
+        only when the command is chosen: a command's module (and torch, with it) is imported
+        for that command alone, so ``--help`` and the other commands start fast."""
+        parser = self.add_parser(name, **kwargs)
+        self._loaders[name] = loader
+        return parser
+
+    def load_all(self) -> None:
+        """Declare every lazy subcommand's options now (to inspect the whole parser)."""
+        for name in list(self._loaders):
+            self._loaders.pop(name)(self._name_parser_map[name])
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:  # fmt: skip
+        loader = self._loaders.pop(values[0], None) if values else None
+        if loader is not None:
+            loader(self._name_parser_map[values[0]])
+        super().__call__(parser, namespace, values, option_string)
+
+
+def add_lazy_command(
+    sub: Any, name: str, loader: Callable[[argparse.ArgumentParser], None], **kwargs: Any
+) -> argparse.ArgumentParser:
+    """``sub.add_lazy_parser`` for the subcommands of a ``Parser`` (``_SubParsers.add_lazy_parser``)."""
+    if not isinstance(sub, _SubParsers):
+        raise TypeError("lazy subcommands need the subparsers of a torchface.cli_common.Parser")
+    return sub.add_lazy_parser(name, loader, **kwargs)
+
+
+def load_all_commands(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``parser`` with every lazily declared subcommand loaded, at every level."""
+    for action in parser._actions:
+        if isinstance(action, _SubParsers):
+            action.load_all()
+            for child in action.choices.values():
+                load_all_commands(child)
+    return parser
 
 
 class Parser(argparse.ArgumentParser):

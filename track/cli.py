@@ -6,12 +6,14 @@ Run ``torchface-track COMMAND --help`` for a command's options.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
+import importlib.util
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from torchface.cli_common import Parser, add_common, run_cli
+from torchface.cli_common import Parser, add_common, add_lazy_command, load_all_commands, run_cli
 
 
 def _batch(args: argparse.Namespace) -> None:
@@ -103,8 +105,8 @@ def _batch_many(cfg: Any, sources: list[str], args: argparse.Namespace) -> None:
 
 
 # Commands that live in their own module: ``add_arguments(parser)`` declares the options,
-# ``main(args)`` runs it. Modules keep heavy imports inside functions, so building the parser
-# stays cheap.
+# ``main(args)`` runs it. The module is imported only when its command is chosen (or the whole
+# parser is asked for), so ``torchface-track --help`` and ``batch`` do not pay for the others.
 _MODULE_COMMANDS = (
     ("capture", "track.capture", "record the calibration protocol (prompts, countdown, labelled segments)"),
     ("live", "track.live", "track a Kinect (or a replay) in realtime; record it, stream VMC or Live Link"),
@@ -119,7 +121,9 @@ _MODULE_COMMANDS = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(load_all: bool = True) -> argparse.ArgumentParser:
+    """The whole parser; ``load_all=False`` (the command line's) leaves the commands of
+    ``_MODULE_COMMANDS`` to be declared when one is chosen, so ``--help`` imports none of them."""
     parser = Parser(prog="torchface-track", description=__doc__)
     add_common(parser)
     sub = parser.add_subparsers(metavar="COMMAND")
@@ -154,20 +158,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-resume", action="store_true", help="track again recordings whose results exist")
     p.set_defaults(handler=_batch)
     for name, module_name, help_text in _MODULE_COMMANDS:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as e:
-            if e.name != module_name:
-                raise
+        if importlib.util.find_spec(module_name) is None:
             continue  # not built yet
-        p = sub.add_parser(name, help=help_text, description=module.__doc__)
-        module.add_arguments(p)
-        p.set_defaults(handler=module.main)
-    return parser
+        # declared when chosen: importing a command's module imports numpy, torch...
+        add_lazy_command(sub, name, functools.partial(_load_command, module_name), help=help_text)
+    return load_all_commands(parser) if load_all else parser
+
+
+def _load_command(module_name: str, p: argparse.ArgumentParser) -> None:
+    module = importlib.import_module(module_name)
+    p.description = module.__doc__
+    module.add_arguments(p)
+    p.set_defaults(handler=module.main)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_cli(build_parser(), argv)
+    return run_cli(build_parser(load_all=False), argv)
 
 
 if __name__ == "__main__":

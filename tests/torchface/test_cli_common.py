@@ -146,3 +146,57 @@ def test_subcommands_inherit_the_formatter_and_their_help_as_description() -> No
 )
 def test_plain_text(raw: str, plain: str) -> None:
     assert plain_text(raw) == plain
+
+
+@pytest.mark.parametrize("module", ["torchface.cli", "train.cli", "track.cli"])
+def test_help_imports_neither_torch_nor_the_commands(module: str) -> None:
+    """``--help`` must start fast: no torch, numpy or command module is imported for it."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        f"import sys\nfrom {module} import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "heavy = sorted(m for m in sys.modules"
+        " if m.split('.')[0] in ('torch', 'numpy', 'kornia', 'scipy', 'cv2')"
+        " or m in ('track.live', 'track.qa', 'track.capture', 'track.export', 'track.evaluate'))\n"
+        "print('HEAVY', heavy)\n"
+    )
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "usage:" in out.stdout and "HEAVY []" in out.stdout, out.stdout[-500:]
+
+
+def test_a_lazy_command_is_declared_only_when_chosen() -> None:
+    from torchface.cli_common import add_lazy_command, load_all_commands
+
+    loaded: list[str] = []
+
+    def loader(name: str) -> Callable[[argparse.ArgumentParser], None]:
+        def declare(p: argparse.ArgumentParser) -> None:
+            loaded.append(name)
+            p.add_argument("--x", type=int, required=True, help="x")
+            p.set_defaults(handler=name)
+
+        return declare
+
+    def build() -> argparse.ArgumentParser:
+        parser = Parser(prog="demo")
+        sub = parser.add_subparsers(metavar="COMMAND")
+        for name in ("one", "two"):
+            add_lazy_command(sub, name, loader(name), help=f"the {name} command")
+        return parser
+
+    parser = build()
+    assert "the one command" in parser.format_help() and loaded == []
+    args = parser.parse_args(["two", "--x", "3"])
+    assert loaded == ["two"] and args.x == 3 and args.handler == "two"
+    with pytest.raises(SystemExit):
+        build().parse_args(["one"])  # its required option, declared when chosen, is enforced
+    assert loaded == ["two", "one"]
+    whole = load_all_commands(build())
+    assert loaded == ["two", "one", "one", "two"]
+    assert {n: any("--x" in a.option_strings for a in p._actions) for n, p in _subcommands(whole)} == {
+        "one": True, "two": True,
+    }  # fmt: skip
