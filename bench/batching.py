@@ -275,8 +275,8 @@ def tracker_stages(spec: str, rig: Rig, seq: Path, prior_path: Path) -> dict[str
     """Median per-stage ms of a ``Tracker`` over one sequence's tracking frames (one thread)."""
     from torchface.priors.prior_file import load_prior
     from torchface.sensors.sources import open_source
-    from track.config import load_config
-    from track.tracker import Tracker
+    from torchface.tracking.config import load_config
+    from torchface.tracking.tracker import Tracker
 
     prior = load_prior(prior_path, rig_names=rig.names).window_prior(torch.float64)
     tracker = Tracker(rig, load_config(None), prior=prior)
@@ -301,7 +301,7 @@ def rig_rows(
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:  # fmt: skip
     from bench.track import prior_for, rig_spec
     from torchface.priors.prior_file import load_prior
-    from track.config import load_config
+    from torchface.tracking.config import load_config
 
     got = rig_spec(rig_name, work)
     if got is None:
@@ -378,7 +378,7 @@ def profile_batched(rig_name: str, work: Path, B: int, frames: int) -> str:
         return "pyinstrument is not installed"
     from bench.track import prior_for, rig_spec
     from torchface.priors.prior_file import load_prior
-    from track.config import load_config
+    from torchface.tracking.config import load_config
 
     got = rig_spec(rig_name, work)
     assert got is not None

@@ -63,15 +63,15 @@ def _emit(n: int) -> None:
 def child(command: str, args: dict[str, Any]) -> None:
     """Run one command, printing ``W <n>`` per written frame (module docstring)."""
     if command == "batch":
+        from torchface.tracking.config import load_config
         from track.batch import BatchConfig, run
-        from track.config import load_config
 
         cfg = BatchConfig(
             args["source"], args["rig"], Path(args["out"]), track=load_config(None, TRACK_SETTINGS)
         )
         run(cfg, progress=lambda done, total: _emit(done))
     elif command == "live":
-        from track.config import load_config
+        from torchface.tracking.config import load_config
         from track.live import LiveConfig
         from track.live import run as live
 
@@ -307,7 +307,7 @@ def synthetic_frame(i: int) -> Any:
     from scipy.spatial.transform import Rotation
 
     from torchface.geometry.transforms import Rigid
-    from track.tracker import FrameResult
+    from torchface.tracking.tracker import FrameResult
 
     rng = np.random.default_rng(i)
     lost = i % 7 == 5
@@ -344,7 +344,7 @@ def _forked(command: str, out: Path, frames: int, wfd: int, pace_s: float) -> No
     code = 0
     try:
         if command == "writer":
-            from track.config import TrackConfig
+            from torchface.tracking.config import TrackConfig
             from track.outputs import ResultWriter
 
             w = ResultWriter(out, WRITER_NAMES, "synthetic", "synthetic", None, TrackConfig())
@@ -429,7 +429,7 @@ def forked_rounds(
             row["partial_outputs"] += partial
             row["tmp_left"] += len(_temporaries(out))
             # the re-run: the whole take written again into the same folder, then resume says done
-            from track.config import TrackConfig
+            from torchface.tracking.config import TrackConfig
             from track.outputs import ResultWriter
 
             w = ResultWriter(out, WRITER_NAMES, "synthetic", "synthetic", None, TrackConfig())
@@ -454,7 +454,7 @@ def forked_rounds(
 # --------------------------------------------------------------------------------------- runs
 def _rerun(s: Setup, command: str, out: Path, tag: str) -> bool:
     """The command again into the same output, uninterrupted; whether it gives the reference."""
-    from track.config import load_config
+    from torchface.tracking.config import load_config
 
     if command == "batch":
         from track.batch import BatchConfig

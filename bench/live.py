@@ -46,7 +46,7 @@ def main() -> None:
     work = Path(args.work)
     take = fakenect_take(work, args.frames)
 
-    from track.config import load_config
+    from torchface.tracking.config import load_config
     from track.live import LiveConfig, run
 
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in VARIANTS}

@@ -38,8 +38,8 @@ from torchface.geometry.transforms import Rigid  # noqa: E402
 from torchface.models.rig import Rig  # noqa: E402
 from torchface.registration.icp import IcpOptions, icp_kdtree_reference, icp_projective  # noqa: E402
 from torchface.sensors.frame import Frame  # noqa: E402
-from track.config import load_config  # noqa: E402
-from track.tracker import FrameResult, Tracker  # noqa: E402
+from torchface.tracking.config import load_config  # noqa: E402
+from torchface.tracking.tracker import FrameResult, Tracker  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 WALL_M = 1.6
@@ -193,9 +193,9 @@ def kd_agreement(
         init = Rigid(start.rotation[None].double(), start.translation[None].double())
         depth = torch.from_numpy(f.depth).double()
         args = (
-            tr._points.double(),
-            tr._normals.double(),
-            tr._vertex_weights.double(),
+            tr.rigid_stage.model.points.double(),
+            tr.rigid_stage.model.normals.double(),
+            tr.rigid_stage.model.vertex_weights.double(),
             depth,
             f.intrinsics.K(torch.float64),
             init,

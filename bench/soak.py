@@ -93,7 +93,7 @@ def main() -> None:
     loop = work / "loop"
     n_frames = looping_take(take, loop, seconds + 30.0)
 
-    from track.config import load_config
+    from torchface.tracking.config import load_config
     from track.live import LiveConfig, run
 
     t0 = time.monotonic()

@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import report  # noqa: E402
 from torchface.models.rig import Rig  # noqa: E402
-from track.config import load_config  # noqa: E402
+from torchface.tracking.config import load_config  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 TAKES = SHARED / "arkit-takes"

@@ -1,4 +1,4 @@
-# torchface-track configuration (track/config.py: TrackConfig). Every key is optional; the
+# torchface-track configuration (torchface/tracking/config.py: TrackConfig). Every key is optional; the
 # values below are the defaults. Unknown keys and bad values are errors naming the key.
 # Override from the command line with --set SECTION.KEY=VALUE, e.g. --set filter.window=7.
 # Units: metres, degrees, frames.

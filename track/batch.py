@@ -46,10 +46,10 @@ import torch
 
 from torchface.sensors.prefetch import PrefetchSource
 from torchface.sensors.sources import open_source
-from track.config import TrackConfig
+from torchface.tracking.config import TrackConfig
+from torchface.tracking.tracker import FrameResult, open_tracker
 from track.outputs import Outputs, ResultWriter
 from track.rig_record import rig_identity
-from track.tracker import FrameResult, open_tracker
 
 log = logging.getLogger(__name__)
 

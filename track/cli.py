@@ -18,8 +18,8 @@ from torchface.cli_common import Parser, add_common, add_lazy_command, load_all_
 
 def _batch(args: argparse.Namespace) -> None:
     from torchface.cli_common import Progress
+    from torchface.tracking.config import load_config
     from track.batch import BatchConfig, run
-    from track.config import load_config
     from track.many import expand_sources
 
     track_cfg = load_config(args.config, args.set or [])

@@ -53,7 +53,7 @@ import numpy as np
 
 from torchface.errors import TorchfaceError
 from torchface.sensors.frame import Frame, FrameSource
-from track.config import TrackConfig
+from torchface.tracking.config import TrackConfig
 
 log = logging.getLogger(__name__)
 
@@ -326,9 +326,9 @@ def run(
     """
     import torch
 
+    from torchface.tracking.tracker import open_tracker
     from track.outputs import ResultWriter
     from track.rig_record import rig_identity
-    from track.tracker import open_tracker
 
     t_wall0 = time.perf_counter()
     stop = stop or threading.Event()
@@ -559,7 +559,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from track.config import load_config
+    from torchface.tracking.config import load_config
 
     cfg = LiveConfig(
         source=args.source,

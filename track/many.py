@@ -43,10 +43,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from torchface.config import as_dict
 from torchface.errors import TorchfaceError
 from torchface.sensors.sources import UnknownSourceError, detect_format, parse_uri
 from track.batch import BatchConfig
-from track.config import as_dict
 from track.outputs import DIAGNOSTICS, INCOMPLETE, POSES, RESULTS_REVISION, WEIGHTS, WEIGHTS_RIG
 
 log = logging.getLogger(__name__)

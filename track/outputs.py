@@ -41,13 +41,14 @@ from typing import IO, Any
 
 import numpy as np
 
+from torchface.config import as_dict
 from torchface.errors import TorchfaceError
 from torchface.io.atomic import atomic_path, atomic_write_text, remove_stale_temporaries
 from torchface.io.livelink import LIVELINK_HEADER, livelink_rotations, livelink_row
 from torchface.models.names import ShapeMapping, mapping_for
 from torchface.sensors.tum import matrix_to_quat_xyzw, quat_xyzw_to_matrix
-from track.config import TrackConfig, as_dict
-from track.tracker import FrameResult
+from torchface.tracking.config import TrackConfig
+from torchface.tracking.tracker import FrameResult
 
 log = logging.getLogger(__name__)
 

@@ -287,7 +287,7 @@ def make_case(d: Draw) -> Case:
 
 # ------------------------------------------------------------------------------ running
 def _roots() -> dict[str, type[Any]]:
-    from track.config import TrackConfig
+    from torchface.tracking.config import TrackConfig
     from train.prior import PriorConfig
     from train.rig import RigConfig
 
@@ -296,7 +296,7 @@ def _roots() -> dict[str, type[Any]]:
 
 def _loader(kind: str) -> Callable[[Path | None, tuple[str, ...]], Any]:
     if kind == "track":
-        from track.config import load_config as track
+        from torchface.tracking.config import load_config as track
 
         return lambda p, o: track(p, list(o))
     if kind == "capture":

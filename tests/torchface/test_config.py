@@ -317,8 +317,8 @@ def test_round_trip_of_the_leaf_types(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("changed", [False, True], ids=["defaults", "changed"])
 def test_round_trip_track_prior_rig(changed: bool, tmp_path: Path) -> None:
-    from track.config import TrackConfig
-    from track.config import load_config as load_track
+    from torchface.tracking.config import TrackConfig
+    from torchface.tracking.config import load_config as load_track
     from train.prior import PriorConfig
     from train.prior import load_config as load_prior_cfg
     from train.rig import RigConfig
@@ -485,7 +485,7 @@ CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 def _roots() -> dict[str, type[Any]]:
     from torchface.calibration.protocol import _ProtocolFile
-    from track.config import TrackConfig
+    from torchface.tracking.config import TrackConfig
     from train.prior import PriorConfig
     from train.rig import RigConfig
 
@@ -664,8 +664,8 @@ def test_the_shipped_yaml_documents_each_range_beside_its_key(kind: str) -> None
 
 def test_all_shipped_configs_load() -> None:
     from torchface.calibration.protocol import load_protocol
-    from track.config import TrackConfig
-    from track.config import load_config as load_track
+    from torchface.tracking.config import TrackConfig
+    from torchface.tracking.config import load_config as load_track
     from train.prior import PriorConfig
     from train.prior import load_config as load_prior_cfg
     from train.rig import RigConfig
@@ -705,7 +705,7 @@ def test_all_shipped_configs_load() -> None:
     ids=lambda x: x if len(x) < 40 else x[:40],
 )  # fmt: skip
 def test_the_issues_settings_and_bad_values_are_refused(kind: str, override: str, message: str) -> None:
-    from track.config import load_config as load_track
+    from torchface.tracking.config import load_config as load_track
     from train.prior import load_config as load_prior_cfg
     from train.rig import load_config as load_rig_cfg
 
@@ -768,7 +768,7 @@ def test_the_fuzz_target_for_the_long_run() -> None:
 
 def test_the_fuzz_target_counts_a_loaded_setting_outside_its_range_as_a_failure() -> None:
     from bench.fuzz_targets.config import _out_of_range
-    from track.config import TrackConfig
+    from torchface.tracking.config import TrackConfig
 
     good = TrackConfig()
     assert _out_of_range(good) is None

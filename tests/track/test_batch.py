@@ -203,7 +203,7 @@ def test_frames_are_decoded_in_the_reader_thread_with_the_same_results(
     import track.batch as batch
     from torchface.sensors.sources import open_source
     from torchface.sensors.tum import TumSource
-    from track.tracker import open_tracker
+    from torchface.tracking.tracker import open_tracker
 
     rec, rig_path = recording
     decoded_in: list[str] = []

@@ -104,9 +104,9 @@ def tracked_take(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """A synthetic take of the test face, the tracker's result of it (the rig named in its
     diagnostics.json), and the truth written as a result with one frame lost."""
     from torchface.models.rig import save_rig
+    from torchface.tracking.config import load_config
     from track.batch import BatchConfig
     from track.batch import run as track
-    from track.config import load_config
 
     root = tmp_path_factory.mktemp("evaluate")
     rig = make_face_rig()

@@ -372,9 +372,9 @@ def tracked(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         pytest.skip(f"rendering needs the 'render' extra: {e}")
     from tests._faces import make_face_rig, render_frames
     from torchface.sensors.tum import TumWriter
+    from torchface.tracking.config import load_config
     from track.batch import BatchConfig
     from track.batch import run as track
-    from track.config import load_config
 
     root = tmp_path_factory.mktemp("tracked")
     rig = make_face_rig()
@@ -554,9 +554,9 @@ def test_a_refused_replay_is_an_error(setup: dict, fmt: str, monkeypatch: pytest
 
 # ------------------------------------------------------------------------------- incomplete results
 def test_an_incomplete_result_is_refused_unless_allowed(setup: dict) -> None:
-    from track.config import TrackConfig
+    from torchface.tracking.config import TrackConfig
+    from torchface.tracking.tracker import FrameResult
     from track.outputs import ResultWriter
-    from track.tracker import FrameResult
 
     folder = setup["root"] / "killed"
     names = list(setup["rig"].names)
@@ -583,9 +583,9 @@ def test_the_trackers_weights_csv_and_exports_csv_are_one_file(setup: dict) -> N
     # the same frames, written by the tracker's ResultWriter and by export --format csv: frames
     # lost before the first lock and in the middle, full-precision weights and poses
     from torchface.io.livelink import read_livelink_csv
-    from track.config import TrackConfig
+    from torchface.tracking.config import TrackConfig
+    from torchface.tracking.tracker import FrameResult
     from track.outputs import ResultWriter
-    from track.tracker import FrameResult
 
     folder = setup["root"] / "both"
     names = list(setup["rig"].names)

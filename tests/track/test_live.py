@@ -25,9 +25,9 @@ import pytest
 from torchface.render.offscreen import import_pyrender
 from torchface.sensors.fakenect import FakenectSource, FakenectUnavailableError, FakenectWriter, fakenect_env
 from torchface.sensors.recording import RecordingSource, RecordingWriter, depth_m_to_units
+from torchface.tracking.config import load_config
 from track.batch import BatchConfig
 from track.batch import run as batch_run
-from track.config import load_config
 from track.live import LiveConfig, Mailbox, run
 
 try:
@@ -452,8 +452,8 @@ def test_stream_sink_holds_the_last_tracked_frame_through_lost_ones() -> None:
     import torch
 
     from torchface.geometry.transforms import Rigid
+    from torchface.tracking.tracker import FrameResult
     from track.live import StreamSink
-    from track.tracker import FrameResult
 
     sent: list[tuple[np.ndarray, np.ndarray, float]] = []
 

@@ -14,8 +14,8 @@ from tests._faces import head_pose, make_face_rig, render_frames
 from torchface.models.rig import save_rig
 from torchface.render.offscreen import import_pyrender
 from torchface.sensors.recording import RecordingWriter
+from torchface.tracking.config import load_config
 from track.batch import BatchConfig
-from track.config import load_config
 from track.many import expand_sources, finished, output_names, run_many
 
 try:

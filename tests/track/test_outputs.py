@@ -18,10 +18,10 @@ from torchface.io.livelink import LIVELINK_EXTRA, LIVELINK_HEADER, head_yaw_pitc
 from torchface.io.table import read_weights_table
 from torchface.models.names import mapping_for
 from torchface.sensors.tum import read_tum_trajectory
-from track.config import TrackConfig
+from torchface.tracking.config import TrackConfig
+from torchface.tracking.tracker import FrameResult
 from track.outputs import INCOMPLETE, PARTIAL_DIAGNOSTICS, PARTIAL_POSES, PARTIAL_WEIGHTS, ResultWriter
 from track.result import ResultError, load_result
-from track.tracker import FrameResult
 
 NAMES = ["jawOpen", "eyeBlinkLeft", "eyeBlinkRight"]
 

@@ -186,10 +186,10 @@ def test_a_source_that_is_not_the_results_is_refused(take: Path, tmp_path: Path)
 
 def test_cli_on_a_tracked_take(take: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A result the real tracker wrote (first frames only), through the command line."""
+    from torchface.tracking.config import load_config
     from track.batch import BatchConfig
     from track.batch import run as track
     from track.cli import main
-    from track.config import load_config
 
     cfg = BatchConfig(source=f"tum:{take / 'take'}", rig="default", out=tmp_path / "tracked",
                       track=load_config(None, ["expression.fit=false"]), max_frames=3)  # fmt: skip

@@ -24,8 +24,8 @@ except ImportError as e:
 
 @pytest.fixture(scope="module")
 def tracked(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from torchface.tracking.config import load_config
     from track.batch import BatchConfig, run
-    from track.config import load_config
 
     root = tmp_path_factory.mktemp("result")
     rig = make_face_rig()
@@ -79,7 +79,7 @@ def test_broken_results_name_the_file(tracked: Path, tmp_path: Path) -> None:
 
 
 def test_a_run_killed_before_its_first_frame_is_an_empty_incomplete_result(tmp_path: Path) -> None:
-    from track.config import TrackConfig
+    from torchface.tracking.config import TrackConfig
     from track.outputs import PARTIAL_DIAGNOSTICS, ResultWriter
 
     ResultWriter(tmp_path, ["jawOpen"], "s", "r", None, TrackConfig()).close()

@@ -65,7 +65,7 @@ def test_coarse_pose_is_refined_by_icp(frames: list, method: str) -> None:
     n = rig.normals(rig.neutral)
     start = coarse_pose(det, f.depth, f.intrinsics, rig.neutral, n)
     assert float((start.translation - gt.translation).norm()) < 0.03
-    from track.config import RigidConfig
+    from torchface.tracking.config import RigidConfig
 
     opt = RigidConfig().init_icp
     res = icp_projective(

@@ -9,8 +9,9 @@ import pytest
 
 from tests._faces import head_pose, make_face_rig, render_frames, rotation_error_deg
 from torchface.render.offscreen import import_pyrender
-from track.config import load_config
-from track.tracker import STATUSES, Tracker
+from torchface.tracking.config import load_config
+from torchface.tracking.status import STATUSES
+from torchface.tracking.tracker import Tracker
 
 try:
     import_pyrender()
@@ -207,7 +208,7 @@ def test_a_rig_without_texture_aims_at_the_previous_frame(sequence: tuple[list, 
 
     rig = make_face_rig()
     assert rig.texture is None
-    with caplog.at_level(logging.INFO, logger="track.tracker"):
+    with caplog.at_level(logging.INFO, logger="torchface.tracking.expression"):
         tr = Tracker(rig, load_config(None))
     assert "no texture" in caplog.text
     results = [tr.process(f) for f in sequence[1][:3]]
@@ -254,7 +255,7 @@ def test_a_prior_whose_names_map_nowhere_is_refused_naming_the_file(tmp_path) ->
     from torchface.models.rig import save_rig
     from torchface.priors.mppca import MPPCAParams
     from torchface.priors.prior_file import Prior, PriorFileError, save_prior
-    from track.tracker import open_tracker
+    from torchface.tracking.tracker import open_tracker
 
     params = MPPCAParams(
         pi=torch.ones(1, dtype=torch.float64),

@@ -1,28 +1,40 @@
 """The tracker's typed configuration, filled from YAML (``configs/track.yaml``) with overrides.
 
-``load_config(path, overrides)`` starts from the dataclass defaults, applies the YAML file's
-sections, then ``key.sub=value`` overrides (values parsed as YAML scalars), by
-``torchface.config.load``. An unknown key, a value of the wrong type or out of range is a
-``ConfigError`` naming the key and what is allowed; nothing falls back to a default silently.
+``TrackConfig`` has one section per stage: ``rigid`` (ICP), ``filter`` (the temporal pose
+filter), ``detect`` (detection on a loss), ``loss`` (when a frame counts as lost) and
+``expression`` (the non-rigid fit). ``load_config(path, overrides)`` starts from the dataclass
+defaults, applies the YAML file's sections, then ``key.sub=value`` overrides (values parsed as
+YAML scalars), by ``torchface.config.load``. An unknown key, a value of the wrong type, out of
+range or not one of a setting's choices (``detect.method``, ``rigid.icp.normals``,
+``expression.texture_reference``) is a ``ConfigError`` naming the key and what is allowed;
+nothing falls back to a default silently.
+
+>>> from torchface.config import ConfigError
+>>> try:
+...     load_config(None, ["expression.texture_reference=last"])
+... except ConfigError as e:
+...     print(e)
+expression.texture_reference: expected one of ['rig', 'previous', 'first'], got 'last'
 """
 
 from __future__ import annotations
 
 import os
-import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
-from torchface.config import ConfigError as ConfigError  # re-exported: track's config errors
-from torchface.config import as_dict as as_dict
 from torchface.config import load, ranged, ranged_items
 from torchface.errors import TorchfaceError
 from torchface.registration.detect import DetectOptions
 from torchface.registration.expression import ExpressionOptions
 from torchface.registration.filter import FilterOptions
 from torchface.registration.icp import IcpOptions, RegionWeights
+
+TextureReference = Literal["rig", "previous", "first"]
+"""Where the texture term's target intensities come from (``ExpressionConfig``)."""
+TEXTURE_REFERENCES: tuple[TextureReference, ...] = get_args(TextureReference)
 
 
 @dataclass(frozen=True)
@@ -94,11 +106,15 @@ class ExpressionConfig:
 
     fit: bool = True
     weights: dict[str, float] = ranged_items(dict, 0, 1)
-    texture_reference: typing.Literal["rig", "previous", "first"] = "rig"
+    texture_reference: TextureReference = "rig"
     joint: bool = True
     solver: ExpressionOptions = field(default_factory=ExpressionOptions)
 
     def __post_init__(self) -> None:
+        ref = self.texture_reference
+        if ref not in TEXTURE_REFERENCES:
+            allowed = list(TEXTURE_REFERENCES)
+            raise TorchfaceError(f"texture_reference: expected one of {allowed}, got {ref!r}")
         for k, v in self.weights.items():
             if not (isinstance(v, int | float) and 0 <= v <= 1):
                 raise TorchfaceError(f"weights.{k}: expected a weight in [0, 1], got {v!r}")
@@ -106,6 +122,8 @@ class ExpressionConfig:
 
 @dataclass(frozen=True)
 class TrackConfig:
+    """The tracker's settings, one section per stage (module docstring)."""
+
     rigid: RigidConfig = field(default_factory=RigidConfig)
     filter: FilterOptions = field(default_factory=FilterOptions)
     detect: DetectOptions = field(default_factory=DetectOptions)
@@ -113,7 +131,7 @@ class TrackConfig:
     expression: ExpressionConfig = field(default_factory=ExpressionConfig)
 
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "track.yaml"
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "track.yaml"
 
 
 # ------------------------------------------------------------------------------ loading

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from track.config import DEFAULT_CONFIG, ConfigError, TrackConfig, load_config
+from torchface.config import ConfigError
+from torchface.tracking.config import DEFAULT_CONFIG, TrackConfig, load_config
 
 
 def test_shipped_yaml_equals_the_defaults() -> None:

@@ -1,0 +1,149 @@
+"""The expression stage: the blendshape weights of a frame at a given head pose.
+
+``ExpressionStage.fit`` prepares the frame's images in the face's projected box, then runs the
+non-rigid fit (``torchface.registration.expression.fit_expression``: geometry, texture and the
+animation prior), warm started from the expression the tracker holds. It keeps what the fit
+needs from earlier frames of the same track:
+
+- the history of previous solutions, oldest first, at most the prior's ``n``: a track's first
+  frames have fewer, and the fit uses the prior's exact marginal over the frames there are;
+- the texture reference (``expression.texture_reference``): ``rig`` (the rig's own texture,
+  shaded as each frame shows it), ``previous`` (the last frame's intensities at its solution)
+  or ``first`` (the first tracked frame's, kept); a rig without a texture falls back to
+  ``previous``;
+- whether the next fit starts fresh (the start, or after a ``reset``: a recovery).
+
+With ``expression.joint`` the fit refines the head pose too, and ``ExpressionStep`` carries the
+refined pose. With ``expression.fit: false`` the stage returns the expression it is given.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchface.geometry.transforms import Rigid
+from torchface.models.rig import Rig
+from torchface.priors.runtime import MappedWindowPrior, WindowPrior
+from torchface.registration.expression import (
+    ExpressionModel,
+    ExpressionResult,
+    FrameImages,
+    capture_texture,
+    face_box,
+    fit_expression,
+)
+from torchface.tracking.config import ExpressionConfig, TextureReference
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ExpressionStep:
+    """What the stage says about one frame.
+
+    weights: (m,) the frame's weights (fitted, or the expression it was given, copied)
+    cam_from_head: the jointly refined pose (float64 (3, 3), (3,)), or None (not joint, no fit)
+    stats: the fit's statistics (geometry/texture RMS, inliers, iterations, cost); {} without a fit
+    """
+
+    weights: Tensor
+    cam_from_head: Rigid | None = None
+    stats: dict[str, float] = field(default_factory=dict)
+
+
+class ExpressionStage:
+    """``fit(frame images, pose, expression) -> ExpressionStep`` per tracked frame (module docstring).
+
+    prior: a ``WindowPrior`` in the rig's shape names, or None (no prior term)
+    """
+
+    def __init__(
+        self, rig: Rig, config: ExpressionConfig, prior: WindowPrior | MappedWindowPrior | None = None
+    ) -> None:
+        self._config = config
+        self._model = ExpressionModel.from_rig(rig, config.solver) if config.fit else None
+        # the prior for a history of k = 0..n previous solutions (index k)
+        self._priors = [] if prior is None else [prior.shorter(k) for k in range(prior.n + 1)]
+        self._keep = 0 if prior is None else prior.n  # previous solutions the prior looks at
+        self.reference: TextureReference = config.texture_reference
+        if self.reference == "rig" and self._model is not None and self._model.albedo is None:
+            if config.solver.use_texture:
+                # measured: a texture captured in the first frame instead (its shading divided
+                # out) bakes that frame's tracking error in and tracks worse than frame-to-frame flow
+                log.info("the rig has no texture: the texture term aims at the previous frame's instead")
+            self.reference = "previous"
+        self._texture: tuple[Tensor, Tensor] | None = None  # target intensities, valid (1, N)
+        self._history: list[Tensor] = []  # previous solutions (m,), oldest first
+        self._fresh = True  # the next fit has no previous solution near it (start, recovery)
+
+    def reset(self) -> None:
+        """A new track: the history goes, and a frame-to-frame texture (it belongs to the lost track)."""
+        self._history.clear()
+        self._fresh = True
+        if self.reference == "previous":
+            self._texture = None
+
+    def fit(
+        self, color: np.ndarray, depth: Tensor, K: Tensor, cam_from_head: Rigid, expression: Tensor
+    ) -> ExpressionStep:
+        """The weights at ``cam_from_head`` (refining it too when joint), from ``expression``.
+
+        color: (H, W, 3) uint8 RGB; depth: (H, W) metres, 0 missing; K: (3, 3) float32
+        cam_from_head: float64 (3, 3), (3,); expression: (m,) float32, the warm start and the
+            expression whose projection bounds the face box
+        """
+        if self._model is None:
+            return ExpressionStep(expression.clone())  # each result its own tensor
+        opt = self._config.solver
+        pose = Rigid(cam_from_head.rotation.float()[None], cam_from_head.translation.float()[None])
+        # the box of the current expression (an open jaw reaches well below the neutral's chin)
+        roi = face_box(self._model, pose, expression[None], K)
+        images = FrameImages.prepare(depth, torch.from_numpy(np.array(color, copy=True)), K, roi=roi)
+        x0 = expression[None]
+        prior, history = None, None
+        if self._priors and opt.use_prior:
+            # a track's first frames have fewer than n previous solutions: the prior's exact
+            # marginal over the frames there are (the first frame: the prior of x alone)
+            k = min(len(self._history), len(self._priors) - 1)
+            prior = self._priors[k]
+            history = torch.stack(self._history[-k:])[None] if k else x0.new_zeros(1, 0, x0.shape[-1])
+        res = fit_expression(
+            self._model,
+            images,
+            pose,
+            x0,
+            opt,
+            texture="rig" if self.reference == "rig" else self._texture,
+            prior=prior,
+            history=history,
+            initial=self._fresh,
+            joint=self._config.joint,
+        )
+        refined = None
+        if res.cam_from_head is not None:  # joint refinement: the frame's pose is the refined one
+            pose = res.cam_from_head
+            refined = Rigid(pose.rotation[0].double(), pose.translation[0].double())
+        self._fresh = False
+        x = res.weights[0]
+        if opt.use_texture and (
+            self.reference == "previous" or (self.reference == "first" and self._texture is None)
+        ):
+            self._texture = capture_texture(self._model, pose, res.weights, images, opt)
+        self._history.append(x.detach().clone())
+        del self._history[: max(0, len(self._history) - self._keep)]
+        return ExpressionStep(x, refined, _stats(res))
+
+
+def _stats(res: ExpressionResult) -> dict[str, float]:
+    return {
+        "geometry_rms_m": float(res.geometry_rms_m[0]),
+        "inlier_ratio": float(res.inlier_ratio[0]),
+        "texture_rms": float(res.texture_rms[0]),
+        "iterations": float(res.iterations[0]),
+        "cost": float(res.cost[0]),
+    }

@@ -1,0 +1,187 @@
+"""The rigid stage: the head pose by projective point-to-plane ICP of the current expression.
+
+- ``follow``: ICP from the previous frame's pose (``rigid.icp``, a short schedule), then the loss
+  tests (``loss``: inlier ratio, residual RMS, an implausible jump from the previous pose);
+- ``acquire``: when there is no pose to start from (the start, or after a loss): a face
+  detection (Haar cascade / depth blob, ``detect``), a coarse pose from the depth in its box,
+  then ICP with the wide ``rigid.init_icp`` schedule and the same tests (no jump test).
+
+ICP registers ``IcpModel``: a strided subset of the rig's weighted vertices posed in the
+expression the tracker holds (``set_expression``). Poses are ``cam_from_head``: the rig's model
+frame to the OpenCV camera frame (x right, y down, z forward), metres; accepted poses are
+float64, (3, 3) rotation and (3,) translation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchface.errors import TorchfaceError
+from torchface.geometry.camera import Intrinsics
+from torchface.geometry.transforms import Rigid
+from torchface.models.rig import Rig
+from torchface.registration.detect import DetectOptions, FaceDetection, coarse_pose, detect_face
+from torchface.registration.filter import rotation_angle_deg
+from torchface.registration.icp import IcpOptions, RigidResult, icp_projective, region_weights, subsample
+from torchface.tracking.config import LossOptions, RigidConfig
+
+# The ICP points follow the expression exactly (a blend of the subsampled vertices is cheap);
+# their normals need the whole mesh evaluated, so they are recomputed only once some point has
+# moved this far from where they were computed: a frame-to-frame expression change moves points
+# by less, so most frames pay for the blend alone, while the normals never lag by more than
+# the sensor's own depth step at arm's length (about a millimetre for a Kinect v1).
+_NORMALS_REFRESH_M = 1e-3
+
+Lap = Callable[[str], None]
+"""``lap(stage)``: the tracker's stopwatch; adds the time since the last lap to ``stage``."""
+
+
+@dataclass(frozen=True)
+class RigidStep:
+    """One ICP run and its verdict.
+
+    icp: the ICP result (batch of one), or None when no ICP ran (the coarse pose failed)
+    pose: the accepted ``cam_from_head`` (float64), or None when a test failed
+    why: what failed ("" when accepted)
+    """
+
+    icp: RigidResult | None
+    pose: Rigid | None
+    why: str = ""
+
+
+@dataclass(frozen=True)
+class Acquisition:
+    """A (re)acquisition: the detection (None: no face found) and, given one, the ICP from it."""
+
+    detection: FaceDetection | None
+    step: RigidStep | None = None
+
+    @property
+    def pose(self) -> Rigid | None:
+        return None if self.step is None else self.step.pose
+
+    @property
+    def icp(self) -> RigidResult | None:
+        return None if self.step is None else self.step.icp
+
+
+class IcpModel:
+    """The model points ICP registers: ``points``, ``normals`` (N, 3) of a strided subset of the
+    rig's weighted vertices (``rigid.weights``, at most ``rigid.max_points``), posed in the
+    expression ``weights`` (m,)."""
+
+    def __init__(self, rig: Rig, config: RigidConfig, weights: Tensor) -> None:
+        self._rig = rig
+        vw = region_weights(rig.neutral, rig.regions, config.weights)
+        self._idx = subsample(vw, config.max_points)
+        self.vertex_weights = vw[self._idx]
+        self._sub_neutral = rig.neutral[self._idx]
+        self._sub_deltas = rig.deltas[:, self._idx]
+        self.weights = weights
+        self.points, self.normals = self._model_points(weights)
+        self._normals_at = self.points  # the points the normals were computed at
+
+    def _model_points(self, weights: Tensor) -> tuple[Tensor, Tensor]:
+        verts = self._rig.evaluate(weights)
+        return verts[self._idx].contiguous(), self._rig.normals(verts)[self._idx].contiguous()
+
+    def set_expression(self, weights: Tensor) -> None:
+        """Pose the points in ``weights`` (m,) (the normals lag by up to ``_NORMALS_REFRESH_M``)."""
+        w = torch.as_tensor(weights, dtype=torch.float32).reshape(self._rig.num_shapes)
+        if torch.equal(w, self.weights):
+            return
+        self.weights = w
+        # v[i, c] = neutral[idx_i, c] + sum_k w[k] deltas[k, idx_i, c]
+        pts = self._sub_neutral + torch.einsum("k,kic->ic", w, self._sub_deltas)
+        if float((pts - self._normals_at).norm(dim=-1).max()) > _NORMALS_REFRESH_M:
+            self.points, self.normals = self._model_points(w)
+            self._normals_at = self.points
+        else:
+            self.points = pts
+
+
+class RigidStage:
+    """The head pose per frame (module docstring); ``pose`` is the last tracked frame's raw ICP
+    pose (float64), None when there is none to start from."""
+
+    def __init__(
+        self, rig: Rig, rigid: RigidConfig, loss: LossOptions, detect: DetectOptions, weights: Tensor
+    ) -> None:
+        self._rigid, self._loss, self._detect = rigid, loss, detect
+        self.model = IcpModel(rig, rigid, weights)
+        self.pose: Rigid | None = None
+
+    def reset(self) -> None:
+        self.pose = None
+
+    def follow(self, depth: Tensor, K: Tensor) -> RigidStep:
+        """ICP from ``pose`` (which must be set); the pose moves on only when accepted.
+
+        depth: (H, W) metres, 0 where missing; K: (3, 3) float32
+        """
+        if self.pose is None:
+            raise TorchfaceError("RigidStage.follow: no previous pose to start from (acquire first)")
+        res = self._icp(depth, K, self.pose, self._rigid.icp)
+        step = self._accept(res, self.pose)
+        if step.pose is not None:
+            self.pose = step.pose
+        return step
+
+    def acquire(
+        self,
+        color: np.ndarray,
+        depth_m: np.ndarray,
+        intrinsics: Intrinsics,
+        depth: Tensor,
+        K: Tensor,
+        lap: Lap,
+    ) -> Acquisition:
+        """Detect the face, start ICP at its coarse pose; the pose is set when accepted.
+
+        color: (H, W, 3) uint8; depth_m: (H, W) metres as the frame holds it (NaN or 0 missing);
+        depth, K: as ``follow``. Times ``detect`` and ``rigid`` by ``lap``.
+        """
+        detection = detect_face(color, depth_m, intrinsics, self._detect)
+        lap("detect")
+        if detection is None:
+            return Acquisition(None)
+        try:
+            start = coarse_pose(detection, depth_m, intrinsics, self.model.points, self.model.normals)
+        except TorchfaceError as e:  # an odd depth in the box: this frame is lost, not the run
+            lap("detect")
+            return Acquisition(detection, RigidStep(None, None, f"coarse pose failed: {e}"))
+        lap("detect")
+        res = self._icp(depth, K, start, self._rigid.init_icp)
+        lap("rigid")
+        step = self._accept(res, None)
+        if step.pose is not None:
+            self.pose = step.pose
+        return Acquisition(detection, step)
+
+    def _icp(self, depth: Tensor, K: Tensor, start: Rigid, options: IcpOptions) -> RigidResult:
+        init = Rigid(start.rotation.to(torch.float32)[None], start.translation.to(torch.float32)[None])
+        m = self.model
+        return icp_projective(m.points, m.normals, m.vertex_weights, depth, K, init, options)
+
+    def _accept(self, res: RigidResult, previous: Rigid | None) -> RigidStep:
+        """The ICP pose (float64) if it passes the loss tests (``previous``: also the jump test)."""
+        lo = self._loss
+        ratio, rmse = float(res.inlier_ratio[0]), float(res.rmse[0])
+        if not ratio >= lo.min_inlier_ratio:
+            return RigidStep(res, None, f"inlier ratio {ratio:.2f} < {lo.min_inlier_ratio}")
+        if not rmse <= lo.max_rmse_m:
+            return RigidStep(res, None, f"residual RMS {rmse * 1e3:.2f} mm > {lo.max_rmse_m * 1e3:.2f} mm")
+        pose = Rigid(res.cam_from_model.rotation[0].double(), res.cam_from_model.translation[0].double())
+        if previous is not None:
+            jump_deg = float(rotation_angle_deg(pose.rotation, previous.rotation.double()))
+            jump_m = float((pose.translation - previous.translation.double()).norm())
+            if jump_deg > lo.max_jump_deg or jump_m > lo.max_jump_m:
+                why = f"implausible jump of {jump_deg:.1f} deg, {jump_m * 1e3:.0f} mm in one frame"
+                return RigidStep(res, None, why)
+        return RigidStep(res, pose)
