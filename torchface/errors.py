@@ -23,6 +23,16 @@ class RigError(TorchfaceError):
     """A rig (in memory or on disk) is inconsistent, or its file cannot be read."""
 
 
+class ShapeNameError(RigError, KeyError):
+    """A rig has no shape of that name; the message names it and the rig's closest names.
+
+    Also a ``KeyError`` (a name looked up in a rig is a key), so code that catches a missing
+    key keeps working; its message reads as written, not quoted as a ``KeyError``'s is.
+    """
+
+    __str__ = TorchfaceError.__str__
+
+
 class ImportKitError(TorchfaceError):
     """A third-party model kit (e.g. ICT-FaceKit) is missing files or is inconsistent."""
 

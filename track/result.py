@@ -8,8 +8,8 @@ results through this one function, so they agree on which frames exist.
 An incomplete result (``incomplete.json`` there: a run that was killed or is still running, see
 ``track.outputs``) is read from its streams: the frames whose diagnostics line is whole, each
 with its pose and weights; a torn last line of a stream is not a frame. Its ``complete`` is
-False and its ``meta`` the run's settings from ``incomplete.json``; ``require_complete``
-raises for it (``export``), ``qa`` warns.
+False and its ``meta`` the run's settings from ``incomplete.json``; ``export`` refuses it
+(unless told to export the frames so far), ``qa`` warns.
 """
 
 from __future__ import annotations
@@ -95,13 +95,6 @@ class TrackingResult:
             f"{self.dir}: an incomplete result ({INCOMPLETE} is there: the run, {who}, was killed "
             f"or is still running); {self.frames} frame(s) written so far"
         )
-
-
-def require_complete(result: TrackingResult, what: str, hint: str) -> None:
-    """Raise ``ResultError`` for an incomplete result: ``what`` needs a whole one; ``hint`` says
-    what to do instead."""
-    if not result.complete:
-        raise ResultError(f"{result.incomplete_reason()}; {what} needs a finished result: {hint}")
 
 
 def match_times(stamps: np.ndarray, times: np.ndarray, tol: float = MATCH_TOL_S) -> np.ndarray:

@@ -25,6 +25,7 @@ refused.
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
 from dataclasses import dataclass, field, replace
@@ -35,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchface.errors import RigError, check_trailing
+from torchface.errors import RigError, ShapeNameError, abbrev, check_trailing
 from torchface.geometry.mesh import vertex_normals
 from torchface.io.atomic import atomic_path
 from torchface.io.npz import NpzLimits, NpzReader, finite_or_fail
@@ -88,11 +89,11 @@ class Rig:
         return len(self.names)
 
     def index(self, name: str) -> int:
-        """Position of shape ``name``; KeyError naming the rig's shapes if absent."""
+        """Position of shape ``name``; ``ShapeNameError`` naming it and the closest names if absent."""
         try:
             return self.names.index(name)
         except ValueError:
-            raise KeyError(f"rig has no shape {name!r}; it has {list(self.names)}") from None
+            raise ShapeNameError(_no_shape(name, self.names)) from None
 
     # ------------------------------------------------------------- evaluation
     def evaluate(self, weights: Tensor, identity_coeffs: Tensor | None = None) -> Tensor:
@@ -162,6 +163,26 @@ class Rig:
             "landmarks": dict(self.landmarks),
             "meta": self.meta,
         }
+
+
+def _no_shape(name: str, names: tuple[str, ...] | list[str]) -> str:
+    """The message for a shape ``name`` not in ``names``: the closest names (case aside), or
+    the first few names when none is close.
+
+    >>> print(_no_shape("JawOpn", ("jawOpen", "jawLeft", "eyeBlinkLeft")))
+    rig has no shape 'JawOpn'; the closest of its 3 shape names: 'jawOpen'
+    >>> print(_no_shape("x", ("jawOpen",)))
+    rig has no shape 'x'; its 1 shape names: 'jawOpen'
+    """
+    by_lower: dict[str, str] = {}
+    for n in names:
+        by_lower.setdefault(n.lower(), n)
+    close = [by_lower[c] for c in difflib.get_close_matches(name.lower(), list(by_lower), n=3, cutoff=0.6)]
+    if close:
+        closest = ", ".join(repr(c) for c in close)
+        return f"rig has no shape {abbrev(name)}; the closest of its {len(names)} shape names: {closest}"
+    shown = ", ".join(repr(n) for n in names[:8]) + (", ..." if len(names) > 8 else "")
+    return f"rig has no shape {abbrev(name)}; its {len(names)} shape names: {shown}"
 
 
 def validate(rig: Rig) -> None:

@@ -79,7 +79,7 @@ class FaceDetection:
     """box: (x0, y0, x1, y1) pixels; method: "haar" or "depth"; depth_m: median depth in the box."""
 
     box: tuple[int, int, int, int]
-    method: str
+    method: Literal["haar", "depth"]  # what found it (DetectOptions.method "auto" tries both)
     depth_m: float
 
     def as_dict(self) -> dict[str, Any]:

@@ -62,6 +62,15 @@ class LossOptions:
                 raise TorchfaceError(f"{name}: expected > 0, got {v!r}")
 
 
+def _track_icp() -> IcpOptions:
+    # from the previous frame's pose, a 30 Hz frame apart, the head has moved a few millimetres
+    # and degrees: two steps with a gate that shrinks fast, stopping early below 1 mrad / 0.2 mm;
+    # with ``expression.joint`` the expression fit refines the pose after
+    return IcpOptions(
+        max_iterations=2, gate_decay=0.4, converge_rotation_rad=1e-3, converge_translation_m=2e-4
+    )
+
+
 def _init_icp() -> IcpOptions:
     # from a detection the head may be 2-3 cm and ~20 degrees off: a wide gate that shrinks slowly
     return IcpOptions(max_iterations=30, initial_distance_m=0.06, gate_decay=0.8)
@@ -78,11 +87,7 @@ class RigidConfig:
     """
 
     max_points: int = ranged(1500, 50, 200_000)
-    icp: IcpOptions = field(
-        default_factory=lambda: IcpOptions(
-            max_iterations=2, gate_decay=0.4, converge_rotation_rad=1e-3, converge_translation_m=2e-4
-        )
-    )
+    icp: IcpOptions = field(default_factory=_track_icp)
     init_icp: IcpOptions = field(default_factory=_init_icp)
     weights: RegionWeights = field(default_factory=RegionWeights)
 

@@ -32,6 +32,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchface.config import ConfigError
+from torchface.errors import ShapeNameError
 from torchface.geometry.transforms import Rigid
 from torchface.models.rig import Rig
 from torchface.priors.runtime import MappedWindowPrior, PriorNamesError, WindowPrior, prior_for_rig
@@ -125,7 +127,11 @@ class Tracker:
             self.prior = prior_for_rig(prior, self.rig.names)
         w = self.rig.zeros()
         for name, value in self.config.expression.weights.items():
-            w[self.rig.index(name)] = float(value)
+            try:
+                w[self.rig.index(name)] = float(value)
+            except ShapeNameError as e:  # a config written for another rig: name the key
+                key = name if len(name) <= 40 else name[:37] + "..."
+                raise ConfigError(f"expression.weights.{key}: {e}") from None
         if weights is not None:
             w = torch.as_tensor(weights, dtype=torch.float32).reshape(self.rig.num_shapes)
         self._initial_weights = w.clone()  # the expression a fresh track starts from

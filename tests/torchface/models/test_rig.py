@@ -291,3 +291,24 @@ def test_model_info_on_a_millimetre_rig_is_a_one_line_error(tmp_path, capsys) ->
     assert main(["model", "info", str(path)]) == 2
     err = capsys.readouterr().err
     assert "mm.npz: " in err and "looks like millimetres: scale by 0.001" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("name", "closest"),
+    [("jawOpn", ["jawOpen"]), ("JAWOPEN", ["jawOpen"]), ("eyeBlinkLeft_L", ["eyeBlinkLeft"]), ("zzz", [])],
+)
+def test_index_of_a_missing_shape_names_it_and_the_closest(name: str, closest: list[str]) -> None:
+    from torchface.errors import ShapeNameError, TorchfaceError
+    from torchface.models import open_rig
+
+    rig = open_rig("default")
+    assert rig.index("jawOpen") == rig.names.index("jawOpen")
+    with pytest.raises(ShapeNameError) as e:
+        rig.index(name)
+    assert isinstance(e.value, TorchfaceError) and isinstance(e.value, KeyError)  # old callers catch KeyError
+    msg = str(e.value)
+    assert msg.startswith(f"rig has no shape '{name}'; ")
+    for c in closest:
+        assert f"'{c}'" in msg.split("; ", 1)[1]
+    if not closest:  # nothing close: the first names, and how many there are
+        assert f"its {rig.num_shapes} shape names: '{rig.names[0]}'" in msg

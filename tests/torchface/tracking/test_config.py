@@ -54,3 +54,47 @@ def test_bad_keys_and_values_name_the_key(override: str, words: list[str]) -> No
         load_config(None, [override])
     for w in words:
         assert w in str(e.value)
+
+
+def _leaves(cls: type, prefix: str = "") -> list[tuple[str, object, dict]]:
+    """(dotted key, annotation, field metadata) of every setting under ``cls``."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            out += _leaves(tp, f"{prefix}{f.name}.")
+        else:
+            out.append((prefix + f.name, tp, dict(f.metadata)))
+    return out
+
+
+def _bad_value(tp: object, meta: dict) -> object:
+    import typing
+
+    rng = meta.get("range")
+    if tp in (int, float) and rng is not None:
+        return rng.hi * 10 + 1 if rng.hi > 0 else rng.lo - 1
+    if typing.get_origin(tp) is typing.Literal:
+        return "nonsense"
+    if tp is bool:
+        return "maybe"
+    if typing.get_origin(tp) in (tuple, list):
+        return [[1]]
+    if typing.get_origin(tp) is dict:
+        return {"jawOpen": 2.0}
+    raise AssertionError(f"no bad value for {tp}")
+
+
+LEAVES = _leaves(TrackConfig)
+
+
+@pytest.mark.parametrize(("key", "tp", "meta"), LEAVES, ids=[k for k, _, _ in LEAVES])
+def test_every_setting_refuses_a_bad_value_naming_its_key(key: str, tp: object, meta: dict) -> None:
+    bad = _bad_value(tp, meta)
+    with pytest.raises(ConfigError) as e:
+        load_config(None, {key: bad})
+    assert str(e.value).startswith(key), (key, bad, str(e.value))

@@ -86,7 +86,10 @@ def test_fixed_expression_from_config() -> None:
     frames = render_frames(rig, _poses(1), noise_seed=None)
     r = tr.process(frames[0])
     assert r.weights is not None and float(r.weights[0]) == 0.5
-    with pytest.raises(KeyError, match="jawOpen"):
+    from torchface.config import ConfigError
+
+    no_shape = r"^expression\.weights\.nope: rig has no shape 'nope'; .*'jawOpen'"
+    with pytest.raises(ConfigError, match=no_shape):
         Tracker(rig, load_config(None, {"expression.weights": {"nope": 0.5}}))
 
 
