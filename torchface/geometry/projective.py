@@ -25,6 +25,7 @@ convention:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -60,7 +61,9 @@ class DepthLookup:
     normals: (B, N, 3) unit data normals facing the camera (central differences over the stencil)
     valid: (B, N) bool, inside the image with the stencil margin, no hole in the stencil, no edge
     pixel: (B, N) long, flat index ``v * W + u`` of the centre pixel (clamped into the margin
-        where not valid)
+        where not ``inside``)
+    inside: (B, N) bool, the stencil lies inside the image (whatever the depths): ``valid``
+        without the depth tests
 
     Where ``valid`` is false, ``points`` and ``normals`` are finite but meaningless.
     """
@@ -69,16 +72,17 @@ class DepthLookup:
     normals: Tensor
     valid: Tensor
     pixel: Tensor
+    inside: Tensor
 
 
-def _intrinsics(K: Tensor, B: int, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """fx, fy, cx, cy as (B, 1) (or (1, 1) for a shared K) columns."""
+def _intrinsics(K: Tensor, B: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """(fx, fy) and (cx, cy) as (B, 2, 1) columns ((1, 2, 1) for a shared K)."""
     if K.ndim == 2 and K.shape == (3, 3):
         K = K.unsqueeze(0)
     if K.ndim != 3 or K.shape[1:] != (3, 3) or K.shape[0] not in (1, B):
         raise ShapeError(f"K: expected ({B}, 3, 3) or (3, 3), got {tuple(K.shape)}")
     K = K.to(dtype)
-    return K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 2, None], K[:, 1, 2, None]
+    return K.diagonal(dim1=1, dim2=2)[:, :2, None], K[:, :2, 2:]
 
 
 def _check_uv(u: Tensor, v: Tensor, B: int | None = None) -> None:
@@ -92,10 +96,18 @@ def _check_depth(depth: Tensor) -> None:
         raise ShapeError(f"depth: expected (B, H, W), got {tuple(depth.shape)}")
 
 
+# The hot paths below work on (B, 2, N) and (B, 3, N) blocks, u and v (or x, y, z) as rows:
+# one op covers both coordinates and every op is elementwise over contiguous rows (reductions
+# over a trailing dim of size 3 are slow for small N on CPU). At tracker sizes (B = 1, N of a
+# few thousand) the cost is the number of ops, not their size; some library ops are far slower
+# than their spelled-out forms there (``linalg.vector_norm`` over dim 1: 150 us vs 5 us).
+
+
 def project(X: Tensor, K: Tensor) -> Projection:
     """Pixel coordinates and inverse depth of camera-frame points.
 
-    X: (B, N, 3) camera frame, metres (any strides: a transposed (B, 3, N) block is fine)
+    X: (B, N, 3) camera frame, metres (any strides: ``Y.transpose(1, 2)`` of a (B, 3, N) block
+        is the fast layout)
     K: (B, 3, 3) or (3, 3) intrinsics
     returns: ``Projection(u, v, iz)``, each (B, N), in X's dtype
 
@@ -106,10 +118,11 @@ def project(X: Tensor, K: Tensor) -> Projection:
     """
     if X.ndim != 3 or X.shape[-1] != 3:
         raise ShapeError(f"X: expected (B, N, 3), got {tuple(X.shape)}")
-    fx, fy, cx, cy = _intrinsics(K, X.shape[0], X.dtype)
-    x, y, z = X.unbind(-1)
-    iz = 1.0 / z.clamp_min(MIN_DEPTH_M)
-    return Projection(fx * x * iz + cx, fy * y * iz + cy, iz)
+    f, c = _intrinsics(K, X.shape[0], X.dtype)
+    Xt = X.transpose(1, 2)  # (B, 3, N)
+    iz = torch.reciprocal(Xt[:, 2].clamp_min(MIN_DEPTH_M))
+    uv = f * Xt[:, :2] * iz.unsqueeze(1) + c  # u = fx x / z + cx, v = fy y / z + cy
+    return Projection(uv[:, 0], uv[:, 1], iz)
 
 
 def lookup(
@@ -124,7 +137,8 @@ def lookup(
         2 s pixels); the stencil needs s pixels of margin inside the image
     edge_rel: a neighbour differing from the centre by ``edge_rel * z_centre`` or more rejects
         the pixel as a depth edge
-    returns: ``DepthLookup(points, normals, valid, pixel)``
+    returns: ``DepthLookup(points, normals, valid, pixel, inside)``; ``points`` and ``normals``
+        are (B, N, 3) views of (B, 3, N) blocks (``.transpose(1, 2)`` gives the block back)
     """
     _check_depth(depth)
     B, H, W = depth.shape
@@ -135,34 +149,58 @@ def lookup(
     if not edge_rel > 0:
         raise TorchfaceError(f"edge_rel: expected > 0, got {edge_rel!r}")
     dtype = u.dtype
-    fx, fy, cx, cy = _intrinsics(K, B, dtype)
-    ur, vr = torch.round(u), torch.round(v)
-    # clamped into the stencil margin (an empty range on a tiny image: see below); a NaN
-    # coordinate (from a NaN point) would become a wild index and NaN results: it goes to the
-    # margin's first pixel, and is not ``inside`` (NaN compares false)
-    uc = torch.nan_to_num(ur.clamp(s, W - 1 - s), nan=float(s))
-    vc = torch.nan_to_num(vr.clamp(s, H - 1 - s), nan=float(s))
-    inside = (uc == ur) & (vc == vr)
-    centre = (vc * W + uc).long()
-    offsets = torch.tensor((0, -s, s, -s * W, s * W), device=depth.device)
-    if min(H, W) <= 2 * s:  # no pixel has the whole stencil inside: nothing is valid
+    f, c = _intrinsics(K, B, dtype)
+    tiny = min(H, W) <= 2 * s  # no pixel has the whole stencil inside: nothing is valid
+    # integer pixel maths in floating point is exact below 2^24 (float32's mantissa)
+    idx_dtype = dtype if dtype == torch.float64 or H * W + (s + 1) * W < 2**24 else torch.float64
+    lo, hi, rows = _stencil_constants(s, H, W, tiny, dtype, idx_dtype, u.device)
+    r = torch.round(torch.stack((u, v), dim=1))  # (B, 2, N) nearest pixel
+    # clamped into the stencil margin; a NaN coordinate (from a NaN point) would become a wild
+    # index and NaN results: it goes to the margin's first pixel, and is not ``inside`` (NaN
+    # compares false)
+    rc = torch.nan_to_num(r.clamp(lo, hi), nan=0.0 if tiny else float(s))
+    inside = (rc == r).all(dim=1)
+    if tiny:
         inside = torch.zeros_like(inside)
-        centre = centre.clamp(0, H * W - 1)
-        offsets = offsets.zero_()
-    idx = (centre.unsqueeze(1) + offsets.view(1, 5, 1)).view(B, -1)
-    # one gather of all five stencil pixels: (B, 5, N) = centre, left, right, up, down
-    zz = torch.gather(depth.reshape(B, H * W), 1, idx).view(B, 5, -1).to(dtype)
+    # the flat indices of all five stencil pixels, (B, 5, N), in one product:
+    # idx[b, k, n] = u + W v + offset_k, offsets (0, -s, s, -s W, s W) = centre, left, right, up, down
+    idx = torch.baddbmm(rows[:, :, 2:], rows[:, :, :2].expand(B, 5, 2), rc.to(idx_dtype)).long()
+    zz = torch.gather(depth.reshape(B, H * W), 1, idx.view(B, -1)).view(B, 5, -1).to(dtype)
     zz = torch.nan_to_num(zz, nan=0.0)
-    zc, zl, zr, zu, zd = zz.unbind(1)
-    valid = inside & (zz.amin(1) > 0) & ((zz - zc.unsqueeze(1)).abs().amax(1) < edge_rel * zc)
-    xc, yc = (uc - cx) / fx, (vc - cy) / fy
-    points = torch.stack((xc * zc, yc * zc, zc), dim=-1)
-    a = (zr - zl) * (fx / (2 * s))  # fx dz/du
-    b = (zd - zu) * (fy / (2 * s))  # fy dz/dv
-    c = -(zc + xc * a + yc * b)
-    n = torch.stack((a, b, c), dim=-1)
-    normals = n / torch.linalg.vector_norm(n, dim=-1, keepdim=True).clamp_min(_NORM_EPS)
-    return DepthLookup(points, normals, valid, centre)
+    zc = zz[:, 0]
+    edge = (zz[:, 1:] - zc.unsqueeze(1)).abs().amax(dim=1) < edge_rel * zc
+    # with edge_rel <= 1 a hole among the neighbours differs from a positive centre by
+    # z_c >= edge_rel z_c: the edge test rejects it already, only the centre needs checking
+    holes = zc > 0 if edge_rel <= 1 else zz.amin(dim=1) > 0
+    valid = inside & holes & edge
+    xy = (rc - c) / f  # (B, 2, N) normalised ray of the pixel centre
+    zc1 = zc.unsqueeze(1)
+    points = torch.cat((xy * zc1, zc1), dim=1)
+    ab = (zz[:, 2::2] - zz[:, 1::2]) * (f / (2 * s))  # (right - left, down - up): fx dz/du, fy dz/dv
+    xa = xy * ab
+    n = torch.cat((ab, -(zc + xa[:, 0] + xa[:, 1]).unsqueeze(1)), dim=1)
+    # sqrt of the sum of squares: vector_norm over a middle dim is ~30x slower at this size
+    normals = n / (n * n).sum(dim=1, keepdim=True).sqrt().clamp_min(_NORM_EPS)
+    return DepthLookup(points.transpose(1, 2), normals.transpose(1, 2), valid, idx[:, 0], inside)
+
+
+@functools.lru_cache(maxsize=64)
+def _stencil_constants(
+    s: int, H: int, W: int, tiny: bool, dtype: torch.dtype, idx_dtype: torch.dtype, device: torch.device
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Clamp bounds (2, 1) of (u, v) and the index rows (1, 5, 3) = (1, W, offset) of the
+    stencil; on an image too small for the stencil, any pixel and no offsets (never modified:
+    the cache shares them)."""
+    if tiny:
+        lo = torch.zeros(2, 1, dtype=dtype, device=device)
+        hi = torch.tensor(((W - 1,), (H - 1,)), dtype=dtype, device=device)
+        offsets = (0, 0, 0, 0, 0)
+    else:
+        lo = torch.full((2, 1), float(s), dtype=dtype, device=device)
+        hi = torch.tensor(((W - 1 - s,), (H - 1 - s,)), dtype=dtype, device=device)
+        offsets = (0, -s, s, -s * W, s * W)
+    rows = torch.tensor([[1, W, o] for o in offsets], dtype=idx_dtype, device=device).unsqueeze(0)
+    return lo, hi, rows
 
 
 def depth_at(depth: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:

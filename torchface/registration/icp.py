@@ -9,12 +9,13 @@ Energy, per problem b of a batch of B:
 ``n_i = R m_i`` its posed model normal (or the data normal, ``normals="data"``), ``q_i`` the
 depth point it corresponds to and ``rho`` a Huber loss (iteratively reweighted).
 
-Correspondence is *projective*: ``q_i`` is the depth pixel the posed point projects to, a
-gather, never a search. A pair is rejected when the pixel is outside the image or a hole, lies
-on a depth edge (a neighbour ``stencil`` pixels away differs by more than ``edge_m`` scaled by
-depth), is farther than the iteration's distance gate (which shrinks from
-``initial_distance_m`` to ``max_distance_m``), the model point faces away from the camera, or
-the model and data normals differ by more than ``max_normal_angle_deg``. Data normals come from
+Correspondence is *projective* (``torchface.geometry.projective``): ``q_i`` is the depth pixel
+the posed point projects to, a gather, never a search. A pair is rejected when the pixel is
+outside the image or a hole, lies on a depth edge (a neighbour ``stencil`` pixels away differs
+by ``edge_m`` times the centre depth or more: the kernel's ``edge_rel``), is farther than the
+iteration's distance gate (which shrinks from ``initial_distance_m`` to ``max_distance_m``), the
+model point faces away from the camera, or the model and data normals differ by more than
+``max_normal_angle_deg``. Data normals come from
 the same gathered neighbours (a cross product of central differences), so no full-image normal
 map is computed.
 
@@ -39,6 +40,7 @@ from torch import Tensor
 
 from torchface.config import ranged
 from torchface.errors import ShapeError, TorchfaceError
+from torchface.geometry.projective import MIN_DEPTH_M, lookup, project
 from torchface.geometry.transforms import Rigid, axis_angle_to_matrix
 
 NormalMode = Literal["model", "data"]
@@ -202,113 +204,128 @@ def icp_projective(
         depth = depth.unsqueeze(0)
     if depth.ndim != 3:
         raise ShapeError(f"depth: expected (B, H, W) or (H, W), got {tuple(depth.shape)}")
-    B, H, W = depth.shape
-    R = _as_batch("init.rotation", init.rotation, B, (3, 3))
-    t = _as_batch("init.translation", init.translation, B, (3,))
-    dtype, dev = R.dtype, R.device
+    B = depth.shape[0]
+    R0 = _as_batch("init.rotation", init.rotation, B, (3, 3))
+    t0 = _as_batch("init.translation", init.translation, B, (3,))
+    dtype, dev = R0.dtype, R0.device
     N = points.shape[-2]
     # structure of arrays, (B, 3, N): per-component rows keep every op elementwise and
-    # contiguous (reductions over a trailing dim of size 3 are slow for small N on CPU)
+    # contiguous (reductions over a trailing dim of size 3 are slow for small N on CPU); at the
+    # tracker's size (B = 1, N = 1500) the time goes into the number of ops, so each line
+    # below covers all three components at once
     pT = _as_batch("points", points, B, (N, 3)).to(dtype).transpose(1, 2).contiguous()
     mT = _as_batch("normals", normals, B, (N, 3)).to(dtype).transpose(1, 2).contiguous()
     wts = _as_batch("weights", weights, B, (N,)).to(dtype)
     Kb = _as_batch("K", K, B, (3, 3)).to(dtype)
-    fx, fy, cx, cy = (Kb[:, 0, 0, None], Kb[:, 1, 1, None], Kb[:, 0, 2, None], Kb[:, 1, 2, None])
-
-    # flat depth with holes as 0 (NaN would compare false everywhere; 0 is rejected explicitly)
-    zmap = torch.nan_to_num(depth.to(dtype), nan=0.0).reshape(B, H * W)
-    s = opt.stencil_px
-    offsets = torch.tensor([0, -s, s, -s * W, s * W], device=dev).view(1, 5, 1)
+    weighted = wts > 0
+    if opt.huber_m > 0:
+        wts_h = wts * opt.huber_m
     cos_normal = math.cos(math.radians(opt.max_normal_angle_deg))
     cos_view = math.cos(math.radians(opt.max_view_angle_deg))
     rotate = opt.normals == "model"
-    gx, gy = fx / (2 * s), fy / (2 * s)  # depth differences over 2s pixels -> dz/du * fx
 
-    active = torch.ones(B, dtype=torch.bool, device=dev)
-    converged = torch.zeros_like(active)
-    iterations = torch.zeros(B, dtype=torch.long, device=dev)
-    rmse = torch.full((B,), float("nan"), dtype=dtype, device=dev)
-    ratio = torch.zeros(B, dtype=dtype, device=dev)
-    inliers = torch.zeros(B, dtype=torch.long, device=dev)
-    eye6 = torch.eye(6, dtype=dtype, device=dev)
+    # The per-problem part (the pose, the 6 x 6 solve, the update and the status) is B-sized:
+    # it runs in float64 numpy on the host, whose per-call overhead is a fraction of torch's
+    # (at B = 1 each torch op costs more to dispatch than to compute)
+    R = R0.detach().cpu().numpy().astype(np.float64)
+    t = t0.detach().cpu().numpy().astype(np.float64)
+    active = np.ones(B, dtype=bool)
+    converged = np.zeros(B, dtype=bool)
+    iterations = np.zeros(B, dtype=np.int64)
+    # (kept pairs, candidates, sum of squared residuals) at each problem's last linearisation
+    stats = np.zeros((B, 3))
 
     for it in range(opt.max_iterations):
-        X = torch.baddbmm(t.unsqueeze(-1), R, pT)  # (B, 3, N) camera frame
-        Nm = torch.bmm(R, mT)
-        x0, x1, x2 = X.unbind(1)
-        n0, n1, n2 = Nm.unbind(1)
-        iz = 1.0 / x2.clamp_min(1e-3)
-        u = torch.round(fx * x0 * iz + cx)
-        v = torch.round(fy * x1 * iz + cy)
-        uc = u.clamp(s, W - 1 - s)
-        vc = v.clamp(s, H - 1 - s)
-        inside = (uc == u) & (vc == v) & (x2 > 1e-3)
+        Rt = torch.from_numpy(np.concatenate((R, t[:, :, None]), axis=2)).to(dtype=dtype, device=dev)
+        X = torch.baddbmm(Rt[:, :, 3:], Rt[:, :, :3], pT)  # (B, 3, N) camera frame
+        Nm = torch.bmm(Rt[:, :, :3], mT)
+        proj = project(X.transpose(1, 2), Kb)
+        # the depth map is gathered as it is (holes as 0 or NaN): the kernel cleans the 5 N
+        # gathered values, not the H W map
+        look = lookup(depth, Kb, proj.u, proj.v, stencil_px=opt.stencil_px, edge_rel=opt.edge_m)
+        q = look.points.transpose(1, 2)  # (B, 3, N): the pixel centre at its depth
+        nd = look.normals.transpose(1, 2)  # unit data normals facing the camera
         # faces the camera: angle between n and the ray back to the camera (-x / |x|)
-        xn = (x0 * x0 + x1 * x1 + x2 * x2).sqrt()
-        cand = inside & (wts > 0) & (-(n0 * x0 + n1 * x1 + n2 * x2) > cos_view * xn)
-        # gather the pixel and its four stencil neighbours: (B, 5, N)
-        flat = (vc * W + uc).long().unsqueeze(1) + offsets
-        zz = torch.gather(zmap, 1, flat.view(B, 5 * N)).view(B, 5, N)
-        zc, zl, zr, zu, zd = zz.unbind(1)
-        ok = cand & (zz.amin(1) > 0) & ((zz - zc.unsqueeze(1)).abs().amax(1) < opt.edge_m * zc)
-        # back-project the pixel centre (integer coordinates) at its measured depth
-        xc = (uc - cx) / fx
-        yc = (vc - cy) / fy
-        q0, q1, q2 = xc * zc, yc * zc, zc
-        # data normal, facing the camera: -(P_u x P_v) * fx fy / z with P(u, v) = z(u, v) r(u, v)
-        a = (zr - zl) * gx
-        b = (zd - zu) * gy
-        c = -(zc + xc * a + yc * b)
-        ndn = (a * a + b * b + c * c).sqrt().clamp_min(1e-12)
-        ok &= (a * n0 + b * n1 + c * n2) > cos_normal * ndn
-        d0, d1, d2 = x0 - q0, x1 - q1, x2 - q2
+        facing = (Nm * X).sum(1) < -cos_view * (X * X).sum(1).sqrt()
+        cand = look.inside & (X[:, 2] > MIN_DEPTH_M) & weighted & facing
+        d = X - q
         gate = opt.gate(it)
-        ok &= (d0 * d0 + d1 * d1 + d2 * d2) < gate * gate
-        if rotate:
-            e0, e1, e2 = n0, n1, n2
-            a0, a1, a2 = q0, q1, q2
-        else:
-            e0, e1, e2 = a / ndn, b / ndn, c / ndn
-            a0, a1, a2 = x0, x1, x2
+        ok = cand & look.valid & ((nd * Nm).sum(1) > cos_normal) & ((d * d).sum(1) < gate * gate)
+        # Jacobian rows [a x e, e] (see point_to_plane_jacobian): e the residual's normal, a the
+        # point the rotation acts on
+        e, a = (Nm, q) if rotate else (nd, X)
         okf = ok.to(dtype)
-        r = (e0 * d0 + e1 * d1 + e2 * d2) * okf
-        count = ok.sum(-1)
-        # statistics at this linearisation point (the final pose's once steps are tiny)
-        rr = (r * r).sum(-1) / count.clamp_min(1).to(dtype)
-        rmse = torch.where(active, torch.where(count > 0, rr.sqrt(), rr.new_tensor(float("nan"))), rmse)
-        ratio = torch.where(active, count.to(dtype) / cand.sum(-1).clamp_min(1).to(dtype), ratio)
-        inliers = torch.where(active, count, inliers)
-        upd = active & (count >= opt.min_inliers)
-        if not bool(upd.any()):
-            break
-        w = wts * okf
-        if opt.huber_m > 0:
-            # IRLS weight of the Huber loss: 1 inside the threshold, huber / |r| outside
-            w = w * (opt.huber_m / r.abs().clamp_min(1e-12)).clamp(max=1.0)
-        # Jacobian rows [a x e, e] (see point_to_plane_jacobian), as (B, 6, N)
-        J = torch.stack((a1 * e2 - a2 * e1, a2 * e0 - a0 * e2, a0 * e1 - a1 * e0, e0, e1, e2), dim=1)
+        r = (e * d).sum(1) * okf
+        # IRLS weight of the Huber loss: w inside the threshold, w huber / |r| outside
+        w = wts_h * okf / r.abs().clamp_min(opt.huber_m) if opt.huber_m > 0 else wts * okf
+        J = torch.cat((_cross_rows(a, e), e), dim=1)  # (B, 6, N)
         Jw = J * w.unsqueeze(1)
-        # H[b, i, j] = sum_n w[b, n] J[b, i, n] J[b, j, n];  g[b, i] = sum_n w[b, n] J[b, i, n] r[b, n]
-        Hm = torch.bmm(Jw, J.transpose(1, 2))
-        g = torch.bmm(Jw, r.unsqueeze(-1))
-        tr = Hm.diagonal(dim1=1, dim2=2).sum(-1)
-        Hm = Hm + (opt.damping * tr + 1e-12).view(B, 1, 1) * eye6
-        delta = -torch.linalg.solve_ex(Hm, g)[0].squeeze(-1)
-        delta = delta * upd.unsqueeze(-1).to(dtype)
-        R, t = exp_update(R, t, delta)
-        iterations += upd.long()
-        small = (delta[:, :3].norm(dim=-1) < opt.converge_rotation_rad) & (
-            delta[:, 3:].norm(dim=-1) < opt.converge_translation_m
+        # [H | g] in one product: H[b, i, j] = sum_n w[b, n] J[b, i, n] J[b, j, n],
+        # g[b, i] = sum_n w[b, n] J[b, i, n] r[b, n]
+        Hg = torch.bmm(Jw, torch.cat((J.transpose(1, 2), r.unsqueeze(-1)), dim=2))  # (B, 6, 7)
+        now = torch.stack((okf, cand.to(dtype), r * r), dim=1).sum(-1)  # (B, 3) statistics
+        host = Hg.detach().cpu().numpy().astype(np.float64)
+        Hm, g = host[:, :, :6], host[:, :, 6]
+        now_h = now.detach().cpu().numpy().astype(np.float64)
+        stats[active] = now_h[active]
+        enough = now_h[:, 0] >= opt.min_inliers
+        upd = active & enough
+        if not upd.any():
+            break
+        tr = np.trace(Hm, axis1=1, axis2=2)
+        Hm = Hm + (opt.damping * tr + 1e-12)[:, None, None] * np.eye(6)
+        delta = np.zeros((B, 6))
+        try:
+            delta[upd] = -np.linalg.solve(Hm[upd], g[upd, :, None])[..., 0]
+        except np.linalg.LinAlgError:  # a singular system (only without damping): no step
+            upd &= False
+        R, t = _exp_update_np(R, t, delta)
+        iterations += upd
+        small = (np.linalg.norm(delta[:, :3], axis=1) < opt.converge_rotation_rad) & (
+            np.linalg.norm(delta[:, 3:], axis=1) < opt.converge_translation_m
         )
         # a problem converges on a small step once the gate has reached its final size
         if gate <= opt.max_distance_m * (1 + 1e-9):
             done = upd & small
             converged |= done
             active &= ~done
-        active &= count >= opt.min_inliers
-        if not bool(active.any()):
+        active &= enough
+        if not active.any():
             break
-    return RigidResult(Rigid(R, t), rmse, ratio, converged, iterations, inliers)
+    count, ncand, ss = (torch.from_numpy(c).to(dtype=dtype, device=dev) for c in stats.T)
+    rmse = torch.where(count > 0, (ss / count.clamp_min(1)).sqrt(), ss.new_tensor(float("nan")))
+    return RigidResult(
+        Rigid(
+            torch.from_numpy(R).to(dtype=dtype, device=dev), torch.from_numpy(t).to(dtype=dtype, device=dev)
+        ),
+        rmse,
+        count / ncand.clamp_min(1),
+        torch.from_numpy(converged).to(dev),
+        torch.from_numpy(iterations).to(dev),
+        count.long(),
+    )
+
+
+def _cross_rows(a: Tensor, b: Tensor) -> Tensor:
+    """``a x b`` of (B, 3, N) blocks (vectors as columns): (a_y b_z - a_z b_y, ...) with the
+    rows rolled; 2.5x faster than ``torch.linalg.cross(dim=1)`` at N = 1500."""
+    return a.roll(-1, 1) * b.roll(-2, 1) - a.roll(-2, 1) * b.roll(-1, 1)
+
+
+def _exp_update_np(R: np.ndarray, t: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``exp_update`` in float64 numpy: R (B, 3, 3), t (B, 3), delta (B, 6) (Rodrigues' formula
+    with the same Taylor series near 0 as ``axis_angle_to_matrix``)."""
+    w = delta[:, :3]
+    t2 = (w * w).sum(-1)[:, None, None]
+    th = np.sqrt(np.maximum(t2, 1e-30))
+    small = t2 < 1e-8
+    a = np.where(small, 1 - t2 / 6, np.sin(th) / th)
+    b = np.where(small, 0.5 - t2 / 24, (1 - np.cos(th)) / np.maximum(t2, 1e-30))
+    x, y, z = w[:, 0], w[:, 1], w[:, 2]
+    o = np.zeros_like(x)
+    Kx = np.stack((o, -z, y, z, o, -x, -y, x, o), axis=-1).reshape(-1, 3, 3)
+    dR = np.eye(3) + a * Kx + b * (Kx @ Kx)
+    return dR @ R, (dR @ t[:, :, None])[:, :, 0] + delta[:, 3:]
 
 
 # ------------------------------------------------------------------------------- reference

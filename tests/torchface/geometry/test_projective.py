@@ -51,7 +51,7 @@ def _uv(B: int, N: int, seed: int, dtype: torch.dtype) -> tuple[torch.Tensor, to
 
 
 def naive_lookup(depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray, s: int, edge_rel: float):
-    """Per-point loop over one sample, float64: (points, normals, valid, ambiguous) where
+    """Per-point loop over one sample, float64: (points, normals, valid, ambiguous, inside) where
     ``ambiguous`` marks a neighbour within rounding of the edge threshold (skipped in checks)."""
     z = np.nan_to_num(depth, nan=0.0)
     Hh, Ww = z.shape
@@ -61,10 +61,12 @@ def naive_lookup(depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray,
     Nn = np.zeros((n_pts, 3))
     ok = np.zeros(n_pts, bool)
     amb = np.zeros(n_pts, bool)
+    ins = np.zeros(n_pts, bool)
     for i in range(n_pts):
         c, r = int(np.floor(u[i] + 0.5)), int(np.floor(v[i] + 0.5))
         if not (s <= c <= Ww - 1 - s and s <= r <= Hh - 1 - s):
             continue
+        ins[i] = True
         zc = z[r, c]
         nb = [z[r, c - s], z[r, c + s], z[r - s, c], z[r + s, c]]
         if zc <= 0 or min(nb) <= 0:
@@ -82,23 +84,26 @@ def naive_lookup(depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray,
         dv = (z[r + s, c] - z[r - s, c]) / (2 * s) * ray + zc * np.array([0.0, 1 / fy, 0.0])
         n = -np.cross(du, dv)
         Nn[i] = n / np.linalg.norm(n)
-    return P, Nn, ok, amb
+    return P, Nn, ok, amb, ins
 
 
-@pytest.mark.parametrize("stencil", [1, 2, 3])
-def test_lookup_matches_the_naive_loop(stencil: int, dtype: torch.dtype) -> None:
+@pytest.mark.parametrize(
+    ("stencil", "edge_rel"),
+    # the slope stays under 0.01 s, the rough patch and the step do not; above 1 only holes count
+    [(1, 0.01), (2, 0.02), (3, 0.03), (2, 1.5)],
+)
+def test_lookup_matches_the_naive_loop(stencil: int, edge_rel: float, dtype: torch.dtype) -> None:
     B, N = 3, 600
     depth = _depth(B, seed=stencil).to(dtype)
     K = _K(B, dtype)
     u, v = _uv(B, N, seed=10 + stencil, dtype=dtype)
-    edge_rel = 0.01 * stencil  # the slope stays under it, the rough patch and the step do not
     out = lookup(depth, K, u, v, stencil_px=stencil, edge_rel=edge_rel)
     assert out.points.shape == (B, N, 3) and out.normals.shape == (B, N, 3)
     assert out.valid.shape == (B, N) and out.valid.dtype == torch.bool
     assert out.points.dtype == dtype and out.pixel.dtype == torch.long
     rtol, atol = TOLERANCE[dtype]
     for b in range(B):
-        P, Nn, ok, amb = naive_lookup(
+        P, Nn, ok, amb, ins = naive_lookup(
             depth[b].double().numpy(),
             K[b].double().numpy(),
             u[b].double().numpy(),
@@ -109,6 +114,7 @@ def test_lookup_matches_the_naive_loop(stencil: int, dtype: torch.dtype) -> None
         sure = ~amb
         assert sure.sum() > N * 0.9
         np.testing.assert_array_equal(out.valid[b].numpy()[sure], ok[sure])
+        np.testing.assert_array_equal(out.inside[b].numpy(), ins)
         # every case shows up: valid pixels, holes/edges inside the image, outside the margin
         assert 0.1 * N < ok.sum() < 0.9 * N
         m = torch.from_numpy(ok & sure)
@@ -195,6 +201,23 @@ def test_lookup_borders_nan_points_and_tiny_images() -> None:
         torch.ones(1, 3, 3), K, torch.tensor([[1.0]]), torch.tensor([[1.0]]), stencil_px=2, edge_rel=0.05
     )
     assert not bool(small.valid.any())
+
+
+def test_lookup_indexes_exactly_beyond_float32_integers() -> None:
+    # 4100 x 4100 pixels: flat indices past 2^24, which float32 cannot count; a float32 lookup
+    # must still read the right pixels
+    H2 = W2 = 4100
+    depth = torch.zeros(1, H2, W2)
+    vv, uu = 4095, 4093  # flat index 16_793_593 > 2^24 = 16_777_216
+    depth[0, vv - 1 : vv + 2, uu - 1 : uu + 2] = torch.tensor(
+        [[1.0, 1.001, 1.0], [1.002, 1.003, 1.004], [1.0, 1.005, 1.0]]
+    )
+    K = torch.tensor([[3000.0, 0, 2049.5], [0, 3000.0, 2049.5], [0, 0, 1]])
+    out = lookup(
+        depth, K, torch.tensor([[uu + 0.2]]), torch.tensor([[vv - 0.3]]), stencil_px=1, edge_rel=0.05
+    )
+    assert bool(out.valid[0, 0]) and int(out.pixel[0, 0]) == vv * W2 + uu
+    assert float(out.points[0, 0, 2]) == pytest.approx(1.003)
 
 
 def test_lookup_checks_its_arguments() -> None:
