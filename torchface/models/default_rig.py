@@ -32,17 +32,21 @@ import functools
 import logging
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from torchface.errors import RigError
-from torchface.models import _face_geometry as fg
-from torchface.models._face_shapes import expression_deltas, identity_basis
-from torchface.models._face_texture import build_texture, uv_coordinates
 from torchface.models.names import ARKIT52
 from torchface.models.rig import Rig, load_rig, save_rig
+
+if TYPE_CHECKING:
+    from torchface.models import _face_geometry as fg
+
+# the generator's modules (and scipy.interpolate, ~0.5 s to import) are imported only to build
+# the rig: a cached rig, every run's case, loads without them
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +67,8 @@ LANDMARKS = (
 
 
 def _regions(g: fg.FaceGeometry, deltas: np.ndarray) -> dict[str, np.ndarray]:
+    from torchface.models import _face_geometry as fg
+
     skin = g.part == fg.SKIN
     a, y = g.face_ay[:, 0], g.face_ay[:, 1]
     ell = lambda ca, cy, ra, ry: skin & (((a - ca) / ra) ** 2 + ((y - cy) / ry) ** 2 < 1.0)
@@ -91,6 +97,8 @@ def _regions(g: fg.FaceGeometry, deltas: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def _landmarks(g: fg.FaceGeometry) -> dict[str, int]:
+    from torchface.models import _face_geometry as fg
+
     V = g.vertices
     skin = g.part == fg.SKIN
     seam = np.flatnonzero(skin & (V[:, 0] == 0.0))
@@ -123,6 +131,10 @@ def _landmarks(g: fg.FaceGeometry) -> dict[str, int]:
 
 def build_default_rig() -> Rig:
     """Generate the default rig (deterministic, float32; see the module docstring)."""
+    from torchface.models import _face_geometry as fg
+    from torchface.models._face_shapes import expression_deltas, identity_basis
+    from torchface.models._face_texture import build_texture, uv_coordinates
+
     g = fg.build_geometry()
     deltas = expression_deltas(g)
     identity, identity_names = identity_basis(g)
