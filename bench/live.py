@@ -6,10 +6,12 @@ fakenect in the Kinect reader's child process, which paces it at the recording's
 sensor, and tracked by ``track.live.run`` (one torch thread). Rows: the default tracker config
 without an animation prior (``full``), the same while recording every frame (``full+record``,
 fsync per frame), and rigid tracking only (``rigid``). Figures per row: frames the sensor
-offered, frames tracked, share dropped (stale in the mailbox or lost before it), results per
-second, capture -> result latency median and p95 (capture = host clock when libfreenect handed
-the frame over in the reader process); medians over ``--repeat`` interleaved rounds (the machine
-is shared: the JSON keeps every run and the load average after each).
+offered, frames tracked, frames dropped and their share (stale in the mailbox or lost before it),
+results per second, capture -> result latency median and p95 (capture = host clock when
+libfreenect handed the frame over in the reader process) and its parts (capture -> mailbox: the
+reader process and the pipe; waiting in the mailbox for the tracker; tracking); medians over
+``--repeat`` interleaved rounds (the machine is shared: the JSON keeps every run and the load
+average after each).
 
     .venv/bin/python bench/live.py [--frames 150] [--work DIR]
 """
@@ -78,18 +80,33 @@ def main() -> None:
                 "variant": name,
                 "offered": med(lambda s: s["frames_in"] + s["sensor_dropped"]),
                 "tracked": med(lambda s: s["tracked"]),
+                "dropped": med(lambda s: s["dropped"] + s["sensor_dropped"]),
                 "dropped_pct": med(lambda s: 100.0 * s["dropped_share"]),
                 "fps": med(lambda s: s["fps"]),
                 "latency_median_ms": med(lambda s: s["latency_ms"]["median"]),
                 "latency_p95_ms": med(lambda s: s["latency_ms"]["p95"]),
+                # where the latency goes: the sensor's hand-over, waiting for the tracker, tracking
+                "to_mailbox_p95_ms": med(lambda s: s["latency_parts_ms"]["capture_to_mailbox"]["p95"]),
+                "in_mailbox_p95_ms": med(lambda s: s["latency_parts_ms"]["in_mailbox"]["p95"]),
+                "tracking_median_ms": med(lambda s: s["latency_parts_ms"]["tracking"]["median"]),
                 "recorded": med(lambda s: s["record_written"]),
                 "unrecorded": med(lambda s: s["record_dropped"]),
                 "runs": len(stats),
             }
         )
-    cols = ["variant", "offered", "tracked", "dropped_pct", "fps", "latency_median_ms", "latency_p95_ms"]
+    cols = [
+        "variant",
+        "offered",
+        "tracked",
+        "dropped",
+        "dropped_pct",
+        "fps",
+        "latency_median_ms",
+        "latency_p95_ms",
+    ]
+    cols += ["to_mailbox_p95_ms", "in_mailbox_p95_ms", "tracking_median_ms", "recorded", "unrecorded", "runs"]
     extra = {"frames": args.frames, "input_hz": 30, "load_average_1min": loads, "runs": runs}
-    report("live", [*cols, "recorded", "unrecorded", "runs"], rows, extra)
+    report("live", cols, rows, extra)
 
 
 if __name__ == "__main__":

@@ -11,11 +11,18 @@ Threads:
   waits for the disk or the PNG encoder (the thread runs at a lower priority, nice +10 on Linux,
   so tracking has the CPU first); if the queue is full the frame is not recorded, and that is
   logged and counted (``record_dropped``);
-- the main thread tracks and hands each result to the per-frame sinks: the OUTDIR files
-  (``track.outputs.ResultWriter``, the same files as ``batch``, growing frame by frame) and
-  ``--vmc HOST[:PORT]`` (``torchface.stream.vmc.VmcSender``), ``--livelink HOST[:PORT]
-  [--subject NAME]`` (``torchface.stream.livelink.LiveLinkSender``); once a second a status line: fps,
-  capture->result latency (median over the last second), dropped frames, tracking state.
+- the main thread tracks; it sends each result to ``--vmc HOST[:PORT]``
+  (``torchface.stream.vmc.VmcSender``) and ``--livelink HOST[:PORT] [--subject NAME]``
+  (``torchface.stream.livelink.LiveLinkSender``) at once (UDP datagrams: nothing to wait for),
+  and hands it to the output thread; once a second a status line: fps, capture->result
+  latency (median over the last second), dropped frames, tracking state;
+- the output thread (``OutputThread``) writes the OUTDIR files (``track.outputs.ResultWriter``,
+  the same files as ``batch``, growing frame by frame) and then calls the caller's sinks, so a
+  file write never delays the next frame's tracking.
+
+The statistics (``LiveResult.stats``, diagnostics.json's ``live``) count the frames offered,
+tracked and dropped (in the mailbox, and before it on the sensor's side) and give the latency
+with its parts: capture to mailbox, waiting in the mailbox, tracking.
 
 Sources (``--source``): ``kinect`` / ``kinect:N`` (device N, ``torchface.sensors.kinect``);
 ``fakenect:DIR`` replays DIR through the real libfreenect fakenect library in a child process
@@ -298,15 +305,68 @@ def _check_streams(cfg: LiveConfig) -> None:
         livelink.check_subject(cfg.subject)
 
 
-class _WriterSink:
-    def __init__(self, writer: Any) -> None:
+class OutputThread:
+    """Runs the result files' writer and the caller's sinks in their own thread, in that order
+    per frame, so that tracking never waits for a file write (a flush can stall behind the
+    recorder's fsyncs on the same disk). Frames go through an unbounded FIFO: a result is small
+    (weights and a pose), and a stalled disk delays the files, not the tracker; a backlog is
+    logged. A sink's exception stops the thread and is raised in the tracking thread by
+    ``check`` (the run then fails as it would have in series); ``close`` writes what is queued.
+
+    Crash safety is the writer's own (``track.outputs``): a frame counts as written once its
+    diagnostics line is down; a kill loses only the results still queued here.
+    """
+
+    BACKLOG_WARNING = 30  # queued results (a second at 30 Hz) before the backlog is logged
+
+    def __init__(self, writer: Any, sinks: list[Sink]) -> None:
         self.writer = writer
+        self.sinks = sinks
+        self._q: queue.SimpleQueue[tuple[Any, Frame] | None] = queue.SimpleQueue()
+        self.error: BaseException | None = None
+        self.written = 0
+        self.max_backlog = 0
+        self._warned = False
+        self._thread = threading.Thread(target=self._run, name="outputs", daemon=True)
+        self._thread.start()
 
     def __call__(self, result: Any, frame: Frame) -> None:
-        self.writer.write(result)
+        self._q.put((result, frame))
+        backlog = self._q.qsize()
+        self.max_backlog = max(self.max_backlog, backlog)
+        if backlog > self.BACKLOG_WARNING and not self._warned:
+            self._warned = True
+            log.warning("the result files are %d frames behind tracking (a slow disk?)", backlog)
+
+    def check(self) -> None:
+        """Raise the output thread's error here, once."""
+        if self.error is not None:
+            e, self.error = self.error, None
+            raise e
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            if self.error is not None:
+                continue  # failed: the rest is dropped, the tracking thread raises the error
+            result, frame = item
+            try:
+                if self.writer is not None:
+                    self.writer.write(result)
+                for sink in self.sinks:
+                    sink(result, frame)
+                self.written += 1
+            except BaseException as e:  # raised in the tracking thread by check()
+                self.error = e
 
     def close(self) -> None:
-        self.writer.close()
+        """Write every queued result, stop the thread; the sinks are closed (not the writer)."""
+        self._q.put(None)
+        self._thread.join()
+        for sink in self.sinks:
+            sink.close()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -321,8 +381,9 @@ def run(
 ) -> LiveResult:
     """Track ``cfg.source`` live until its end, ``cfg.seconds``, ``stop`` being set or Ctrl-C.
 
-    sinks: more per-frame consumers (called after the OUTDIR writer and VMC). Returns how the
-    run ended and its statistics (also in diagnostics.json under ``live``).
+    sinks: more per-frame consumers, called in the output thread after the OUTDIR writer
+    (``OutputThread``). Returns how the run ended and its statistics (also in diagnostics.json
+    under ``live``).
     """
     import torch
 
@@ -335,17 +396,23 @@ def run(
     _check_streams(cfg)  # a bad --vmc / --livelink / --subject fails before the tracker loads
     tracker = open_tracker(cfg.rig, cfg.prior, cfg.track)
     rig = tracker.rig
-    all_sinks: list[Sink] = []
+    # the detector's libraries and model are otherwise loaded at the first detection, while
+    # the sensor already delivers (a second under load, every frame of it dropped)
+    from torchface.registration.detect import warm_up
+
+    warm_up()
+    streams: list[Sink] = []  # UDP sends: on the tracking thread, the lowest latency
     writer = None
     recorder = None
+    outputs: OutputThread | None = None
     from torchface.sensors.sources import open_live_source
 
     src, is_live = open_live_source(cfg.source, cfg.timeout_s)
     try:  # outputs only once the source is open; a refused recording folder closes it again
         if cfg.vmc:
-            all_sinks.append(StreamSink.vmc(cfg.vmc, list(rig.names)))
+            streams.append(StreamSink.vmc(cfg.vmc, list(rig.names)))
         if cfg.livelink:
-            all_sinks.append(StreamSink.livelink(cfg.livelink, list(rig.names), cfg.subject))
+            streams.append(StreamSink.livelink(cfg.livelink, list(rig.names), cfg.subject))
         if cfg.record is not None:
             recorder = Recorder(
                 Path(cfg.record), src, cfg.record_queue, cfg.record_fsync, f"torchface live: {cfg.source}"
@@ -354,15 +421,17 @@ def run(
             writer = ResultWriter(
                 cfg.out, list(rig.names), cfg.source, cfg.rig, cfg.prior, cfg.track, rig_identity(rig)
             )
-            all_sinks.insert(0, _WriterSink(writer))
+        if writer is not None or sinks:
+            outputs = OutputThread(writer, list(sinks or []))
     except BaseException:
         src.close()
         if recorder is not None:
             recorder.close()
-        for sink in all_sinks:
+        for sink in streams:
             sink.close()
+        if writer is not None:
+            writer.close()
         raise
-    all_sinks += sinks or []
     mailbox = Mailbox()
     counters = {"frames_in": 0}
     sensor_error: list[str] = []
@@ -381,15 +450,12 @@ def run(
                     delay = t0 + (frame.timestamp - ts0) - time.time()
                     if delay > 0 and stop.wait(delay):
                         return
-                captured = (
-                    float(frame.extra.get("host_monotonic", time.monotonic()))
-                    if is_live
-                    else time.monotonic()
-                )
+                now = time.monotonic()
+                captured = float(frame.extra.get("host_monotonic", now)) if is_live else now
                 counters["frames_in"] += 1
-                if recorder is not None:
+                mailbox.put((frame, captured, now), wait=lockstep)
+                if recorder is not None:  # after the hand-over: the tracker has the frame first
                     recorder.offer(frame)
-                mailbox.put((frame, captured), wait=lockstep)
         except Exception as e:  # a source error ends the run; the main thread reports it
             if not stop.is_set():
                 sensor_error.append(str(e) if isinstance(e, TorchfaceError) else f"{type(e).__name__}: {e}")
@@ -399,6 +465,10 @@ def run(
     threads_before = torch.get_num_threads()
     torch.set_num_threads(max(1, cfg.threads))
     latencies = array("d")  # compact: a live run of hours tracks 10^5 frames
+    # where a frame's latency goes: capture -> in the mailbox (the sensor's hand-over: the
+    # reader process, the pipe), mailbox -> taken by the tracker (waiting for the previous
+    # frame's tracking), tracking itself
+    to_mailbox, in_mailbox, tracking = array("d"), array("d"), array("d")
     window: list[tuple[float, float]] = []  # (done time, latency ms) of the last period
     tracked = 0
     state = "starting"
@@ -447,18 +517,26 @@ def run(
                     stopped_by = "error" if sensor_error else "end"
                     break
                 continue
-            frame, captured = item
+            frame, captured, posted = item
+            taken = time.monotonic()
             r = tracker.process(frame)
-            lat_ms = (time.monotonic() - captured) * 1e3
+            done = time.monotonic()
+            lat_ms = (done - captured) * 1e3
             latencies.append(lat_ms)
+            to_mailbox.append((posted - captured) * 1e3)
+            in_mailbox.append((taken - posted) * 1e3)
+            tracking.append((done - taken) * 1e3)
             if tracked == 0:
                 t_first = time.monotonic()
             window.append((time.monotonic(), lat_ms))
             tracked += 1
             t_last = time.monotonic()
             state = r.status
-            for sink in all_sinks:
+            for sink in streams:
                 sink(r, frame)
+            if outputs is not None:
+                outputs.check()  # a failed write fails the run, as it would in this thread
+                outputs(r, frame)
     except KeyboardInterrupt:
         stopped_by = "interrupt"
     finally:
@@ -470,11 +548,16 @@ def run(
         torch.set_num_threads(threads_before)
         if recorder is not None:
             recorder.close()
-        for sink in all_sinks:
-            if not isinstance(sink, _WriterSink):
-                sink.close()
+        for sink in streams:
+            sink.close()
+        if outputs is not None:
+            outputs.close()  # every tracked frame's result written, then the sinks closed
         if writer is not None and sys.exc_info()[0] is not None:
             writer.close()  # failing: keep the partial files as they are
+    if outputs is not None and outputs.error is not None:  # failed after the last frame's check
+        if writer is not None:
+            writer.close()  # the partial files stay as they are
+        outputs.check()
 
     duration = time.monotonic() - t_start
     lat = np.asarray(latencies)
@@ -499,22 +582,25 @@ def run(
         "dropped_share": round((mailbox.dropped + sensor_dropped) / offered, 4) if offered else 0.0,
         # results per second from the first result to the last (the start's detection excluded)
         "fps": round((tracked - 1) / (t_last - t_first), 3) if tracked > 1 and t_last > t_first else 0.0,
-        "latency_ms": {
-            "median": round(float(np.median(lat)), 3) if lat.size else None,
-            "p95": round(float(np.percentile(lat, 95)), 3) if lat.size else None,
-            "max": round(float(lat.max()), 3) if lat.size else None,
+        "latency_ms": _spread(lat),
+        # the latency's parts (they add up to it frame by frame)
+        "latency_parts_ms": {
+            "capture_to_mailbox": _spread(np.asarray(to_mailbox)),
+            "in_mailbox": _spread(np.asarray(in_mailbox)),
+            "tracking": _spread(np.asarray(tracking)),
         },
+        "outputs_max_backlog": outputs.max_backlog if outputs is not None else None,
         "depth_mode": source_info.get("depth_mode"),
         "recording": str(cfg.record) if cfg.record is not None else None,
         "record_written": recorder.written if recorder else None,
         "record_dropped": recorder.dropped if recorder else None,
         "record_error": recorder.error if recorder else None,
     }
-    outputs = None
+    written = None
     if writer is not None:
         skipped = [str(s) for s in getattr(src, "skipped", [])]
         fps = float(getattr(src, "fps", 0.0)) or 30.0
-        outputs = writer.finish(
+        written = writer.finish(
             fps=fps, wall_s=time.perf_counter() - t_wall0, skipped=skipped, extra={"live": stats}
         )
     log.info(
@@ -526,7 +612,15 @@ def run(
         mailbox.dropped,
         stats["latency_ms"]["median"],
     )
-    return LiveResult(stopped_by, stats["error"], stats, outputs, cfg.record)
+    return LiveResult(stopped_by, stats["error"], stats, written, cfg.record)
+
+
+def _spread(a: np.ndarray) -> dict[str, float | None]:
+    """median, p95 and max of ``a`` (milliseconds), None when empty."""
+    if not a.size:
+        return {"median": None, "p95": None, "max": None}
+    return {"median": round(float(np.median(a)), 3), "p95": round(float(np.percentile(a, 95)), 3),
+            "max": round(float(a.max()), 3)}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------

@@ -477,3 +477,87 @@ def test_stream_sink_holds_the_last_tracked_frame_through_lost_ones() -> None:
     np.testing.assert_allclose(sent[1][0], sent[0][0])  # lost frames repeat frame 1
     np.testing.assert_allclose(sent[2][1], sent[0][1])
     np.testing.assert_allclose(sent[3][1][:3, 3], [0.0, 0.0, 4.5])
+
+
+def test_outputs_are_written_off_the_tracking_thread(
+    take: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The result files and the caller's sinks run in the output thread: a sink held up until
+    the tracker has tracked every frame (it would deadlock on the tracking thread) still gets
+    every result in order, after the writer wrote it, and the files are whole at the end."""
+    import track.tracker
+    from track.outputs import ResultWriter
+
+    processed: list[int] = []
+    real_open = track.tracker.open_tracker
+
+    def counting(*args: object, **kw: object) -> object:
+        tracker = real_open(*args, **kw)  # type: ignore[arg-type]
+        process = tracker.process
+
+        def spy(frame: object) -> object:
+            r = process(frame)  # type: ignore[arg-type]
+            processed.append(r.index)
+            return r
+
+        tracker.process = spy  # type: ignore[method-assign]
+        return tracker
+
+    monkeypatch.setattr(track.tracker, "open_tracker", counting)
+    write_threads: list[str] = []
+    real_write = ResultWriter.write
+
+    def write(self: ResultWriter, r: object) -> None:
+        write_threads.append(threading.current_thread().name)
+        real_write(self, r)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ResultWriter, "write", write)
+    n = len(FakenectSource(take))
+    out = tmp_path / "out"
+
+    class Held:
+        def __init__(self) -> None:
+            self.seen: list[tuple[int, int, str]] = []  # (index, frames written before, thread)
+
+        def __call__(self, result: object, frame: object) -> None:
+            deadline = time.monotonic() + 60
+            while len(processed) < n and time.monotonic() < deadline:
+                time.sleep(0.01)
+            self.seen.append((result.index, _count_lines(out / "diagnostics.partial.jsonl"),  # type: ignore[attr-defined]
+                              threading.current_thread().name))  # fmt: skip
+
+        def close(self) -> None:
+            pass
+
+    held = Held()
+    res = run(LiveConfig(source=str(take), rig="default", out=out, track=CFG), sinks=[held])
+    assert res.stopped_by == "end" and res.stats["tracked"] == n == len(processed)
+    assert [i for i, _, _ in held.seen] == processed  # every result, in order
+    assert {t for _, _, t in held.seen} == {"outputs"} and set(write_threads) == {"outputs"}
+    assert all(written >= k + 1 for k, (_, written, _) in enumerate(held.seen))  # after the writer
+    assert json.loads((out / "diagnostics.json").read_text())["frames"] == n
+    parts = res.stats["latency_parts_ms"]
+    assert set(parts) == {"capture_to_mailbox", "in_mailbox", "tracking"}
+    assert all(parts[p]["median"] >= 0 for p in parts) and res.stats["outputs_max_backlog"] >= 1
+
+
+def test_a_failing_output_fails_the_run_and_keeps_the_partial_result(take: Path, tmp_path: Path) -> None:
+    class Full:
+        calls = 0
+
+        def __call__(self, result: object, frame: object) -> None:
+            self.calls += 1
+            if self.calls == 3:
+                raise OSError(28, "No space left on device")
+
+        def close(self) -> None:
+            pass
+
+    out = tmp_path / "out"
+    with pytest.raises(OSError, match="No space left"):
+        run(LiveConfig(source=str(take), rig="default", out=out, track=CFG), sinks=[Full()])
+    assert (out / "incomplete.json").is_file() and not (out / "diagnostics.json").exists()
+    from track.result import load_result
+
+    assert load_result(out).frames >= 3  # what was written before the failure stays readable
+    assert not [t for t in threading.enumerate() if t.name in ("outputs", "sensor")]

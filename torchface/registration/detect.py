@@ -100,6 +100,13 @@ def _cascade() -> Any:
     return c
 
 
+def warm_up() -> None:
+    """Import the detector's libraries and load its model now, not at the first detection (a
+    live run calls this before its sensor starts: loading takes 0.3-1 s)."""
+    _cascade()
+    from scipy import ndimage  # noqa: F401 -- depth_blob's, imported on first use otherwise
+
+
 def haar_faces(color: np.ndarray, options: DetectOptions | None = None) -> list[tuple[int, int, int, int]]:
     """Frontal-face boxes (x0, y0, x1, y1) in a (H, W, 3) uint8 RGB image, largest first."""
     import cv2

@@ -481,9 +481,28 @@ _MSG = struct.Struct("<cI")  # kind, payload length
 
 def _send(out: IO[bytes], kind: bytes, meta: dict[str, Any], *arrays: np.ndarray) -> None:
     head = json.dumps(meta).encode()
-    body = b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)
-    out.write(_MSG.pack(kind, len(head)) + head + struct.pack("<I", len(body)) + body)
+    parts = [np.ascontiguousarray(a).data.cast("B") for a in arrays]  # views: no copies
+    out.write(_MSG.pack(kind, len(head)) + head + struct.pack("<I", sum(len(p) for p in parts)))
+    for p in parts:
+        out.write(p)
     out.flush()
+
+
+# F_SETPIPE_SZ (Linux): a pipe holds 64 KiB by default, so a 2.1 MB frame crossed in ~33 reads,
+# each needing the GIL back from the tracking thread (up to its 5 ms switch interval each, under
+# load): with 1 MiB (the unprivileged maximum) it crosses in 3
+_F_SETPIPE_SZ = 1031
+PIPE_BYTES = 1 << 20
+
+
+def _grow_pipe(fd: int) -> None:
+    try:
+        import fcntl
+
+        limit = int(Path("/proc/sys/fs/pipe-max-size").read_text())
+        fcntl.fcntl(fd, _F_SETPIPE_SZ, min(PIPE_BYTES, limit))
+    except (ImportError, OSError, ValueError):  # not Linux, or refused: the default pipe works
+        pass
 
 
 def _line_buffered_stdout() -> None:
@@ -615,6 +634,7 @@ class KinectProcessSource:
         )
         assert self._proc.stdout is not None and self._proc.stderr is not None
         self._fd = self._proc.stdout.fileno()
+        _grow_pipe(self._fd)
         self._stderr_thread = threading.Thread(
             target=self._read_stderr, args=(self._proc.stderr,), name="kinect-reader-stderr", daemon=True
         )
@@ -668,18 +688,20 @@ class KinectProcessSource:
         return "\n".join(self._stderr)
 
     # -- frames
-    def _read_exact(self, n: int, timeout: float) -> bytes:
-        buf = bytearray()
+    def _read_exact(self, n: int, timeout: float) -> bytearray:
+        buf = bytearray(n)
+        view = memoryview(buf)
+        got = 0
         deadline = time.monotonic() + timeout
-        while len(buf) < n:
+        while got < n:
             left = deadline - time.monotonic()
             r, _, _ = select.select([self._fd], [], [], max(0.0, left))
             if not r:
                 raise SourceError(
                     f"Kinect reader process (pid {self._proc.pid}): nothing for {timeout:g} s (hung?)"
                 )
-            chunk = os.read(self._fd, min(n - len(buf), 1 << 20))
-            if not chunk:
+            k = os.readv(self._fd, [view[got:]])  # straight into place: no chunks to join
+            if not k:
                 try:
                     rc: int | str = self._proc.wait(timeout=5)
                 except subprocess.TimeoutExpired:
@@ -689,14 +711,14 @@ class KinectProcessSource:
                     f"Kinect reader process (pid {self._proc.pid}) ended with exit code {rc} "
                     f"after {self.frames_delivered} frames, without finishing its stream"
                 )
-            buf += chunk
-        return bytes(buf)
+            got += k
+        return buf
 
-    def _recv(self, timeout: float) -> tuple[bytes, dict[str, Any], bytes]:
+    def _recv(self, timeout: float) -> tuple[bytes, dict[str, Any], bytearray]:
         kind, n = _MSG.unpack(self._read_exact(_MSG.size, timeout))
         meta = json.loads(self._read_exact(n, 10.0))
         (m,) = struct.unpack("<I", self._read_exact(4, 10.0))
-        body = self._read_exact(m, 10.0) if m else b""
+        body = self._read_exact(m, 10.0) if m else bytearray()
         return kind, meta, body
 
     def __iter__(self) -> Iterator[Frame]:

@@ -23,6 +23,7 @@ if importlib.util.find_spec("freenect") is None:
     pytest.skip("the freenect binding is not installed (the 'kinect' extra)", allow_module_level=True)
 
 from torchface.sensors.kinect import (  # noqa: E402
+    PIPE_BYTES,
     KinectProcessSource,
     KinectSource,
     fakenect_replay_source,
@@ -62,6 +63,10 @@ def test_replay_through_libfakenect_gives_the_recorded_frames(tmp_path: Path) ->
     with fakenect_replay_source(rec, timeout_s=2.0) as src:
         assert src.intrinsics == K  # from the recording's intrinsics.json
         assert src.info()["depth_mode"].startswith("disparity")
+        if sys.platform == "linux":  # a frame crosses the pipe in a few reads (kinect._grow_pipe)
+            import fcntl
+
+            assert fcntl.fcntl(src._fd, 1032) >= min(PIPE_BYTES, 1 << 20)  # F_GETPIPE_SZ
         frames = list(src)  # ends by itself at the recording's end
         info = src.info()
     counters = [f.extra["counter"] for f in frames]
