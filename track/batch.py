@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -53,7 +54,25 @@ from track.rig_record import rig_identity
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BatchConfig", "BatchResult", "process_age_s", "run"]
+__all__ = ["BatchConfig", "BatchResult", "preload_detector", "process_age_s", "run"]
+
+
+def preload_detector() -> threading.Thread:
+    """Load the face detector's libraries and model (OpenCV: 0.3-1 s) in a thread, beside the
+    tracker's set-up, instead of at the first frame. A failure (no OpenCV) is left for the
+    first detection to report."""
+
+    def load() -> None:
+        from torchface.registration.detect import warm_up
+
+        try:
+            warm_up()
+        except Exception as e:  # noqa: BLE001 -- the first detection raises it properly
+            log.debug("preloading the detector failed: %s", e)
+
+    thread = threading.Thread(target=load, name="preload-detector", daemon=True)
+    thread.start()
+    return thread
 
 
 def process_age_s() -> float | None:
@@ -98,6 +117,7 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
     # the set-up too: its few large operations (blurs, SVDs) on all cores would spin against
     # the other workers' (measured: a first job 3 s slower with two workers)
     torch.set_num_threads(max(1, cfg.threads))
+    preload_detector()  # the first frame's detection would otherwise import OpenCV
     try:
         tracker = open_tracker(cfg.rig, cfg.prior, cfg.track)
         rig = tracker.rig

@@ -394,13 +394,15 @@ def run(
     t_wall0 = time.perf_counter()
     stop = stop or threading.Event()
     _check_streams(cfg)  # a bad --vmc / --livelink / --subject fails before the tracker loads
+    # the detector's libraries and model (OpenCV) load beside the tracker's set-up, and are
+    # there before the sensor starts: at the first detection they would take 0.3-1 s while the
+    # sensor delivers, every frame of it dropped
+    from track.batch import preload_detector
+
+    preloading = preload_detector()
     tracker = open_tracker(cfg.rig, cfg.prior, cfg.track)
     rig = tracker.rig
-    # the detector's libraries and model are otherwise loaded at the first detection, while
-    # the sensor already delivers (a second under load, every frame of it dropped)
-    from torchface.registration.detect import warm_up
-
-    warm_up()
+    preloading.join()
     streams: list[Sink] = []  # UDP sends: on the tracking thread, the lowest latency
     writer = None
     recorder = None

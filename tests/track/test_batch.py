@@ -266,3 +266,15 @@ def test_a_reader_error_is_one_line_naming_the_recording(
     assert code == 2 and "could be decoded" in err and str(broken) in err, err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert _frame_reader_threads() == []
+
+
+def test_the_detector_is_loaded_beside_the_set_up() -> None:
+    """OpenCV and its cascade load in a thread while the tracker is set up, so the first
+    frame's detection does not wait for them."""
+    from torchface.registration import detect
+    from track.batch import preload_detector
+
+    detect._cascade.cache_clear()
+    preload_detector().join(timeout=60)
+    assert detect._cascade.cache_info().currsize == 1
+    assert not detect._cascade().empty()

@@ -101,10 +101,9 @@ def _cascade() -> Any:
 
 
 def warm_up() -> None:
-    """Import the detector's libraries and load its model now, not at the first detection (a
-    live run calls this before its sensor starts: loading takes 0.3-1 s)."""
+    """Import OpenCV and load the Haar cascade now, not at the first detection (0.3-1 s; the
+    tracking commands do it beside their set-up). Raises ``MissingExtraError`` without OpenCV."""
     _cascade()
-    from scipy import ndimage  # noqa: F401 -- depth_blob's, imported on first use otherwise
 
 
 def haar_faces(color: np.ndarray, options: DetectOptions | None = None) -> list[tuple[int, int, int, int]]:
