@@ -485,11 +485,11 @@ def test_outputs_are_written_off_the_tracking_thread(
     """The result files and the caller's sinks run in the output thread: a sink held up until
     the tracker has tracked every frame (it would deadlock on the tracking thread) still gets
     every result in order, after the writer wrote it, and the files are whole at the end."""
-    import track.tracker
+    import torchface.tracking.tracker as tracking
     from track.outputs import ResultWriter
 
     processed: list[int] = []
-    real_open = track.tracker.open_tracker
+    real_open = tracking.open_tracker
 
     def counting(*args: object, **kw: object) -> object:
         tracker = real_open(*args, **kw)  # type: ignore[arg-type]
@@ -503,7 +503,7 @@ def test_outputs_are_written_off_the_tracking_thread(
         tracker.process = spy  # type: ignore[method-assign]
         return tracker
 
-    monkeypatch.setattr(track.tracker, "open_tracker", counting)
+    monkeypatch.setattr(tracking, "open_tracker", counting)
     write_threads: list[str] = []
     real_write = ResultWriter.write
 
