@@ -29,6 +29,7 @@ renamed onto ``--out`` at the end; the summary PNG (matplotlib) likewise.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 import time
@@ -76,7 +77,11 @@ class QAConfig:
     residual_range_mm: float = 10.0
     window_s: float = 2.0
     crf: int = 20
-    preset: str = "superfast"  # measured: half the wall time of veryfast per frame, 1.5x the bytes
+    # measured on 60 QA frames (synthetic take and sample-tum-ict, 960x624, crf 20): ultrafast
+    # 4-5 ms of CPU per frame, 0.9 MB, PSNR 34.0-34.7 dB; superfast 11-13 ms, 1.9 MB, 33.6-34.3 dB;
+    # veryfast 8-10 ms, 0.3 MB, 33.0-33.6 dB. Sensor noise defeats the cheap presets' prediction,
+    # so superfast buys nothing over ultrafast; pass veryfast for the smallest files.
+    preset: str = "ultrafast"
     max_frames: int | None = None
 
     def __post_init__(self) -> None:
@@ -275,41 +280,49 @@ class FrameComposer:
         verts = model_vertices(self.rig, self.weights[i], self.result.cam_from_head[i])
         return verts, self.renderer.render_view(verts, self._tri)
 
-    def compose(self, i: int, frame: Any, why: str = "") -> tuple[np.ndarray, dict[str, float]]:
+    def compose(
+        self, i: int, frame: Any, why: str = "", out: np.ndarray | None = None
+    ) -> tuple[np.ndarray, dict[str, float]]:
         """The QA frame (h, w, 3) uint8 of result frame ``i`` over source ``frame`` (None: a
-        placeholder saying ``why``), and the ms spent per stage (render, composite, panels)."""
+        placeholder saying ``why``), drawn into ``out`` (``layout.size``; a new array if None),
+        and the ms spent per stage (render, composite, panels)."""
         ov, cfg, result, L = self._ov, self.cfg, self.result, self.layout
         t1 = time.perf_counter()
         w, h = L.size
-        canvas = np.zeros((h, w, 3), np.uint8)
+        if out is None:
+            out = np.zeros((h, w, 3), np.uint8)
+        elif out.shape != (h, w, 3) or out.dtype != np.uint8:
+            raise QAError(f"compose: out must be ({h}, {w}, 3) uint8, got {out.shape} {out.dtype}")
+        canvas = out
         entry = result.per_frame[i]
         H, Wd, pw = L.height, L.width, cfg.panel_width
         posed = bool(result.has_pose[i]) and frame is not None
+        # every region below is overwritten whole each frame, so a reused canvas needs no clearing
+        image = canvas[:H, :Wd]  # drawn in place: no copy of the source image per frame
         t2 = t3 = t1
         if frame is None:
-            image = np.full((H, Wd, 3), 70, np.uint8)
+            image[:] = 70
             ov.lost_mark(image, why, label="NO IMAGE")
             res_panel = self._residual.draw(None, None, "no image")
         elif posed:
             verts, view = self.model_view(i)
             t2 = time.perf_counter()
-            image = ov.composite(frame.color, view, cfg.alpha)
+            ov.composite(frame.color, view, cfg.alpha, out=image)
             if cfg.wireframe:
                 ov.draw_wireframe(image, verts, self._tri_np, self._Kmat, view.depth)
             if cfg.outline:
                 ov.draw_outline(image, view.mask)
             ov.draw_legend(image, self._legend)
-            r = ov.depth_residual(frame.depth, view.depth)
-            stats = ov.residual_stats(r, view.mask)
+            r = ov.depth_residual(frame.depth, view.depth, view.box)
+            stats = ov.residual_stats(view.crop(r), view.crop(view.mask))
             self.residual_median_mm[i], self.residual_rms_mm[i] = stats.median_abs_mm, stats.rms_mm
             res_panel = self._residual.draw(r, view.mask)
             t3 = time.perf_counter()
         else:
-            image = frame.color.copy()
+            image[:] = frame.color
             ov.lost_mark(image, str(entry.get("reason") or result.status[i]))
             res_panel = self._residual.draw(None, None, "no pose")
             t2 = t3 = time.perf_counter()
-        canvas[:H, :Wd] = image
         canvas[: L.residual_height, Wd : Wd + pw] = res_panel
         values = self.weights[i, self.bars] if posed else None
         canvas[L.residual_height : L.top_height, Wd : Wd + pw] = self._bars.draw(values)
@@ -321,6 +334,77 @@ class FrameComposer:
         canvas[y : y + L.curves_height] = self._curves.draw(result.times, self._curve_values, now)
         t4 = time.perf_counter()
         return canvas, {"render": (t2 - t1) * 1e3, "composite": (t3 - t2) * 1e3, "panels": (t4 - t3) * 1e3}
+
+
+class _Encoder:
+    """Encodes and muxes video frames on a thread of its own, fed through a bounded queue.
+
+    libx264 and the muxer release the GIL, so encoding overlaps with rendering the next frames;
+    the queue bounds the frames held in memory. An error in the thread is raised in the caller's
+    thread by the next ``put`` or by ``finish``. ``stop`` ends the thread (without flushing) and
+    is safe to call after ``finish``; call it before closing the container.
+    """
+
+    DEPTH = 4  # frames queued: enough to ride out a slow frame, few enough to hold little memory
+
+    def __init__(self, container: Any, stream: Any) -> None:
+        import queue
+        import threading
+
+        self._container, self._stream = container, stream
+        self._queue: queue.Queue[Any] = queue.Queue(self.DEPTH)
+        self._full = queue.Full
+        self._error: BaseException | None = None
+        self._abort = False
+        self.encode_ms: list[float] = []  # per frame, in the thread
+        self._thread = threading.Thread(target=self._loop, name="qa-encode", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        try:
+            while True:
+                vf = self._queue.get()
+                if vf is None or self._abort:
+                    break
+                t0 = time.perf_counter()
+                for packet in self._stream.encode(vf):
+                    self._container.mux(packet)
+                self.encode_ms.append((time.perf_counter() - t0) * 1e3)
+            if not self._abort:
+                for packet in self._stream.encode():  # flush the encoder's delayed frames
+                    self._container.mux(packet)
+        except BaseException as e:  # handed to the caller's thread
+            self._error = e
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            raise QAError(f"encoding the QA video failed: {self._error}") from self._error
+
+    def put(self, vf: Any) -> None:
+        """Queue one frame (blocks while the queue is full); raises the thread's error if any."""
+        while True:
+            self._raise()
+            if not self._thread.is_alive():
+                raise QAError("encoding the QA video failed: the encoder thread ended early")
+            try:
+                self._queue.put(vf, timeout=0.1)
+                return
+            except self._full:
+                continue
+
+    def finish(self) -> None:
+        """Encode what is queued, flush the encoder and wait for the thread; raises its error."""
+        self.put(None)
+        self._thread.join()
+        self._raise()
+
+    def stop(self) -> None:
+        if self._thread.is_alive():
+            self._abort = True
+            # wakes a thread waiting on an empty queue; a busy one sees the flag at its next frame
+            with contextlib.suppress(self._full):
+                self._queue.put_nowait(None)
+            self._thread.join()
 
 
 def _read(source: Any, position: int, where: str, intrinsics: Any) -> tuple[Any, str]:
@@ -390,6 +474,7 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
         with FrameComposer(cfg, result, rig, K) as composer, atomic_path(cfg.out) as tmp:
             size = composer.layout.size
             container, stream = _open_video(tmp, size, result.fps, cfg)
+            encoder = _Encoder(container, stream)
             try:
                 rate = float(stream.codec_context.rate)
                 loop_t0, loop_c0 = time.perf_counter(), time.process_time()
@@ -398,6 +483,8 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
                 pending = [
                     pool.submit(_read, source, int(positions[j]), cfg.source, K) for j in range(min(ahead, T))
                 ]
+                # one canvas for the whole video: VideoFrame.from_ndarray copies it out
+                canvas = np.zeros((size[1], size[0], 3), np.uint8)
                 for i in range(T):
                     t0 = time.perf_counter()
                     frame, why = pending.pop(0).result()
@@ -407,24 +494,22 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
                     if frame is None:
                         placeholders.append((i, why))
                         log.warning("QA frame %d (source index %d): %s", i, int(result.indices[i]), why)
-                    canvas, ms = composer.compose(i, frame, why)
+                    _, ms = composer.compose(i, frame, why, out=canvas)
                     for k, v in ms.items():
                         stage[k].append(v)
-                    t4 = time.perf_counter()
                     vf = av.VideoFrame.from_ndarray(canvas, format="rgb24")
                     # presentation time from the take's clock; never two frames on one tick
                     pts = max(last_pts + 1, int(round((result.times[i] - result.times[0]) * rate)))
                     vf.pts, last_pts = pts, pts
                     vf.time_base = stream.codec_context.time_base
-                    for packet in stream.encode(vf):
-                        container.mux(packet)
-                    stage["encode"].append((time.perf_counter() - t4) * 1e3)
+                    encoder.put(vf)
                     if progress is not None:
                         progress(i + 1, T)
-                for packet in stream.encode():
-                    container.mux(packet)
+                encoder.finish()
                 loop_s, loop_cpu_s = time.perf_counter() - loop_t0, time.process_time() - loop_c0
+                stage["encode"] = encoder.encode_ms
             finally:
+                encoder.stop()  # before the container closes: the thread must not touch it after
                 container.close()
         med, rms = composer.residual_median_mm[:T], composer.residual_rms_mm[:T]
     finally:

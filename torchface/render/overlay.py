@@ -26,7 +26,7 @@ from torch import Tensor
 from torchface.errors import MissingExtraError, ShapeError, TorchfaceError
 from torchface.geometry.camera import Intrinsics
 from torchface.geometry.mesh import vertex_normals
-from torchface.render.offscreen import Renderer
+from torchface.render.offscreen import SurfaceRenderer
 
 TINT_RGB = (110, 200, 255)  # a light blue no skin has: the overlay reads against the face
 OUTLINE_RGB = (255, 220, 60)  # yellow: stands out on skin, on the blue tint and on a dark room
@@ -55,17 +55,6 @@ def import_cv2() -> ModuleType:
 # -- the model, rendered once per frame ---------------------------------------------------------
 
 
-def encode_normals(normals: np.ndarray) -> np.ndarray:
-    """normals: (..., 3) unit vectors -> (..., 3) uint8 colours ``(n + 1) / 2 * 255``."""
-    return np.clip(np.rint((np.asarray(normals) + 1.0) * 127.5), 0, 255).astype(np.uint8)
-
-
-def decode_normals(colors: np.ndarray) -> np.ndarray:
-    """colors: (..., 3) uint8 from ``encode_normals`` -> (..., 3) float32 unit vectors."""
-    n = colors.astype(np.float32) * (2.0 / 255.0) - 1.0
-    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
-
-
 def silhouette(depth: np.ndarray) -> np.ndarray:
     """depth: (H, W) metres of a render, 0 = background -> (H, W) bool, where the model is."""
     return np.asarray(depth) > 0
@@ -73,19 +62,23 @@ def silhouette(depth: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ModelView:
-    """One render of the model: normals (H, W, 3) uint8 encoded camera-frame normals; depth
-    (H, W) float32 metres, 0 = no model; mask (H, W) bool = ``silhouette(depth)``."""
+    """One render of the model: normals (H, W, 3) float32 unit camera-frame normals (0 where no
+    model); depth (H, W) float32 metres, 0 = no model; mask (H, W) bool = ``silhouette(depth)``;
+    box (x0, y0, x1, y1), exclusive ends: outside it there is no model (work can stay inside)."""
 
     normals: np.ndarray
     depth: np.ndarray
     mask: np.ndarray
+    box: tuple[int, int, int, int]
+
+    def crop(self, a: np.ndarray) -> np.ndarray:
+        """The box's part of an (H, W, ...) array, a view."""
+        x0, y0, x1, y1 = self.box
+        return a[y0:y1, x0:x1]
 
 
-class ModelRenderer(Renderer):
-    """The offscreen ``Renderer`` with one extra pass: flat colours = normals, plus depth.
-
-    Uses the parent's scene, camera and OpenCV conventions (``render_mesh(flat=True)``).
-    """
+class ModelRenderer(SurfaceRenderer):
+    """The model's normals and depth in one offscreen pass (``SurfaceRenderer``), as a ``ModelView``."""
 
     def render_view(self, vertices_cam: Tensor | np.ndarray, triangles: Tensor | np.ndarray) -> ModelView:
         """vertices_cam: (V, 3) OpenCV camera frame, metres; triangles: (F, 3) counter-clockwise
@@ -94,39 +87,57 @@ class ModelRenderer(Renderer):
         f = torch.as_tensor(triangles, dtype=torch.long)
         if v.ndim != 2 or v.shape[-1] != 3:
             raise ShapeError(f"vertices_cam: expected (V, 3), got {tuple(v.shape)}")
-        colors = encode_normals(vertex_normals(v, f).numpy())
-        out = self.render_mesh(v, f, vertex_colors=colors, color=(1.0, 1.0, 1.0), flat=True)
-        assert out.color is not None  # a colour pass
-        color, depth = out.color, out.depth
-        return ModelView(color, depth, silhouette(depth))
+        out = self.render(v.numpy(), vertex_normals(v, f).numpy(), f.numpy())
+        H, W = self.intrinsics.height, self.intrinsics.width
+        x0, y0, x1, y1 = out.box
+        normals = np.zeros((H, W, 3), np.float32)
+        depth = np.zeros((H, W), np.float32)
+        normals[y0:y1, x0:x1] = out.normals
+        depth[y0:y1, x0:x1] = out.depth
+        return ModelView(normals, depth, silhouette(depth), out.box)
+
+
+def _shading(normals: np.ndarray) -> np.ndarray:
+    """(N, 3) unit normals -> (N,) Lambert shading of ``_LIGHTS`` plus ``_AMBIENT``, at most 1."""
+    s = np.full(len(normals), _AMBIENT, np.float32)
+    for direction, strength in _LIGHTS:
+        d = (direction / np.linalg.norm(direction)).astype(np.float32)
+        s += strength * np.maximum(normals @ d, 0.0)
+    return np.minimum(s, 1.0)
 
 
 def shade(
     view: ModelView, tint: tuple[int, int, int] = TINT_RGB
 ) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
     """Lambert shading of the model's pixels: ((N,) rows, (N,) cols) of the mask, (N, 3) float32 RGB."""
-    rows, cols = np.nonzero(view.mask)
-    n = decode_normals(view.normals[rows, cols])
-    s = np.full(len(rows), _AMBIENT, np.float32)
-    for direction, strength in _LIGHTS:
-        d = (direction / np.linalg.norm(direction)).astype(np.float32)
-        s += strength * np.maximum(n @ d, 0.0)
-    rgb = np.minimum(s, 1.0)[:, None] * np.asarray(tint, np.float32)[None]
+    rows, cols = np.nonzero(view.crop(view.mask))
+    rows, cols = rows + view.box[1], cols + view.box[0]
+    rgb = _shading(view.normals[rows, cols])[:, None] * np.asarray(tint, np.float32)[None]
     return (rows, cols), rgb
 
 
 def composite(
-    image: np.ndarray, view: ModelView, alpha: float = 0.55, tint: tuple[int, int, int] = TINT_RGB
+    image: np.ndarray,
+    view: ModelView,
+    alpha: float = 0.55,
+    tint: tuple[int, int, int] = TINT_RGB,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The shaded model over ``image`` (H, W, 3) uint8 with opacity ``alpha``; a new image."""
+    """The shaded model over ``image`` (H, W, 3) uint8 with opacity ``alpha``, into ``out`` (a
+    new image if None; ``image`` itself to draw in place)."""
     if image.shape[:2] != view.mask.shape:
         raise ShapeError(f"image: expected {view.mask.shape} pixels like the render, got {image.shape[:2]}")
     if not 0.0 <= alpha <= 1.0:
         raise OverlayError(f"alpha: expected in [0, 1], got {alpha}")
-    out = image.copy()
-    (rows, cols), rgb = shade(view, tint)
-    base = out[rows, cols].astype(np.float32)
-    out[rows, cols] = np.clip((1.0 - alpha) * base + alpha * rgb + 0.5, 0, 255).astype(np.uint8)
+    if out is None:
+        out = image.copy()
+    elif out is not image:
+        out[:] = image
+    m = view.crop(view.mask)
+    region = view.crop(out)
+    rgb = _shading(view.crop(view.normals)[m])[:, None] * np.asarray(tint, np.float32)[None]
+    base = region[m].astype(np.float32)
+    region[m] = np.clip((1.0 - alpha) * base + alpha * rgb + 0.5, 0, 255).astype(np.uint8)
     return out
 
 
@@ -176,9 +187,14 @@ def draw_wireframe(
     keep = visible[f].all(1) & (area < 0)
     if keep.any():
         polys = np.rint(uv[f[keep]] * 4).astype(np.int32)  # 2 fractional bits
-        lines = np.zeros((H, W), np.uint8)
-        cv2.polylines(lines, list(polys), True, 255, 1, cv2.LINE_8, shift=2)
+        # drawn in the window the edges span (a whole-pixel shift draws the same pixels)
+        lo = polys.reshape(-1, 2).min(0) >> 2
+        hi = (polys.reshape(-1, 2).max(0) >> 2) + 2
+        lines = np.zeros((int(hi[1] - lo[1]), int(hi[0] - lo[0])), np.uint8)
+        # an (N, 3, 2) array is N polygons to OpenCV: no list of N arrays to build
+        cv2.polylines(lines, polys - (lo << 2), True, 255, 1, cv2.LINE_8, shift=2)
         rows, cols = np.nonzero(lines)
+        rows, cols = rows + lo[1], cols + lo[0]
         base = image[rows, cols].astype(np.float32)
         blend = (1.0 - alpha) * base + alpha * np.asarray(color, np.float32)
         image[rows, cols] = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
@@ -197,6 +213,7 @@ def diverging_lut(n: int = 256) -> np.ndarray:
 
 
 _LUT = diverging_lut()
+_LUT_GREYS = np.concatenate((_LUT, np.array([GREY_INVALID, GREY_OUTSIDE], np.uint8)))
 
 
 @dataclass(frozen=True)
@@ -209,14 +226,27 @@ class ResidualStats:
     coverage: float
 
 
-def depth_residual(data_depth: np.ndarray, model_depth: np.ndarray) -> np.ndarray:
-    """(H, W) float32 millimetres, data minus model where both are valid, NaN elsewhere."""
+def depth_residual(
+    data_depth: np.ndarray, model_depth: np.ndarray, box: tuple[int, int, int, int] | None = None
+) -> np.ndarray:
+    """(H, W) float32 millimetres, data minus model where both are valid, NaN elsewhere.
+
+    box: (x0, y0, x1, y1) outside which the model has no depth (``ModelView.box``): only its
+    pixels are computed.
+    """
     d = np.asarray(data_depth, np.float32)
     m = np.asarray(model_depth, np.float32)
     if d.shape != m.shape:
         raise ShapeError(f"data_depth: expected {m.shape} like the model depth, got {d.shape}")
-    ok = (m > 0) & np.isfinite(d) & (d > 0)
-    return np.where(ok, (d - m) * 1000.0, np.nan).astype(np.float32)
+    if box is None:
+        box = (0, 0, m.shape[1], m.shape[0])
+    out = np.full(m.shape, np.nan, np.float32)
+    x0, y0, x1, y1 = box
+    d, m = d[y0:y1, x0:x1], m[y0:y1, x0:x1]
+    with np.errstate(invalid="ignore"):  # NaN data compares false: not valid
+        ok = (m > 0) & (d > 0) & np.isfinite(d)
+    out[y0:y1, x0:x1] = np.where(ok, (d - m) * 1000.0, np.nan)
+    return out
 
 
 def residual_stats(residual_mm: np.ndarray, model_mask: np.ndarray) -> ResidualStats:
@@ -236,14 +266,12 @@ def residual_image(residual_mm: np.ndarray, model_mask: np.ndarray, range_mm: fl
     ``GREY_INVALID`` where the model has no data, ``GREY_OUTSIDE`` where there is no model."""
     if not range_mm > 0:
         raise OverlayError(f"range_mm: expected > 0, got {range_mm}")
-    H, W = residual_mm.shape
-    out = np.empty((H, W, 3), np.uint8)
-    out[:] = GREY_OUTSIDE
-    out[model_mask] = GREY_INVALID
     ok = np.isfinite(residual_mm)
-    idx = np.clip((residual_mm[ok] / range_mm + 1.0) * 0.5 * (len(_LUT) - 1) + 0.5, 0, len(_LUT) - 1)
-    out[ok] = _LUT[idx.astype(np.int64)]
-    return out
+    n = len(_LUT)
+    idx = np.clip((np.where(ok, residual_mm, 0.0) / range_mm + 1.0) * 0.5 * (n - 1) + 0.5, 0, n - 1)
+    # one gather from the map extended by the two greys: no masked writes per colour
+    grey = np.where(model_mask, n, n + 1)
+    return _LUT_GREYS[np.where(ok, idx.astype(np.int64), grey).astype(np.int64)]
 
 
 def crop_box(mask: np.ndarray, aspect: float, margin: float = 0.15) -> tuple[int, int, int, int]:
@@ -525,16 +553,16 @@ def _polyline(
     cv2 = import_cv2()
     if len(points) < 2:
         return
-    pieces = [points]
+    pieces = points[None]  # (pieces, samples, 2)
     if style.dashed:  # dashes measured along the line, so they keep their length at any frame rate
         s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))))
         starts = np.arange(0.0, s[-1], 2 * dash)
         ends = np.minimum(starts + dash, s[-1])
-        pieces = [
-            np.stack([np.interp(u, s, points[:, 0]), np.interp(u, s, points[:, 1])], 1)
-            for u in (np.linspace(a, b, 3) for a, b in zip(starts, ends))
-        ]
-    scaled = [np.rint(p * (1 << shift)).astype(np.int32) for p in pieces]
+        # three samples per dash (its ends and middle: a dash may turn a corner), all at once
+        u = starts[:, None] + (ends - starts)[:, None] * np.array([0.0, 0.5, 1.0])
+        u[:, 2] = ends
+        pieces = np.stack([np.interp(u, s, points[:, 0]), np.interp(u, s, points[:, 1])], -1)
+    scaled = np.rint(pieces * (1 << shift)).astype(np.int32)  # (pieces, samples, 2): one call
     cv2.polylines(image, scaled, False, style.colour, 2, cv2.LINE_AA, shift=shift)
 
 

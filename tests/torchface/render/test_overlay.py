@@ -106,7 +106,7 @@ def test_normals_pass_gives_the_surface_normal(renderer) -> None:
         tris = tris[:, ::-1].copy()  # wind them counter-clockwise about n
     view = renderer.render_view(corners.astype(np.float32), torch.tensor(tris))
     assert view.mask.sum() > 1000
-    decoded = ov.decode_normals(view.normals[view.mask])
+    decoded = view.normals[view.mask]
     assert np.abs(decoded - n).max() < 0.02
     K = small_intrinsics()
     rows, cols = np.nonzero(view.mask)
