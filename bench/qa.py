@@ -4,8 +4,11 @@ the tracking result.
 
 .venv/bin/python bench/qa.py [--frames 90] [--keep DIR]
 
-The machine is shared: the table gives wall time and this process's CPU time per frame, and the
-JSON the load average at the start and end.
+The machine is shared: the table gives wall time and this process's CPU time per frame (all its
+threads: reader, frame loop, encoder, llvmpipe), and the JSON the load average at the start and
+end. Stages run on three threads (read ahead, render/composite/panels, encode), so the per-stage
+medians (wall) need not sum to the frame's wall time; cpu_read/loop/encode_ms are each thread's
+CPU per frame (median), whose sum is what one core spends on a frame.
 """
 
 from __future__ import annotations
@@ -55,9 +58,11 @@ def main() -> None:
                     "wall_ms": r.loop_s / r.frames * 1e3,
                     "cpu_ms": r.loop_cpu_s / r.frames * 1e3,
                     **{f"{s}_ms": r.timings_ms[s] for s in STAGES},
+                    **{f"cpu_{k}_ms": v for k, v in r.thread_cpu_ms.items()},
                 }
             )
-    columns = ["variant", "frames", "size", "fps", "wall_ms", "cpu_ms", *(f"{s}_ms" for s in STAGES)]
+    columns = ["variant", "frames", "size", "fps", "wall_ms", "cpu_ms", *(f"{s}_ms" for s in STAGES),
+               *(f"cpu_{k}_ms" for k in ("read", "loop", "encode"))]  # fmt: skip
     report("qa", columns, rows, extra={"loadavg_start": load_start, "loadavg_end": os.getloadavg()})
 
 

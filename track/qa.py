@@ -22,8 +22,12 @@ than being dropped: the video keeps one frame per tracked frame, its presentatio
 the take's timestamps (a gap in the take holds the previous frame), and the status line's frame
 number is the result's. Frames of the source the result lacks are counted and logged.
 
-Written with PyAV (H.264, yuv420p, the take's frame rate, even dimensions) to a temporary file
-renamed onto ``--out`` at the end; the summary PNG (matplotlib) likewise.
+Per frame: the source frame is decoded ahead on a reader thread, the model is rendered once at
+the image's size (``torchface.render.overlay.ModelRenderer``: one OpenGL pass, buffers reused),
+everything is drawn into one canvas in place, and the frame is handed to an encoder thread through
+a bounded queue (an encoder error is raised here). Written with PyAV (H.264, yuv420p, the take's
+frame rate, even dimensions) to a temporary file renamed onto ``--out`` at the end; the summary
+PNG (matplotlib) likewise.
 """
 
 from __future__ import annotations
@@ -104,7 +108,8 @@ class QAResult:
     """video: the MP4; frames: video frames written (= result frames considered); size: (w, h);
     fps: its frame rate; placeholders: (result frame, why) for frames shown as placeholders;
     source_only: source frames the result lacks; residual_median_mm / residual_rms_mm: (T,)
-    per frame from the QA render (NaN without a pose); timings_ms: per stage, median."""
+    per frame from the QA render (NaN without a pose); timings_ms: per stage, median (wall; encode
+    is timed on the encoder thread, overlapped with the next frames)."""
 
     video: Path
     summary: Path | None
@@ -120,6 +125,10 @@ class QAResult:
     loop_s: float = 0.0  # wall time of the frame loop (render, composite, encode; no set-up)
     loop_cpu_s: float = 0.0  # CPU time of this process (all threads) over the frame loop
     incomplete: str = ""  # why the result is not whole (a killed or running run), or ""
+    # CPU ms per frame (median) of each thread: "read" (decoding ahead), "loop" (render,
+    # composite, panels), "encode" (libx264 on one thread, muxing): their sum is what one core
+    # spends per frame
+    thread_cpu_ms: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -218,6 +227,10 @@ def _open_video(path: Path, size: tuple[int, int], fps: float, cfg: QAConfig) ->
     stream.pix_fmt = "yuv420p"
     stream.codec_context.time_base = 1 / rate
     stream.options = {"crf": str(cfg.crf), "preset": cfg.preset}
+    # one libx264 thread: it runs beside the frame loop on a thread of its own already, and
+    # frame threads cost more CPU in all than they save (measured: 4.0-4.8 vs 4.3-5.0 ms per
+    # frame with ultrafast) on a machine whose cores are all taken
+    stream.codec_context.thread_count = 1
     return container, stream
 
 
@@ -357,6 +370,7 @@ class _Encoder:
         self._error: BaseException | None = None
         self._abort = False
         self.encode_ms: list[float] = []  # per frame, in the thread
+        self.encode_cpu_ms: list[float] = []
         self._thread = threading.Thread(target=self._loop, name="qa-encode", daemon=True)
         self._thread.start()
 
@@ -366,10 +380,11 @@ class _Encoder:
                 vf = self._queue.get()
                 if vf is None or self._abort:
                     break
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 for packet in self._stream.encode(vf):
                     self._container.mux(packet)
                 self.encode_ms.append((time.perf_counter() - t0) * 1e3)
+                self.encode_cpu_ms.append((time.thread_time() - c0) * 1e3)
             if not self._abort:
                 for packet in self._stream.encode():  # flush the encoder's delayed frames
                     self._container.mux(packet)
@@ -405,6 +420,13 @@ class _Encoder:
             with contextlib.suppress(self._full):
                 self._queue.put_nowait(None)
             self._thread.join()
+
+
+def _read_timed(source: Any, position: int, where: str, intrinsics: Any) -> tuple[Any, str, float]:
+    """``_read`` and the CPU ms it took on the reader thread."""
+    c0 = time.thread_time()
+    frame, why = _read(source, position, where, intrinsics)
+    return frame, why, (time.thread_time() - c0) * 1e3
 
 
 def _read(source: Any, position: int, where: str, intrinsics: Any) -> tuple[Any, str]:
@@ -454,6 +476,7 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
     T = result.frames if cfg.max_frames is None else min(result.frames, cfg.max_frames)
     placeholders: list[tuple[int, str]] = []
     stage: dict[str, list[float]] = {s: [] for s in STAGES}
+    cpu: dict[str, list[float]] = {"read": [], "loop": [], "encode": []}
     threads_before = torch.get_num_threads()
     # per-frame tensors are small: a second intra-op thread only contends (measured: vertex
     # normals 2 ms on one thread, 100 ms on two on this loaded 2-core machine)
@@ -480,20 +503,24 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
                 loop_t0, loop_c0 = time.perf_counter(), time.process_time()
                 last_pts = -1
                 ahead = 3
-                pending = [
-                    pool.submit(_read, source, int(positions[j]), cfg.source, K) for j in range(min(ahead, T))
-                ]
+
+                def read_ahead(j: int) -> Any:
+                    return pool.submit(_read_timed, source, int(positions[j]), cfg.source, K)
+
+                pending = [read_ahead(j) for j in range(min(ahead, T))]
                 # one canvas for the whole video: VideoFrame.from_ndarray copies it out
                 canvas = np.zeros((size[1], size[0], 3), np.uint8)
                 for i in range(T):
                     t0 = time.perf_counter()
-                    frame, why = pending.pop(0).result()
+                    frame, why, read_cpu = pending.pop(0).result()
+                    cpu["read"].append(read_cpu)
                     if i + ahead < T:
-                        pending.append(pool.submit(_read, source, int(positions[i + ahead]), cfg.source, K))
+                        pending.append(read_ahead(i + ahead))
                     stage["read"].append((time.perf_counter() - t0) * 1e3)
                     if frame is None:
                         placeholders.append((i, why))
                         log.warning("QA frame %d (source index %d): %s", i, int(result.indices[i]), why)
+                    c0 = time.thread_time()
                     _, ms = composer.compose(i, frame, why, out=canvas)
                     for k, v in ms.items():
                         stage[k].append(v)
@@ -502,12 +529,13 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
                     pts = max(last_pts + 1, int(round((result.times[i] - result.times[0]) * rate)))
                     vf.pts, last_pts = pts, pts
                     vf.time_base = stream.codec_context.time_base
+                    cpu["loop"].append((time.thread_time() - c0) * 1e3)
                     encoder.put(vf)
                     if progress is not None:
                         progress(i + 1, T)
                 encoder.finish()
                 loop_s, loop_cpu_s = time.perf_counter() - loop_t0, time.process_time() - loop_c0
-                stage["encode"] = encoder.encode_ms
+                stage["encode"], cpu["encode"] = encoder.encode_ms, encoder.encode_cpu_ms
             finally:
                 encoder.stop()  # before the container closes: the thread must not touch it after
                 container.close()
@@ -517,6 +545,7 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
         source.close()
         torch.set_num_threads(threads_before)
     timings = {k: float(np.median(v)) if v else 0.0 for k, v in stage.items()}
+    thread_cpu = {k: float(np.median(v)) if v else 0.0 for k, v in cpu.items()}
     log.info("QA video %s: %d frames, per stage (median ms) %s", cfg.out, T, timings)
     summary = None
     if cfg.summary is not None:
@@ -525,7 +554,7 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
         )
     return QAResult(
         Path(cfg.out), summary, T, size, result.fps, placeholders, source_only, med, rms, timings,
-        time.perf_counter() - t_start, loop_s, loop_cpu_s, result.incomplete_reason(),
+        time.perf_counter() - t_start, loop_s, loop_cpu_s, result.incomplete_reason(), thread_cpu,
     )  # fmt: skip
 
 

@@ -205,3 +205,58 @@ def test_cli_on_a_tracked_take(take: Path, tmp_path: Path, capsys: pytest.Captur
         assert sum(1 for _ in c.decode(video=0)) == 3
     assert main([*argv[:5], "--rig", "nonexistent.npz", "--out", str(tmp_path / "y.mp4")]) == 2
     assert "nonexistent.npz" in capsys.readouterr().err
+
+
+class _FailingStream:
+    """A libx264 stream whose encoder fails at its ``after``-th frame (a full disk, a codec error)."""
+
+    def __init__(self, stream, after: int) -> None:
+        self._stream, self._after, self.frames = stream, after, 0
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+    def encode(self, frame=None):
+        if frame is not None:
+            self.frames += 1
+            if self.frames == self._after:
+                raise OSError(28, "No space left on device")
+        return self._stream.encode(frame)
+
+
+def test_an_encoder_error_surfaces_and_leaves_no_file(take: Path, tmp_path: Path, monkeypatch) -> None:
+    """The encoder runs on its own thread: its error is raised by run (a QAError naming it), the
+    frame loop does not hang on the full queue, and neither the video nor a temp file is left."""
+    import track.qa as qa
+
+    opened = qa._open_video
+
+    def failing(path, size, fps, cfg):
+        container, stream = opened(path, size, fps, cfg)
+        return container, _FailingStream(stream, after=2)
+
+    monkeypatch.setattr(qa, "_open_video", failing)
+    monkeypatch.setattr(qa._Encoder, "DEPTH", 1)  # the loop blocks on the queue at once
+    out = tmp_path / "qa.mp4"
+    cfg = QAConfig(source=f"tum:{take / 'take'}", result=take / "gt", rig="default", out=out)
+    with pytest.raises(QAError, match="encoding the QA video failed.*No space left"):
+        run(cfg)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_error_in_the_frame_loop_stops_the_encoder(take: Path, tmp_path: Path, monkeypatch) -> None:
+    import threading
+
+    compose = FrameComposer.compose
+
+    def broken(self, i, frame, why="", out=None):
+        if i == 4:
+            raise RuntimeError("frame 4 broke")
+        return compose(self, i, frame, why, out)
+
+    monkeypatch.setattr(FrameComposer, "compose", broken)
+    cfg = QAConfig(source=f"tum:{take / 'take'}", result=take / "gt", rig="default", out=tmp_path / "qa.mp4")
+    with pytest.raises(RuntimeError, match="frame 4 broke"):
+        run(cfg)
+    assert list(tmp_path.iterdir()) == []
+    assert not [t for t in threading.enumerate() if t.name.startswith("qa-")]  # encoder and reader ended

@@ -5,6 +5,11 @@ module alone converts to OpenGL's camera (y up, looking down −z) and pixel-cen
 that ``project(v, K)`` of a rendered vertex lands on the pixel where it is drawn and unprojecting
 the depth map gives the surface back. Depth is z in metres, 0 where nothing was drawn.
 
+``Renderer`` draws lit, textured meshes through pyrender's scene. ``SurfaceRenderer`` is the QA
+overlay's pass: normals and depth of one mesh per frame, with its own shader and buffers on the
+same OSMesa platform (pyrender builds a new mesh on the GPU side every frame and renders 4x
+multisampled; neither is needed there).
+
 pyrender needs ``PYOPENGL_PLATFORM=osmesa`` set before OpenGL loads and ``np.infty`` (removed in
 numpy 2); ``import_pyrender`` does both. Install with ``pip install 'torchface[render]'`` and
 Debian's ``libosmesa6``.

@@ -4,11 +4,10 @@ Everything here works on numpy images ``(H, W, 3)`` uint8 RGB and is cheap enoug
 frame of a video (OpenCV draws, numpy composites). Geometry follows the project's conventions:
 OpenCV camera frame (x right, y down, z forward), metres, pixel centres at integer coordinates.
 
-The model is rendered once per frame by ``ModelRenderer``: one flat (unlit) pyrender pass whose
-colours are the camera-frame vertex normals, giving per-pixel normals and metric depth together;
-``shade`` lights those normals here, so the expensive lit OSMesa pass is never needed (measured
-by bench/qa.py: the lit colour + depth pass of the default rig at VGA costs ~95 ms on this
-machine, the flat pass ~12 ms).
+The model is rendered once per frame by ``ModelRenderer``: one OpenGL pass at the image's size
+(``offscreen.SurfaceRenderer``) giving per-pixel camera-frame normals and metric depth together;
+``shade`` lights those normals here, so no lit pass is needed. Work per frame stays inside the
+model's box (``ModelView.box``): a face covers a few percent of a VGA image.
 
 OpenCV is the ``detect`` extra; ``MissingExtraError`` names it when absent.
 """

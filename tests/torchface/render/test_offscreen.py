@@ -116,3 +116,98 @@ def test_ict_depth_lands_on_the_posed_face(renderer: Renderer, ict_face_rig: Rig
     mesh = trimesh.Trimesh(verts_cam, rig.triangles.numpy(), process=False)
     _, dist, _ = trimesh.proximity.closest_point(mesh, pts[valid].numpy()[::7])
     assert np.percentile(dist, 99) < 2e-5, f"99th percentile {np.percentile(dist, 99) * 1e3:.4f} mm"
+
+
+# -- the normals-and-depth pass of overlays --------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def surface():
+    from torchface.render.offscreen import SurfaceRenderer
+
+    with SurfaceRenderer(Intrinsics.kinect_v1()) as r:
+        yield r
+
+
+def _surface_render(r, rig: Rig, pose: Rigid):
+    from torchface.geometry.mesh import vertex_normals
+
+    v = pose.apply(rig.neutral).float()
+    return r.render(v.numpy(), vertex_normals(v, rig.triangles).numpy(), rig.triangles.numpy())
+
+
+def _full(out, hw: tuple[int, int]) -> np.ndarray:
+    x0, y0, x1, y1 = out.box
+    depth = np.zeros(hw, np.float32)
+    depth[y0:y1, x0:x1] = out.depth
+    return depth
+
+
+@pytest.mark.parametrize("pose", POSES)
+def test_surface_pass_agrees_with_pyrender(renderer: Renderer, surface, pose) -> None:
+    """Our own GL pass against pyrender's (an independent pipeline: its camera, its depth
+    linearisation): the same pixels drawn, the same depth."""
+    rig = blob_rig()
+    cam_from_head = posed(pose)
+    ref = renderer.render_rig(rig, None, cam_from_head, depth_only=True).depth
+    depth = _full(_surface_render(surface, rig, cam_from_head), ref.shape)
+    a, b = depth > 0, ref > 0
+    assert a.sum() > 2000
+    # pyrender resolves 4x multisampled depth with one sample: it may differ on silhouette pixels
+    assert (a & b).sum() / (a | b).sum() > 0.99
+    both = a & b
+    assert np.abs(depth[both] - ref[both]).max() < 1e-4  # pyrender's 24-bit depth: ~1e-6 m at 1 m
+
+
+def test_surface_pass_gives_outward_normals_and_the_box_holds_the_mesh(surface) -> None:
+    rig = blob_rig()
+    cam_from_head = posed(POSES[1])
+    out = _surface_render(surface, rig, cam_from_head)
+    drawn = out.depth > 0
+    n = out.normals[drawn]
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-5)
+    # every drawn normal faces the camera (back faces are culled): n . ray < 0
+    H, W = drawn.shape
+    x0, y0 = out.box[:2]
+    rows, cols = np.nonzero(drawn)
+    K = surface.intrinsics
+    rays = np.stack(((cols + x0 - K.cx) / K.fx, (rows + y0 - K.cy) / K.fy, np.ones(len(rows))), 1)
+    assert ((n * rays).sum(-1) < 0.05).mean() > 0.999
+    # the box is the projection's bounding box: the whole mesh is drawn inside it, none cut off
+    assert drawn[0].sum() == drawn[-1].sum() == drawn[:, 0].sum() == drawn[:, -1].sum() == 0
+
+
+def test_surface_pass_reuses_its_buffers_exactly(surface) -> None:
+    """Vertex and index buffers are updated in place: another mesh in between (other vertex and
+    triangle counts) leaves no trace, and a fresh renderer draws the same."""
+    from torchface.render.offscreen import SurfaceRenderer
+
+    a, b = blob_rig(), blob_rig()
+    small = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    b = Rig(torch.tensor(small.vertices, dtype=torch.float32), torch.zeros(0, len(small.vertices), 3),
+            torch.tensor(small.faces, dtype=torch.long), ())  # fmt: skip
+    first = _surface_render(surface, a, posed(POSES[0]))
+    other = _surface_render(surface, b, posed(POSES[2]))
+    again = _surface_render(surface, a, posed(POSES[0]))
+    assert first.box == again.box
+    assert np.array_equal(first.depth, again.depth) and np.array_equal(first.normals, again.normals)
+    with SurfaceRenderer(Intrinsics.kinect_v1()) as fresh:
+        alone = _surface_render(fresh, b, posed(POSES[2]))
+    assert alone.box == other.box and np.array_equal(alone.depth, other.depth)
+
+
+def test_surface_pass_off_screen_and_through_the_near_plane(surface) -> None:
+    rig = blob_rig()
+    aside = Rigid(torch.eye(3), torch.tensor([5.0, 0.0, 1.0]))  # far to the right: nothing drawn
+    out = _surface_render(surface, rig, aside)
+    assert out.depth.size == 0 or not (out.depth > 0).any()
+    # half of it behind the near plane: drawn over the whole window, only the part in front
+    near = Rigid(torch.eye(3), torch.tensor([0.0, 0.0, 0.1]))  # its front at 0.03-0.05 m
+    out = _surface_render(surface, rig, near)
+    assert out.box == (0, 0, 640, 480)
+    drawn = out.depth > 0
+    assert drawn.sum() > 1000 and (out.depth[drawn] >= surface.znear).all()
+    # cut at the image edge: the window is clipped to the image, the depth still right
+    edge = Rigid(torch.eye(3), torch.tensor([0.5, 0.0, 0.8]))  # centre ~330 px right of the axis
+    out = _surface_render(surface, rig, edge)
+    assert out.box[2] == 640 and (out.depth > 0).any()
