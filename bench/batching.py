@@ -60,15 +60,11 @@ from bench._common import report  # noqa: E402
 from torchface.errors import TorchfaceError  # noqa: E402
 from torchface.geometry.transforms import Rigid  # noqa: E402
 from torchface.models.rig import Rig  # noqa: E402
-from torchface.registration.expression import (  # noqa: E402
-    ExpressionModel,
-    ExpressionOptions,
-    ExpressionResult,
-    FrameImages,
-    capture_texture,
-    face_box,
-    fit_expression,
-)
+from torchface.registration.expression import ExpressionResult, fit_expression  # noqa: E402
+from torchface.registration.face_model import ExpressionModel, face_box  # noqa: E402
+from torchface.registration.images import FrameImages  # noqa: E402
+from torchface.registration.options import ExpressionOptions  # noqa: E402
+from torchface.registration.shading import capture_texture  # noqa: E402
 from torchface.sensors.frame import Frame  # noqa: E402
 
 START_S = (15.0, 40.0, 65.0, 90.0)  # where in the take recording k starts (k mod 4)
@@ -177,12 +173,7 @@ def stack(items: list[StepInputs]) -> StepInputs:
     ims = [s.images for s in items]
     hist = [s.history for s in items]
     return StepInputs(
-        images=FrameImages(
-            cat([i.depth for i in ims]),
-            cat([i.grey for i in ims]),
-            cat([i.grad for i in ims]),
-            cat([i.K for i in ims]),
-        ),  # fmt: skip
+        images=FrameImages.stack(ims),
         pose=Rigid(cat([s.pose.rotation for s in items]), cat([s.pose.translation for s in items])),
         x0=cat([s.x0 for s in items]),
         texture=(cat([s.texture[0] for s in items]), cat([s.texture[1] for s in items])),

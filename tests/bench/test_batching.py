@@ -54,7 +54,7 @@ def test_stacked_inputs_solve_like_the_singles(recordings) -> None:
     items = [step_inputs(model, r, 2, opt, None, im) for r, im in zip(recs, images)]
     batch = stack(items)
     assert batch.images.depth.shape[0] == 2 and batch.texture[0].shape[0] == 2
-    assert torch.equal(batch.images.grey[1], items[1].images.grey[0])
+    assert torch.equal(batch.images.full()[1], items[1].images.full()[0])
     # an independent reference: fit_expression's own per-sample results on each input
     ref = [fit_expression(model, s.images, s.pose, s.x0, opt, texture=s.texture, joint=True) for s in items]
     got = fit_expression(model, batch.images, batch.pose, batch.x0, opt, texture=batch.texture, joint=True)

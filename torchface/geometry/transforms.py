@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import kornia.geometry.conversions as kconv
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -90,6 +91,23 @@ def axis_angle_to_matrix(axis_angle: Tensor) -> Tensor:
     Kx = torch.stack((zero, -z, y, z, zero, -x, -y, x, zero), dim=-1).reshape(*x.shape, 3, 3)
     eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device)
     return eye + a * Kx + b * (Kx @ Kx)
+
+
+def rodrigues(axis_angle: np.ndarray) -> np.ndarray:
+    """``axis_angle_to_matrix`` in numpy float64, (..., 3) -> (..., 3, 3): for the few rotations
+    of a solver's pose update per iteration, where torch's per-operation cost is far above the
+    arithmetic (no autograd: use ``axis_angle_to_matrix`` where gradients flow)."""
+    w = np.asarray(axis_angle, dtype=np.float64)
+    theta2 = (w * w).sum(-1)[..., None, None]
+    small = theta2 < 1e-8
+    theta = np.sqrt(np.maximum(theta2, 1e-30))
+    # sin(t)/t and (1-cos t)/t^2 by their Taylor series near 0, where the closed forms lose digits
+    a = np.where(small, 1 - theta2 / 6, np.sin(theta) / theta)
+    b = np.where(small, 0.5 - theta2 / 24, (1 - np.cos(theta)) / np.maximum(theta2, 1e-30))
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    zero = np.zeros_like(x)
+    K = np.stack((zero, -z, y, z, zero, -x, -y, x, zero), axis=-1).reshape(*x.shape, 3, 3)
+    return np.eye(3) + a * K + b * (K @ K)
 
 
 def matrix_to_axis_angle(R: Tensor) -> Tensor:

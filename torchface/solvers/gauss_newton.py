@@ -31,8 +31,10 @@ work runs per sample in numpy float64 ((P,) vectors, Python floats for the scala
 the Cholesky solve). At a tracker's sizes (P ~ 60, B = 1) torch's per-operation dispatch would
 cost far more than the arithmetic. Trial points are rounded to x0's dtype before they are
 evaluated, so every iterate is exactly a point the terms saw, and the results come back as
-tensors of x0's dtype and device. A lone ``QuadraticTerm`` (the tracker's per-round normal form)
-is evaluated in closed form in numpy: the same energy, in float64.
+tensors of x0's dtype and device. An energy that is exactly quadratic (``Term.as_quadratic``: a
+``QuadraticTerm``, or a sum of them such as the expression fit's terms of one round) is
+evaluated in closed form in numpy: the same energy, in float64, with no call into the terms
+per iteration.
 """
 
 from __future__ import annotations
@@ -329,8 +331,9 @@ def solve_box(
     B, P = x.shape
     with torch.no_grad(), np.errstate(all="ignore"):
         x = np.minimum(np.maximum(x, lo), hi)  # bounds and x0 share a dtype: no rounding needed
-        if type(term) is QuadraticTerm:  # not a subclass: it may evaluate differently
-            evaluate = _quadratic_evaluator(term, io, B, P)
+        quadratic = term.as_quadratic()
+        if quadratic is not None:
+            evaluate = _quadratic_evaluator(quadratic, io, B, P)
             _, H, g, cost = evaluate(x)
         else:
             evaluate = _torch_evaluator(term, io)

@@ -87,6 +87,12 @@ class Term(ABC):
     def cost(self, x: Tensor) -> Tensor:
         """E(x): (B,) for x (B, P)."""
 
+    def as_quadratic(self) -> QuadraticTerm | None:
+        """The term as one ``QuadraticTerm`` when its energy is exactly quadratic in x (its
+        Hessian constant, its normal equations exact everywhere), else None. The solver then
+        evaluates it in closed form, with no call back into the term per iteration."""
+        return None
+
 
 class ResidualTerm(Term):
     """``E(x) = 1/2 sum_n w_n r_n(x)^2``: subclasses give residuals and their Jacobian."""
@@ -241,7 +247,10 @@ class QuadraticTerm(Term):
         for name, v in (("g", g), ("center", center)):
             if v is not None and (v.ndim not in (1, 2) or v.shape[-1] != P):
                 raise ShapeError(f"{name}: expected shape (P={P},) or (B, P), got {tuple(v.shape)}")
-        if not torch.allclose(H, H.mT, rtol=1e-5, atol=1e-8 * float(H.abs().max().clamp_min(1e-30))):
+        # exact symmetry first: the normal equations of rows are symmetric by construction
+        if not torch.equal(H, H.mT) and not torch.allclose(
+            H, H.mT, rtol=1e-5, atol=1e-8 * float(H.abs().max().clamp_min(1e-30))
+        ):
             raise TorchfaceError("QuadraticTerm: H must be symmetric")
         self.H = H
         self.g = g
@@ -250,6 +259,24 @@ class QuadraticTerm(Term):
 
     def _d(self, x: Tensor) -> Tensor:
         return x if self.center is None else x - self.center
+
+    def as_quadratic(self) -> QuadraticTerm:
+        return self
+
+    def about(self, center: Tensor | None) -> QuadraticTerm:
+        """The same energy expanded about ``center`` (None: 0): with ``e = center - c_old``,
+        ``E = 1/2 d^T H d + (H e + g)^T d + 1/2 e^T H e + g^T e + c``."""
+        if center is self.center:
+            return self
+        P = self.H.shape[-1]
+        zero = self.H.new_zeros(P)
+        e = (zero if center is None else center) - (zero if self.center is None else self.center)
+        He = (self.H @ e.unsqueeze(-1)).squeeze(-1) if self.H.ndim == 3 else e @ self.H
+        g = He if self.g is None else He + self.g
+        c = 0.5 * (e * He).sum(-1) + self.c
+        if self.g is not None:
+            c = c + (self.g * e).sum(-1)
+        return QuadraticTerm(self.H, g, c, center=center)
 
     def cost(self, x: Tensor) -> Tensor:
         d = self._d(x)
@@ -295,6 +322,25 @@ class TermSum(Term):
 
     def cost(self, x: Tensor) -> Tensor:
         return sum((w * t.cost(x) for t, w in zip(self.terms, self.weights)), x.new_zeros(x.shape[0]))
+
+    def as_quadratic(self) -> QuadraticTerm | None:
+        """The weighted sum as one quadratic when every term is one (expanded about the first
+        term's centre)."""
+        quads = [t.as_quadratic() for t in self.terms]
+        if any(q is None for q in quads):
+            return None
+        first = quads[0]
+        assert first is not None
+        H, g, c = None, None, None
+        for q, w in zip(quads, self.weights):
+            assert q is not None
+            q = q.about(first.center)
+            Hq, gq, cq = w * q.H, None if q.g is None else w * q.g, w * q.c
+            H = Hq if H is None else H + Hq
+            g = gq if g is None else (g if gq is None else g + gq)
+            c = cq if c is None else c + cq
+        assert H is not None and c is not None
+        return QuadraticTerm(H, g, c, center=first.center)
 
 
 def check_normal_equations(ne: NormalEquations, x: Tensor, who: str = "term") -> None:

@@ -28,9 +28,9 @@ from typing import Any, Literal, get_args
 from torchface.config import load, ranged, ranged_items
 from torchface.errors import TorchfaceError
 from torchface.registration.detect import DetectOptions
-from torchface.registration.expression import ExpressionOptions
 from torchface.registration.filter import FilterOptions
 from torchface.registration.icp import IcpOptions, RegionWeights
+from torchface.registration.options import ExpressionOptions
 
 TextureReference = Literal["rig", "previous", "first"]
 """Where the texture term's target intensities come from (``ExpressionConfig``)."""

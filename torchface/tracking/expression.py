@@ -29,14 +29,10 @@ from torch import Tensor
 from torchface.geometry.transforms import Rigid
 from torchface.models.rig import Rig
 from torchface.priors.runtime import MappedWindowPrior, WindowPrior
-from torchface.registration.expression import (
-    ExpressionModel,
-    ExpressionResult,
-    FrameImages,
-    capture_texture,
-    face_box,
-    fit_expression,
-)
+from torchface.registration.expression import ExpressionResult, fit_expression
+from torchface.registration.face_model import ExpressionModel, face_box
+from torchface.registration.images import FrameImages
+from torchface.registration.shading import capture_texture
 from torchface.tracking.config import ExpressionConfig, TextureReference
 
 log = logging.getLogger(__name__)
@@ -103,7 +99,7 @@ class ExpressionStage:
         pose = Rigid(cam_from_head.rotation.float()[None], cam_from_head.translation.float()[None])
         # the box of the current expression (an open jaw reaches well below the neutral's chin)
         roi = face_box(self._model, pose, expression[None], K)
-        images = FrameImages.prepare(depth, torch.from_numpy(np.array(color, copy=True)), K, roi=roi)
+        images = FrameImages.prepare(depth, color, K, roi=roi)
         x0 = expression[None]
         prior, history = None, None
         if self._priors and opt.use_prior:
@@ -133,7 +129,7 @@ class ExpressionStage:
         if opt.use_texture and (
             self.reference == "previous" or (self.reference == "first" and self._texture is None)
         ):
-            self._texture = capture_texture(self._model, pose, res.weights, images, opt)
+            self._texture = capture_texture(self._model, pose, res.weights, images, opt, res.on_surface)
         self._history.append(x.detach().clone())
         del self._history[: max(0, len(self._history) - self._keep)]
         return ExpressionStep(x, refined, _stats(res))

@@ -10,19 +10,15 @@ import torch
 
 from torchface.geometry.camera import Intrinsics
 from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, look_at_head
-from torchface.registration.expression import (
-    ExpressionError,
-    ExpressionModel,
-    ExpressionOptions,
-    FrameImages,
-    _sample,
-    associate,
-    capture_texture,
-    fit_expression,
-    geometry_rows,
-    shaded_albedo,
-    texture_system,
-)
+from torchface.registration.expression import fit_expression
+from torchface.registration.face_model import ExpressionModel
+from torchface.registration.images import FrameImages
+from torchface.registration.options import ExpressionError, ExpressionOptions
+from torchface.registration.shading import capture_texture, shaded_albedo
+from torchface.registration.terms.geometry import associate, geometry_rows
+from torchface.registration.terms.texture import texture_rows
+from torchface.registration.view import View
+from torchface.registration.visibility import visibility
 from torchface.render.offscreen import Renderer, import_pyrender
 
 try:
@@ -105,7 +101,8 @@ def test_texture_rows_are_the_jacobian_of_the_linearised_photometric_residual(
     N = model.index.numel()
     T = torch.rand(1, N, dtype=torch.float64)
     ones = torch.ones(1, N, dtype=torch.bool)
-    A, b, _ = texture_system(model, pose64, x0, T, ones, ones, images, ExpressionOptions())
+    rows_ = texture_rows(model, pose64, x0, T, ones, ones, images, ExpressionOptions())
+    A, b = rows_.A, rows_.b
     Kd = images.K
 
     def project(x: torch.Tensor) -> torch.Tensor:
@@ -115,8 +112,8 @@ def test_texture_rows_are_the_jacobian_of_the_linearised_photometric_residual(
         return torch.stack((u, v), -1)[0]
 
     p0 = project(x0[0])
-    I0 = _sample(images.grey.unsqueeze(1), p0[None, :, 0], p0[None, :, 1])[0, 0]
-    g0 = _sample(images.grad, p0[None, :, 0], p0[None, :, 1])[0].T  # (N, 2)
+    s0 = images.sample(p0[None, :, 0], p0[None, :, 1])[0]
+    I0, g0 = s0[0], s0[1:].T  # (N,), (N, 2)
 
     def linearised(x: torch.Tensor) -> torch.Tensor:
         return (I0 + ((project(x) - p0) * g0).sum(-1) - T[0])[rows]
@@ -140,8 +137,41 @@ def test_sobel_gradient_is_the_image_derivative() -> None:
     du = 0.3 / 7.0 * torch.cos(u / 7.0) * torch.cos(v / 9.0)
     dv = -0.3 / 9.0 * torch.sin(u / 7.0) * torch.sin(v / 9.0)
     inner = (slice(2, -2), slice(2, -2))
-    assert torch.allclose(img.grad[0, 0][inner], du[inner], atol=2e-3)
-    assert torch.allclose(img.grad[0, 1][inner], dv[inner], atol=2e-3)
+    assert torch.allclose(img.planes[0, 1][inner], du[inner], atol=2e-3)
+    assert torch.allclose(img.planes[0, 2][inner], dv[inner], atol=2e-3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_grey_planes_equal_kornias_sobel(dtype) -> None:
+    """The planes' gradient is kornia's normalised Sobel with a replicated border, everywhere."""
+    import kornia.filters as kf
+
+    from torchface.registration.images import grey_planes
+
+    grey = torch.rand(2, 17, 23, generator=torch.Generator().manual_seed(4), dtype=torch.float64).to(dtype)
+    ref = kf.spatial_gradient(grey.unsqueeze(1), mode="sobel", normalized=True)[:, 0]
+    got = grey_planes(grey)
+    assert torch.equal(got[:, 0], grey)
+    torch.testing.assert_close(got[:, 1:], ref)
+
+
+def test_sampling_is_bilinear_at_pixel_centres() -> None:
+    """``sample_bilinear`` against a naive loop: pixel centres at integers, border beyond."""
+    from torchface.registration.images import sample_bilinear
+
+    img = torch.rand(1, 2, 6, 9, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    u = torch.tensor([[0.0, 3.25, 8.0, -2.0, 4.5, 10.0]], dtype=torch.float64)
+    v = torch.tensor([[0.0, 1.75, 5.0, 2.5, -1.0, 7.0]], dtype=torch.float64)
+    got = sample_bilinear(img, u, v)
+    for n in range(u.shape[1]):
+        uu, vv = min(max(float(u[0, n]), 0.0), 8.0), min(max(float(v[0, n]), 0.0), 5.0)
+        u0, v0 = min(int(uu), 7), min(int(vv), 4)
+        fu, fv = uu - u0, vv - v0
+        ref = (
+            img[0, :, v0, u0] * (1 - fu) * (1 - fv) + img[0, :, v0, u0 + 1] * fu * (1 - fv)
+            + img[0, :, v0 + 1, u0] * (1 - fu) * fv + img[0, :, v0 + 1, u0 + 1] * fu * fv
+        )  # fmt: skip
+        torch.testing.assert_close(got[0, :, n], ref)
 
 
 @pytest.mark.parametrize("target", ["none", "neutral frame", "rig texture"])
@@ -175,12 +205,7 @@ def test_batched_fit_equals_per_sample(rig, frames, texture, joint: bool) -> Non
     opt = ExpressionOptions(use_texture=texture is not None, max_vertices=1500)
     model = ExpressionModel.from_rig(rig, opt)
     img = images_of(posed)
-    imgs = FrameImages(
-        img.depth.expand(2, -1, -1),
-        img.grey.expand(2, -1, -1),
-        img.grad.expand(2, -1, -1, -1),
-        img.K.expand(2, 3, 3),
-    )
+    imgs = img.repeat(2)
     poses = Rigid(pose.rotation.expand(2, 3, 3), pose.translation.expand(2, 3))
     x0 = torch.stack((torch.zeros(rig.num_shapes), true_weights(rig) * 0.5))
     both = fit_expression(model, imgs, poses, x0, opt, texture=texture, joint=joint)
@@ -190,8 +215,6 @@ def test_batched_fit_equals_per_sample(rig, frames, texture, joint: bool) -> Non
 
 
 def test_options_are_checked() -> None:
-    from torchface.registration.expression import ExpressionError
-
     with pytest.raises(ExpressionError, match="sigma_geo_m: expected > 0"):
         ExpressionOptions(sigma_geo_m=0)
     with pytest.raises(ExpressionError, match="max_normal_angle_deg"):
@@ -199,7 +222,7 @@ def test_options_are_checked() -> None:
 
 
 def test_pose_columns_are_the_jacobian_of_the_pose_increment(rig, frames) -> None:
-    from torchface.registration.expression import _texture_parts, _visible, pose_columns
+    from torchface.registration.terms.base import pose_columns
 
     pose, neutral, posed = frames
     pose64 = Rigid(pose.rotation.double(), pose.translation.double())
@@ -222,17 +245,16 @@ def test_pose_columns_are_the_jacobian_of_the_pose_increment(rig, frames) -> Non
     torch.testing.assert_close(pose_columns(X, c, corr.normals)[0], J, rtol=1e-9, atol=1e-12)
     # texture: r = I(pi(X')) - T, linearised: the rows' directions are d I / d X
     T = capture_texture(model, pose64, x, images_of(neutral, torch.float64))
-    vis = _visible(model, pose64, x, images, opt)
-    _, _, _, jcam = _texture_parts(model, pose64, x, T[0], T[1], vis, images, opt)
+    vis = visibility(View.of(model, pose64, x, images.K), images, opt.max_distance_m).on_surface
+    jcam = texture_rows(model, pose64, x, T[0], T[1], vis, images, opt).directions
     fx, fy, cx, cy = (float(images.K[0, i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
-    grad = images.grad.unsqueeze(0)
 
     def intensity_step(xi: torch.Tensor) -> torch.Tensor:
         # the linearised photometric residual: grad I(p(X)) . (p(X') - p(X))
         Y = moved(xi)[0]
         p = torch.stack((fx * Y[:, 0] / Y[:, 2] + cx, fy * Y[:, 1] / Y[:, 2] + cy), -1)
         p0 = torch.stack((fx * X[0, :, 0] / X[0, :, 2] + cx, fy * X[0, :, 1] / X[0, :, 2] + cy), -1)
-        g = _sample(grad[0], p0[None, :, 0], p0[None, :, 1])[0].T
+        g = images.sample(p0[None, :, 0], p0[None, :, 1])[0, 1:].T
         return (g * (p - p0)).sum(-1)
 
     Jt = torch.func.jacfwd(intensity_step)(torch.zeros(6, dtype=torch.float64))
@@ -278,12 +300,7 @@ def test_start_scores_prefer_the_rendered_expression(rig, frames) -> None:
     truth = true_weights(rig)[None]
     x = torch.cat((truth, torch.zeros_like(truth)))
     img = images_of(posed)
-    imgs = FrameImages(
-        img.depth.expand(2, -1, -1),
-        img.grey.expand(2, -1, -1),
-        img.grad.expand(2, -1, -1, -1),
-        img.K.expand(2, 3, 3),
-    )
+    imgs = img.repeat(2)
     poses = Rigid(pose.rotation.expand(2, 3, 3), pose.translation.expand(2, 3))
     s = start_scores(model, poses, x, imgs, opt, group=2)
     assert float(s[0]) < float(s[1])
@@ -297,8 +314,9 @@ def test_prepare_with_a_roi_equals_the_full_gradient_inside(frames) -> None:
     part = FrameImages.prepare(torch.from_numpy(posed.depth), torch.from_numpy(posed.color), K.K(), roi=roi)
     u0, v0, u1, v1 = roi
     inner = (slice(None), slice(None), slice(v0 + 1, v1 - 1), slice(u0 + 1, u1 - 1))
-    torch.testing.assert_close(part.grad[inner], full.grad[inner])
-    assert float(part.grad[:, :, :v0].abs().max()) == 0.0
+    torch.testing.assert_close(part.full()[inner], full.planes[inner])
+    assert float(part.full()[:, :, :v0].abs().max()) == 0.0
+    assert part.planes.shape[-2:] == (v1 - v0, u1 - u0)
 
 
 def test_albedo_levels_are_the_texture_low_passed_at_each_sigma(rig) -> None:
@@ -318,7 +336,7 @@ def test_albedo_levels_are_the_texture_low_passed_at_each_sigma(rig) -> None:
 
 def test_texture_resolution_of_a_flat_square() -> None:
     from torchface.models.rig import Rig
-    from torchface.registration.expression import _albedo_fields
+    from torchface.registration.face_model import _albedo_fields
 
     side = 0.1  # m, the whole 64 x 32 texture on it
     neutral = torch.tensor([[0.0, 0, 0], [side, 0, 0], [side, side, 0], [0, side, 0]])
@@ -341,7 +359,7 @@ def test_texture_resolution_of_a_flat_square() -> None:
 def test_albedo_levels_interpolate_linearly_in_sigma() -> None:
     import numpy as np
 
-    from torchface.registration.expression import _interpolate_levels
+    from torchface.registration.shading import interpolate_levels as _interpolate_levels
 
     at = torch.tensor([0.0, 1.0, 2.0, 4.0])
     levels = torch.rand(4, 5, generator=torch.Generator().manual_seed(0))
@@ -392,19 +410,18 @@ def test_shaded_albedo_needs_a_textured_rig(rig, frames) -> None:
 def test_free_space_visibility(rig, frames, depth_m: float, strict: bool, free: bool) -> None:
     """Depth behind the face (the camera sees through the model there): hidden by the strict
     test, visible with ``free_space``; depth in front of it (an occluder): hidden by both."""
-    from torchface.registration.expression import _visible
-
     pose, _, posed = frames
     opt = ExpressionOptions(max_vertices=500)
     model = ExpressionModel.from_rig(rig, opt)
     img = images_of(posed)
     x = true_weights(rig)[None]
-    on_face = _visible(model, pose, x, img, opt)
+    view = View.of(model, pose, x, img.K)
+    on_face = visibility(view, img, opt.max_distance_m).on_surface
     assert int(on_face.sum()) > 100
-    wall = replace(img, depth=torch.full_like(img.depth, depth_m))
-    assert bool(_visible(model, pose, x, wall, opt)[on_face].any()) == strict
-    assert bool(_visible(model, pose, x, wall, opt, free_space=True)[on_face].all()) == free
-    assert bool(_visible(model, pose, x, wall, opt, free_space=True)[on_face].any()) == free
+    wall = visibility(view, replace(img, depth=torch.full_like(img.depth, depth_m)), opt.max_distance_m)
+    assert bool(wall.on_surface[on_face].any()) == strict
+    assert bool(wall.seen[on_face].all()) == free
+    assert bool(wall.seen[on_face].any()) == free
 
 
 def test_rig_target_is_fitted_at_the_start_and_gated_by_visibility_only(rig, frames) -> None:

@@ -1,0 +1,164 @@
+"""The part of a rig the expression fit uses: a subsample of its face vertices, their blendshape
+deltas laid out for the Jacobian rows, the texture-term weights and the rig's albedo.
+
+Built once per rig (``ExpressionModel.from_rig``); every term of the fit reads it, none writes it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import kornia.filters as kf
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from torchface.geometry.projective import bounding_box, project
+from torchface.geometry.transforms import Rigid
+from torchface.models.rig import Rig
+from torchface.registration.images import LUMA, sample_bilinear
+from torchface.registration.options import ExpressionOptions
+
+FACE_BOX_MARGIN_PX = 12
+"""Margin around the face's projected box where the texture term's images are prepared: the
+frame's motion since the box's pose (the previous frame's) plus the Sobel stencil."""
+
+
+@dataclass(frozen=True)
+class ExpressionModel:
+    """The part of a rig the data terms use: a subsample of face vertices and their weights.
+
+    index: (N,) vertex indices into the rig; neutral (N, 3); deltas (m, N, 3) (model frame)
+    deltas_cnk: (3, N, m) the same deltas laid out for building Jacobian rows
+    neutral_normals: (N, 3) unit normals of the neutral: to reject correspondences and hidden
+        vertices, and as the shading's normals (a lid or the jaw turns its normals by some tens
+        of degrees: a fraction of a per-frame shading the fit spreads over the whole face)
+    texture_gain: (N,) texture-term weight per vertex (higher around mouth and eyes)
+    texture_rows: (Nt,) positions in the subsample that carry texture rows, or None for all;
+        texture_deltas_cnk (3, Nt, m) their deltas
+    albedo: (L, N) grey albedo of the subsample from the rig's texture, low-passed at each of
+        ``albedo_sigma`` (L,) texels (std); None when the rig has no texture. ``texels_per_m``
+        (N,): the texture's resolution around each vertex (texels per metre of surface)
+    """
+
+    index: Tensor
+    neutral: Tensor
+    deltas: Tensor
+    deltas_cnk: Tensor
+    neutral_normals: Tensor
+    texture_gain: Tensor
+    texture_rows: Tensor | None = None
+    texture_deltas_cnk: Tensor | None = None
+    albedo: Tensor | None = None
+    albedo_sigma: Tensor | None = None
+    texels_per_m: Tensor | None = None
+
+    @classmethod
+    def from_rig(cls, rig: Rig, options: ExpressionOptions | None = None) -> ExpressionModel:
+        opt = options or ExpressionOptions()
+        mask = torch.ones(rig.num_vertices, dtype=torch.bool)
+        for hidden in ("tongue",):  # inside the mouth: seen by neither sensor stream
+            if hidden in rig.regions:
+                mask &= ~rig.regions[hidden]
+        idx = mask.nonzero().squeeze(-1)
+        stride = max(1, math.ceil(len(idx) / opt.max_vertices))
+        idx = idx[::stride]
+        gain = torch.ones(len(idx))
+        for region in opt.texture_regions:
+            if region in rig.regions:
+                gain = torch.where(rig.regions[region][idx], torch.tensor(opt.texture_region_gain), gain)
+        deltas = rig.deltas[:, idx].float()
+        rows = (gain > 1).nonzero().squeeze(-1) if opt.texture_regions_only else None
+        return cls(
+            index=idx,
+            neutral=rig.neutral[idx].float(),
+            deltas=deltas,
+            deltas_cnk=deltas.permute(2, 1, 0).contiguous(),
+            neutral_normals=rig.normals(rig.neutral)[idx].float(),
+            texture_gain=gain,
+            texture_rows=rows,
+            texture_deltas_cnk=None if rows is None else deltas.permute(2, 1, 0)[:, rows].contiguous(),
+            **_albedo_fields(rig, idx),
+        )
+
+    def to(self, dtype: torch.dtype) -> ExpressionModel:
+        """A copy with the floating-point arrays in ``dtype`` (e.g. float64 for checks)."""
+
+        def cast(t: Any) -> Any:
+            return t.to(dtype) if isinstance(t, Tensor) and t.is_floating_point() else t
+
+        return ExpressionModel(**{f.name: cast(getattr(self, f.name)) for f in fields(self)})  # type: ignore[arg-type]
+
+    def vertices(self, x: Tensor) -> Tensor:
+        """Model-frame vertices of the subsample for weights x (B, m): (B, N, 3)."""
+        # v[b, n, c] = neutral[n, c] + sum_k x[b, k] deltas[k, n, c]
+        return self.neutral + (x @ self.deltas.reshape(self.deltas.shape[0], -1)).reshape(
+            x.shape[0], *self.neutral.shape
+        )
+
+    def rows(self, directions: Tensor, texture: bool = False) -> Tensor:
+        """Jacobian rows ``A[b, n, k] = directions[b, n] . deltas[k, n]``: (B, N, 3) -> (B, N, m);
+        ``texture``: the directions are of the ``texture_rows`` vertices only (B, Nt, 3)."""
+        # three fused multiply-adds over (B, N, m): several times faster than the einsum here
+        D = self.deltas_cnk if not texture or self.texture_deltas_cnk is None else self.texture_deltas_cnk
+        # in place: one (B, N, m) array written, no temporaries
+        A = directions[..., 0:1] * D[0]
+        A.addcmul_(directions[..., 1:2], D[1])
+        return A.addcmul_(directions[..., 2:3], D[2])
+
+
+# texel stds of the albedo's low-pass levels: camera pixels from 0.3 mm (a close-up of a
+# detailed texture) to several mm on the face are covered by interpolating between them
+_ALBEDO_SIGMAS = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
+
+
+def _albedo_fields(rig: Rig, index: Tensor) -> dict[str, Any]:
+    """``albedo``, ``albedo_sigma``, ``texels_per_m`` of ``ExpressionModel`` for the rig's
+    vertices ``index``: {} when the rig has no texture."""
+    if rig.texture is None or rig.uvs is None:
+        return {}
+    tex = (rig.texture.float() @ torch.tensor(LUMA, device=rig.texture.device) / 255.0)[None, None]
+    Ht, Wt = tex.shape[-2:]
+    uv = rig.uvs[index].float()
+    # UV origin bottom-left: row 0 of the image is v = 1
+    u, v = (uv[:, 0] * (Wt - 1))[None], ((1 - uv[:, 1]) * (Ht - 1))[None]
+    # successive blurs (each adds the missing variance) on an image halved whenever the blur
+    # allows it: the coarse levels cost little; ``scale`` texels per pixel of ``img``
+    levels, img, scale, done = [], tex, 1.0, 0.0
+    for sigma in _ALBEDO_SIGMAS:
+        add = math.sqrt(max(sigma**2 - done**2, 0.0)) / scale
+        if add > 0:
+            k = 2 * math.ceil(3 * add) + 1
+            img = kf.gaussian_blur2d(img, (k, k), (add, add), border_type="replicate")
+        done = sigma
+        levels.append(sample_bilinear(img, (u + 0.5) / scale - 0.5, (v + 0.5) / scale - 0.5)[0, 0])
+        if sigma / scale >= 4 and min(img.shape[-2:]) >= 8:  # 2x2 means: + 0.5 px std, negligible
+            img, scale = F.avg_pool2d(img, 2), scale * 2
+    # resolution per vertex: sqrt(texture area / surface area) of the triangles around it (an
+    # eye's iris may be drawn at several times the texels per mm of the cheek)
+    t = rig.triangles
+    P = rig.neutral.double()[t]
+    Q = rig.uvs.double()[t] * torch.tensor([Wt, Ht], dtype=torch.float64)
+    area3 = 0.5 * torch.linalg.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]).norm(dim=-1)
+    e1, e2 = Q[:, 1] - Q[:, 0], Q[:, 2] - Q[:, 0]
+    area_uv = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).abs()
+    V = rig.num_vertices
+    sum3 = torch.zeros(V, dtype=torch.float64).index_add_(0, t.reshape(-1), area3.repeat_interleave(3))
+    sum_uv = torch.zeros(V, dtype=torch.float64).index_add_(0, t.reshape(-1), area_uv.repeat_interleave(3))
+    return {
+        "albedo": torch.stack(levels),
+        "albedo_sigma": torch.tensor(_ALBEDO_SIGMAS),
+        "texels_per_m": (sum_uv / sum3.clamp_min(1e-12)).sqrt()[index].float(),
+    }
+
+
+def face_box(
+    model: ExpressionModel, pose: Rigid, x: Tensor, K: Tensor, margin_px: int = FACE_BOX_MARGIN_PX
+) -> tuple[int, int, int, int]:
+    """(u0, v0, u1, v1): the projected bounding box of the subsample at ``pose`` (1,) and
+    weights x (1, m), with a margin (the ``roi`` of ``FrameImages.prepare``)."""
+    X = model.vertices(x) @ pose.rotation.mT + pose.translation.unsqueeze(1)
+    p = project(X, K)
+    return bounding_box(p.u, p.v, margin_px=margin_px)

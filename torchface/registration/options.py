@@ -1,0 +1,95 @@
+"""Settings of the expression fit (``torchface.registration.expression``) and its error type.
+
+The energy each setting weighs or gates is in the module docstrings of the terms
+(``torchface.registration.terms``); configs/track.yaml gives the defaults and their ranges.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from torchface.config import ranged
+from torchface.errors import TorchfaceError
+
+
+class ExpressionError(TorchfaceError):
+    """Bad expression-fitting settings or inputs."""
+
+
+@dataclass(frozen=True)
+class ExpressionOptions:
+    """Weights and limits of the expression fit (the terms' docstrings give the energy)."""
+
+    sigma_geo_m: float = ranged(1e-3, 0, 1, lo_open=True)
+    # chosen on a validation take, not the benchmark's (see configs/track.yaml)
+    sigma_im: float = ranged(0.05, 0, 10, lo_open=True)
+    prior_weight: float = ranged(1.0, 0, 1e6)
+    use_texture: bool = True
+    use_prior: bool = True
+    outer_iterations: int = ranged(2, 1, 100)  # re-association / re-linearisation rounds
+    inner_iterations: int = ranged(4, 1, 100)  # solver iterations per round
+    max_distance_m: float = ranged(0.01, 0, 1, lo_open=True)  # correspondence gate
+    max_normal_angle_deg: float = ranged(60.0, 0, 90, lo_open=True)  # model vs data normal
+    # depth discontinuity: neighbour differs by more than this x depth
+    edge_rel: float = ranged(0.02, 0, 10, lo_open=True)
+    # intensity residual beyond which texture weights fall off (Huber)
+    # the rig regions where texture matters most (depth sees little of lids and brows sliding
+    # along the surface); regions a rig lacks are skipped
+    texture_huber: float = ranged(0.02, 0, 10, lo_open=True)
+    texture_regions: tuple[str, ...] = ("mouth", "eye_left", "eye_right", "brow_left", "brow_right")
+    texture_region_gain: float = ranged(3.0, 0, 1000)  # texture weight in ``texture_regions`` vs elsewhere
+    texture_regions_only: bool = True  # texture rows only in ``texture_regions`` (faster)
+    # texture rows also where the depth sees through the vertex (an eyelid the model closes too
+    # far over an eye the data shows open): only a nearer surface hides a vertex
+    texture_free_space: bool = True
+    # the rig's texture is filtered to what one camera pixel sees: a Gaussian of this std in
+    # pixels (pixel footprint and lens blur; measured on our renders: 0.65)
+    texture_footprint_px: float = ranged(0.65, 0, 100)
+    max_vertices: int = ranged(4000, 1, 1_000_000)  # subsample the face for speed (every k-th vertex)
+    # a first frame (no previous solution near it): more rounds, the gate shrinking from wide
+    init_outer_iterations: int = ranged(8, 1, 200)
+    init_distance_m: float = ranged(0.04, 0, 1, lo_open=True)
+    # ... and several starts solved as one batch: x0, and x0 with each of the ``init_starts``
+    # shapes that move the face most set to ``init_start_weight``; the start whose solution
+    # explains the depth best (truncated point-to-plane) wins. Expressions far from the neutral
+    # (a wide-open jaw slides the chin along itself) have no local path from x0.
+    init_starts: int = ranged(3, 0, 100)
+    init_start_weight: float = ranged(0.6, 0, 1)
+    # joint refinement: the start pose (ICP, then the temporal filter) is a Gaussian prior on
+    # the refined pose, so the refinement moves it only as far as the data insist and the
+    # filter's smoothing survives; 0 = no pose prior
+    joint_pose_sigma_deg: float = ranged(0.3, 0, 180)
+    joint_pose_sigma_m: float = ranged(0.0005, 0, 1)
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_geo_m", "sigma_im", "max_distance_m", "edge_rel", "texture_huber"):
+            if not getattr(self, name) > 0:
+                raise ExpressionError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if self.prior_weight < 0:
+            raise ExpressionError(f"prior_weight: expected >= 0, got {self.prior_weight}")
+        if self.outer_iterations < 1 or self.inner_iterations < 1:
+            raise ExpressionError("outer_iterations and inner_iterations must be >= 1")
+        if not 0 < self.max_normal_angle_deg <= 90:
+            raise ExpressionError(
+                f"max_normal_angle_deg: expected in (0, 90], got {self.max_normal_angle_deg}"
+            )
+        for name in (
+            "texture_footprint_px",
+            "joint_pose_sigma_deg",
+            "joint_pose_sigma_m",
+            "init_start_weight",
+        ):
+            if not getattr(self, name) >= 0:
+                raise ExpressionError(f"{name}: expected >= 0, got {getattr(self, name)}")
+        for name in ("max_vertices", "init_outer_iterations"):
+            if not getattr(self, name) >= 1:
+                raise ExpressionError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if self.init_starts < 0:
+            raise ExpressionError(f"init_starts: expected >= 0, got {self.init_starts}")
+        if not self.init_distance_m > 0:
+            raise ExpressionError(f"init_distance_m: expected > 0, got {self.init_distance_m}")
+        if self.texture_regions_only and not self.texture_region_gain > 1:
+            raise ExpressionError(
+                f"texture_region_gain: expected > 1 with texture_regions_only (the rows are the "
+                f"vertices with a gain above 1), got {self.texture_region_gain}"
+            )

@@ -1,0 +1,1 @@
+"""The terms of the expression fit, one file each, behind one interface (``base.FitTerm``)."""

@@ -1,0 +1,88 @@
+"""The geometry term: point-to-plane distances from the posed model to the depth map.
+
+``E_geo(x) = sum_v w_v (n_v . (v(x) - q_v))^2 / (2 sigma_geo^2)`` over the subsample's vertices
+``v(x) = R (neutral_v + sum_k x_k delta_kv) + t``, each paired with the depth pixel it projects
+to (``q_v``, back-projected, with the data normal ``n_v``: ``torchface.geometry.projective``).
+For fixed pairs the residual is linear in x: ``r = A x - b`` with ``A[v, k] = (R^T n_v) .
+delta_kv`` and ``b_v = -n_v . (R neutral_v + t - q_v)``. A pair is rejected on a hole or a depth
+edge in the stencil, a distance over the round's gate, data and model normals more than
+``max_normal_angle_deg`` apart, or a model normal facing away from the camera.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torchface.geometry.projective import lookup
+from torchface.geometry.transforms import Rigid
+from torchface.registration.face_model import ExpressionModel
+from torchface.registration.images import FrameImages
+from torchface.registration.options import ExpressionOptions
+from torchface.registration.terms.base import FitState, Rows, RowTerm
+from torchface.registration.view import View
+
+
+@dataclass(frozen=True)
+class Correspondences:
+    """Projective correspondences of the model vertices in a depth map.
+
+    points: (B, N, 3) camera frame, the pixel centre back-projected at its depth
+    normals: (B, N, 3) unit data normals facing the camera
+    valid: (B, N) bool, false where rejected
+    """
+
+    points: Tensor
+    normals: Tensor
+    valid: Tensor
+
+
+def associate(
+    model: ExpressionModel,
+    pose: Rigid,
+    x: Tensor,
+    images: FrameImages,
+    options: ExpressionOptions,
+    view: View | None = None,
+) -> Correspondences:
+    """Each vertex takes the depth pixel it projects to (module docstring for the rejections).
+    ``view``: ``View.of(model, pose, x, images.K)`` if the caller has it already."""
+    view = view or View.of(model, pose, x, images.K)
+    X, n_cam = view.X, view.n_cam
+    d = lookup(images.depth, images.K, view.u, view.v, stencil_px=1, edge_rel=options.edge_rel)
+    q, nd = d.points, d.normals
+    ok = d.valid & ((nd * n_cam).sum(-1) > math.cos(math.radians(options.max_normal_angle_deg)))
+    ok &= (X * n_cam).sum(-1) < 0  # the model normal faces the camera
+    gap = X - q
+    ok &= (gap * gap).sum(-1) < options.max_distance_m**2
+    return Correspondences(q, nd, ok)
+
+
+def geometry_rows(
+    model: ExpressionModel, pose: Rigid, corr: Correspondences, options: ExpressionOptions
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Point-to-plane rows for fixed correspondences: A (B, N, m), b (B, N), weight (B, N).
+
+    ``r(x) = n . (R (neutral + D x) + t - q) = A x - b`` exactly (linear in x).
+    """
+    R, t = pose.rotation, pose.translation
+    nd, q, ok = corr.normals, corr.points, corr.valid
+    # r = sum_k x_k (R^T n) . delta_k + n . (R neutral + t - q)
+    A = model.rows(nd @ R)  # nd @ R = R^T n as row vectors
+    X0 = model.neutral @ R.mT + t.unsqueeze(1)
+    b = torch.where(ok, -((X0 - q) * nd).sum(-1), 0.0)
+    return A, b, ok.to(A.dtype) / options.sigma_geo_m**2
+
+
+class GeometryTerm(RowTerm):
+    """``E_geo`` (module docstring), re-associated every round at the round's gate."""
+
+    name = "geometry"
+
+    def rows(self, state: FitState) -> Rows:
+        corr = associate(state.model, state.pose, state.x, state.images, state.options, state.view)
+        A, b, w = geometry_rows(state.model, state.pose, corr, state.options)
+        return Rows(A, b, w, corr.normals, state.view.X)
