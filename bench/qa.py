@@ -19,6 +19,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+# as track.qa.run sets it, but before synthesize creates the process's first OSMesa context
+os.environ.setdefault("LP_NUM_THREADS", "0")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._common import report  # noqa: E402
 from torchface.models import open_rig  # noqa: E402

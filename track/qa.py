@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -462,6 +463,11 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
     from track.rig_record import RigMismatchError, check_result_rig
 
     t_start = time.perf_counter()
+    # llvmpipe's rasteriser threads cost more than they give here, where the reader and the
+    # encoder threads already take the other cores (measured on this 2-core machine: 6.1-6.7
+    # instead of 7.3-8.8 ms of CPU per model render, and less wall time). Mesa reads it once,
+    # when the process creates its first OSMesa context; the caller's own setting wins.
+    os.environ.setdefault("LP_NUM_THREADS", "0")
     result = load_result(cfg.result)
     if result.frames == 0:
         raise QAError(f"{cfg.result}: the result has no frames")
