@@ -15,7 +15,13 @@ rig the tracker uses at 640x480 with Kinect v1 noise and a wall at 1.6 m:
   the pose is back after the face returns (floor 5);
 - ``kd-ref``: projective ICP vs the k-d-tree reference on the same frames and start poses.
 
-    .venv/bin/python bench/rigid.py [--frames 150] [--rigs default,ict]
+``--speed`` measures only the rigid stage's time (bench/results/rigid_speed.json), on the
+``motion`` frames: the tracker's ``rigid`` lap per tracked frame (median, p95), and
+``icp_projective`` alone at the tracker's settings (``rigid.icp``) called from each frame's
+previous raw pose, ``--repeat`` times over the frames (median, p95, and the median of the
+thread's CPU time, which a loaded machine inflates less than the wall clock).
+
+    .venv/bin/python bench/rigid.py [--frames 150] [--rigs default,ict] [--speed [--repeat 10]]
 """
 
 from __future__ import annotations
@@ -212,14 +218,73 @@ def kd_agreement(
     return worst_r, worst_t
 
 
+def speed(rig: Rig, frames: list[Frame], repeat: int) -> dict[str, Any]:
+    """Row fields of ``--speed``: the tracker's rigid lap and ``icp_projective`` alone (ms)."""
+    tracker = Tracker(rig, load_config(None, []))
+    results = [tracker.process(f) for f in frames]
+    first = next(i for i, r in enumerate(results) if r.has_pose)
+    lap = np.array([r.timings_ms["rigid"] for r in results[first + 1 :] if r.status == "tracking"])
+    model, opt = tracker.rigid_stage.model, tracker.config.rigid.icp
+    calls = []
+    for i in range(first + 1, len(frames)):
+        start = results[i - 1].cam_from_head_raw
+        if start is None:
+            continue
+        d = np.asarray(frames[i].depth, dtype=np.float32)
+        depth = torch.nan_to_num(torch.from_numpy(d.copy()), nan=0.0)  # as the tracker passes it
+        init = Rigid(start.rotation.float()[None], start.translation.float()[None])
+        calls.append((depth, frames[i].intrinsics.K(torch.float32), init))
+    wall, cpu = [], []
+    for _ in range(repeat):
+        for depth, K, init in calls:
+            t0, c0 = time.perf_counter(), time.thread_time()
+            icp_projective(model.points, model.normals, model.vertex_weights, depth, K, init, opt)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+    w, c = np.array(wall) * 1e3, np.array(cpu) * 1e3
+    return {
+        "frames": len(frames),
+        "points": int(model.points.shape[0]),
+        "iterations": opt.max_iterations,
+        "rigid_med_ms": float(np.median(lap)),
+        "rigid_p95_ms": float(np.percentile(lap, 95)),
+        "icp_med_ms": float(np.median(w)),
+        "icp_p95_ms": float(np.percentile(w, 95)),
+        "icp_cpu_med_ms": float(np.median(c)),
+        "calls": len(w),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--rigs", default="default,ict")
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--speed", action="store_true", help="only the rigid stage's time (see above)")
+    ap.add_argument(
+        "--repeat", type=int, default=10, help="--speed: passes of icp_projective over the frames"
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     from torchface.synth.trajectory import head_trajectory
+
+    if args.speed:
+        speed_rows = []
+        for name in args.rigs.split(","):
+            rig = load_rig(name)
+            if rig is None:
+                continue
+            R, t = head_trajectory(
+                np.arange(args.frames) / 30.0,
+                seed=args.seed,
+                distance_m=0.75,
+                amplitude_deg=(25.0, 15.0, 5.0),
+                translation_m=0.03,
+            )
+            speed_rows.append({"rig": name, **speed(rig, render(rig, R, t, seed=args.seed), args.repeat)})
+        cols = ["rig", "frames", "points", "iterations", "rigid_med_ms", "rigid_p95_ms", "icp_med_ms"]
+        report("rigid_speed", [*cols, "icp_p95_ms", "icp_cpu_med_ms", "calls"], speed_rows)
+        return 0
 
     rows: list[dict[str, Any]] = []
     extra: dict[str, Any] = {

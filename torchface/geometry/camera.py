@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from torchface.errors import ShapeError, check_trailing
+from torchface.geometry.projective import project as _project
 
 
 @dataclass(frozen=True)
@@ -79,15 +80,21 @@ class Intrinsics:
 
 
 def project(points: Tensor, K: Tensor) -> Tensor:
-    """Pixel coordinates of camera-frame points.
+    """Pixel coordinates of camera-frame points (``torchface.geometry.projective.project``, with
+    any leading dims and the pixels stacked).
 
-    points: (..., N, 3) camera frame, metres, z > 0
+    points: (..., N, 3) camera frame, metres, z > 0 (z is clamped at ``MIN_DEPTH_M``)
     K: (3, 3) or (..., 3, 3) broadcastable to the batch
     returns: (..., N, 2) pixels (u, v)
     """
     check_trailing("points", points, (3,))
-    Kb = K.to(points).expand(*points.shape[:-2], 3, 3) if K.ndim == 2 else K.to(points)
-    return kcam.project_points(points, Kb.unsqueeze(-3))
+    if points.ndim < 2:
+        raise ShapeError(f"points: expected shape (..., N, 3), got {tuple(points.shape)}")
+    lead, N = points.shape[:-2], points.shape[-2]
+    K = K.to(points)
+    Kb = K if K.ndim == 2 else K.expand(*lead, 3, 3).reshape(-1, 3, 3)
+    p = _project(points.reshape(-1, N, 3), Kb)
+    return torch.stack((p.u, p.v), dim=-1).reshape(*lead, N, 2)
 
 
 def unproject(pixels: Tensor, depth: Tensor, K: Tensor) -> Tensor:

@@ -27,6 +27,7 @@ from torch import Tensor
 from torchface.config import ranged
 from torchface.errors import MissingExtraError, TorchfaceError
 from torchface.geometry.camera import Intrinsics
+from torchface.geometry.projective import project
 from torchface.geometry.transforms import Rigid, look_at_head
 
 DetectMethod = Literal["auto", "haar", "depth"]
@@ -236,10 +237,11 @@ def coarse_pose(
     front = p[np.argmin(p[:, 2])]
     t = np.array([(cu - K.cx) / K.fx, (cv - K.cy) / K.fy, 1.0]) * detection.depth_m - front
     facing = n[:, 2] < -0.3
+    K64 = K.K(torch.float64)
     for _ in range(rounds):
         x = p + t
-        u = K.fx * x[:, 0] / x[:, 2] + K.cx
-        v = K.fy * x[:, 1] / x[:, 2] + K.cy
+        proj = project(torch.from_numpy(x)[None], K64)
+        u, v = proj.u[0].numpy(), proj.v[0].numpy()
         inbox = facing & (u >= x0) & (u < x1) & (v >= y0) & (v < y1)
         if int(inbox.sum()) < 10:
             break
