@@ -30,6 +30,7 @@ correspondence from a scipy k-d tree over the depth map's points, one problem at
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 from typing import Literal
@@ -223,6 +224,8 @@ def icp_projective(
     cos_normal = math.cos(math.radians(opt.max_normal_angle_deg))
     cos_view = math.cos(math.radians(opt.max_view_angle_deg))
     rotate = opt.normals == "model"
+    ones = wts.new_ones(B, 1, N)
+    jac_rows = _jacobian_rows(dtype, dev)
 
     # The per-problem part (the pose, the 6 x 6 solve, the update and the status) is B-sized:
     # it runs in float64 numpy on the host, whose per-call overhead is a fraction of torch's
@@ -245,28 +248,35 @@ def icp_projective(
         look = lookup(depth, Kb, proj.u, proj.v, stencil_px=opt.stencil_px, edge_rel=opt.edge_m)
         q = look.points.transpose(1, 2)  # (B, 3, N): the pixel centre at its depth
         nd = look.normals.transpose(1, 2)  # unit data normals facing the camera
-        # faces the camera: angle between n and the ray back to the camera (-x / |x|)
-        facing = (Nm * X).sum(1) < -cos_view * (X * X).sum(1).sqrt()
-        cand = look.inside & (X[:, 2] > MIN_DEPTH_M) & weighted & facing
         d = X - q
-        gate = opt.gate(it)
-        ok = cand & look.valid & ((nd * Nm).sum(1) > cos_normal) & ((d * d).sum(1) < gate * gate)
-        # Jacobian rows [a x e, e] (see point_to_plane_jacobian): e the residual's normal, a the
-        # point the rotation acts on
+        # e the residual's normal, a the point the rotation acts on: Jacobian rows [a x e, e]
+        # (see point_to_plane_jacobian)
         e, a = (Nm, q) if rotate else (nd, X)
+        # five dot products in one product and one sum: (B, 5, N) =
+        # (n . x, x . x, n_data . n, d . d, e . d) with n the posed model normal, d = x - q
+        dots = (torch.stack((Nm, X, nd, d, e), dim=1) * torch.stack((X, X, Nm, d, d), dim=1)).sum(2)
+        # faces the camera: angle between n and the ray back to the camera (-x / |x|)
+        facing = dots[:, 0] < -cos_view * dots[:, 1].sqrt()
+        cand = look.inside & (X[:, 2] > MIN_DEPTH_M) & weighted & facing
+        gate = opt.gate(it)
+        ok = cand & look.valid & (dots[:, 2] > cos_normal) & (dots[:, 3] < gate * gate)
         okf = ok.to(dtype)
-        r = (e * d).sum(1) * okf
+        r = dots[:, 4] * okf
         # IRLS weight of the Huber loss: w inside the threshold, w huber / |r| outside
         w = wts_h * okf / r.abs().clamp_min(opt.huber_m) if opt.huber_m > 0 else wts * okf
-        J = torch.cat((_cross_rows(a, e), e), dim=1)  # (B, 6, N)
-        Jw = J * w.unsqueeze(1)
-        # [H | g] in one product: H[b, i, j] = sum_n w[b, n] J[b, i, n] J[b, j, n],
-        # g[b, i] = sum_n w[b, n] J[b, i, n] r[b, n]
-        Hg = torch.bmm(Jw, torch.cat((J.transpose(1, 2), r.unsqueeze(-1)), dim=2))  # (B, 6, 7)
-        now = torch.stack((okf, cand.to(dtype), r * r), dim=1).sum(-1)  # (B, 3) statistics
-        host = Hg.detach().cpu().numpy().astype(np.float64)
-        Hm, g = host[:, :, :6], host[:, :, 6]
-        now_h = now.detach().cpu().numpy().astype(np.float64)
+        # J (B, 6, N) in one product: [a x e, e] = M (a', e) with (a', e)[b, 3 j + k, n] =
+        # a'_j e_k, a' = (a, 1) and M holding the Levi-Civita signs and the identity
+        ae = (torch.cat((a, ones), dim=1).unsqueeze(2) * e.unsqueeze(1)).view(B, 12, N)
+        J = torch.matmul(jac_rows, ae)
+        # [H | g] and this linearisation's statistics in one product, (B, 9, 8):
+        # H[b, i, j] = sum_n w J_i J_j, g[b, i] = sum_n w J_i r, then (kept, candidates, sum r^2)
+        lhs = torch.cat(
+            (J * w.unsqueeze(1), okf.unsqueeze(1), cand.to(dtype).unsqueeze(1), r.unsqueeze(1)), 1
+        )
+        rhs = torch.cat((J.transpose(1, 2), r.unsqueeze(-1), ones.transpose(1, 2)), dim=2)
+        host = torch.bmm(lhs, rhs).detach().cpu().numpy().astype(np.float64)
+        Hm, g = host[:, :6, :6], host[:, :6, 6]
+        now_h = np.stack((host[:, 6, 7], host[:, 7, 7], host[:, 8, 6]), axis=1)
         stats[active] = now_h[active]
         enough = now_h[:, 0] >= opt.min_inliers
         upd = active & enough
@@ -306,10 +316,16 @@ def icp_projective(
     )
 
 
-def _cross_rows(a: Tensor, b: Tensor) -> Tensor:
-    """``a x b`` of (B, 3, N) blocks (vectors as columns): (a_y b_z - a_z b_y, ...) with the
-    rows rolled; 2.5x faster than ``torch.linalg.cross(dim=1)`` at N = 1500."""
-    return a.roll(-1, 1) * b.roll(-2, 1) - a.roll(-2, 1) * b.roll(-1, 1)
+@functools.lru_cache(maxsize=8)
+def _jacobian_rows(dtype: torch.dtype, device: torch.device) -> Tensor:
+    """(6, 12) M with M (a', e) = [a x e, e] for the products (a', e)[3 j + k] = a'_j e_k of
+    a' = (a_x, a_y, a_z, 1) and e (never modified: the cache shares it)."""
+    M = torch.zeros(6, 12, dtype=torch.float64)
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):  # (a x e)_i = a_j e_k - a_k e_j
+        M[i, 3 * j + k], M[i, 3 * k + j] = 1.0, -1.0
+    for k in range(3):
+        M[3 + k, 9 + k] = 1.0  # 1 * e_k
+    return M.to(dtype=dtype, device=device)
 
 
 def _exp_update_np(R: np.ndarray, t: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -158,6 +158,30 @@ def test_matches_kdtree_reference(noisy: bool) -> None:
     assert rot.item() < 0.1 and tr.item() < 0.5, (rot, tr)
 
 
+@needs_render
+@pytest.mark.parametrize("normals", ["model", "data"])
+def test_nan_holes_are_zero_holes(normals: str) -> None:
+    # the depth map is read as given (the kernel cleans the gathered pixels): NaN holes must
+    # give exactly what zero holes give, with finite results
+    gt = head_pose(10.0, 5.0, 0.0)
+    depth = _render([gt])
+    g = torch.Generator().manual_seed(0)
+    holes = torch.rand(depth.shape, generator=g) < 0.15
+    holes[:, 20:40, 30:50] = True  # and a large one on the face
+    zero, nan = depth.masked_fill(holes, 0.0), depth.masked_fill(holes, float("nan"))
+    p, n, w = _inputs()
+    K = small_intrinsics().K(torch.float64)
+    init = _perturb(gt, (0.01, -0.01, 0.01), (0.002, -0.002, 0.003))
+    init = Rigid(init.rotation[None], init.translation[None])
+    opt = IcpOptions(max_iterations=10, normals=normals)  # type: ignore[arg-type]
+    a = icp_projective(p, n, w, zero, K, init, opt)
+    b = icp_projective(p, n, w, nan, K, init, opt)
+    assert torch.equal(a.cam_from_model.rotation, b.cam_from_model.rotation)
+    assert torch.equal(a.cam_from_model.translation, b.cam_from_model.translation)
+    assert torch.equal(a.inliers, b.inliers) and torch.equal(a.rmse, b.rmse)
+    assert bool(torch.isfinite(b.cam_from_model.rotation).all()) and int(b.inliers[0]) > 100
+
+
 def test_options_are_checked() -> None:
     with pytest.raises(TorchfaceError, match="normals"):
         IcpOptions(normals="bogus")  # type: ignore[arg-type]
