@@ -7,7 +7,8 @@ sensor, and tracked by ``track.live.run`` (one torch thread). Rows: the default 
 without an animation prior (``full``), the same while recording every frame (``full+record``,
 fsync per frame), and rigid tracking only (``rigid``). Figures per row: frames the sensor
 offered, frames tracked, frames dropped and their share (stale in the mailbox or lost before it),
-results per second, capture -> result latency median and p95 (capture = host clock when
+frames the mailbox dropped after the first result (the first frame's detection and multi-start
+fit take the longest), results per second, capture -> result latency median and p95 (capture = host clock when
 libfreenect handed the frame over in the reader process) and its parts (capture -> mailbox: the
 reader process and the pipe; waiting in the mailbox for the tracker; tracking); medians over
 ``--repeat`` interleaved rounds (the machine is shared: the JSON keeps every run and the load
@@ -82,6 +83,8 @@ def main() -> None:
                 "tracked": med(lambda s: s["tracked"]),
                 "dropped": med(lambda s: s["dropped"] + s["sensor_dropped"]),
                 "dropped_pct": med(lambda s: 100.0 * s["dropped_share"]),
+                # of the mailbox's drops, those after the first result (the start excluded)
+                "dropped_after_start": med(lambda s: s["dropped"] - s["dropped_before_first_result"]),
                 "fps": med(lambda s: s["fps"]),
                 "latency_median_ms": med(lambda s: s["latency_ms"]["median"]),
                 "latency_p95_ms": med(lambda s: s["latency_ms"]["p95"]),

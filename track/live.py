@@ -476,6 +476,7 @@ def run(
     state = "starting"
     stopped_by = "end"
     t_first = t_last = 0.0
+    dropped_at_start = 0
     th = threading.Thread(target=sensor, name="sensor", daemon=True)
     t_start = time.monotonic()
     next_status = t_start + cfg.status_every_s
@@ -530,6 +531,9 @@ def run(
             tracking.append((done - taken) * 1e3)
             if tracked == 0:
                 t_first = time.monotonic()
+                # the first frame costs the most (detection, a multi-start fit): what the
+                # mailbox replaced meanwhile is the start's, apart from steady-state drops
+                dropped_at_start = mailbox.dropped
             window.append((time.monotonic(), lat_ms))
             tracked += 1
             t_last = time.monotonic()
@@ -578,6 +582,7 @@ def run(
         "frames_in": counters["frames_in"],
         "tracked": tracked,
         "dropped": mailbox.dropped,
+        "dropped_before_first_result": dropped_at_start,
         # frames the sensor side lost before they reached us (libfreenect replaced them, or the
         # reader's newest-wins hand-over did): counter gaps in the delivered sequence
         "sensor_dropped": sensor_dropped,

@@ -158,6 +158,7 @@ def test_realtime_pacing_drops_stale_frames_and_counts_them(take: Path, tmp_path
     res = run(LiveConfig(source=f"rec:{fast}", rig="default", realtime=True, out=tmp_path / "o", track=CFG))
     s = res.stats
     assert s["frames_in"] == 8 and s["dropped"] > 0 and s["tracked"] + s["dropped"] == 8
+    assert 0 <= s["dropped_before_first_result"] <= s["dropped"]  # the start's drops, told apart
     t = [f["timestamp"] for f in json.loads((tmp_path / "o" / "diagnostics.json").read_text())["per_frame"]]
     assert t == sorted(t) and t[-1] == pytest.approx(7 / 200.0)  # the last (newest) frame is tracked
 
