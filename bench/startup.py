@@ -11,8 +11,11 @@ Rows:
   diagnostics stream on disk, watched from here; the process's own figure, ``first_result_s``
   of its diagnostics.json, is in the JSON) and the whole run's wall time; target 1.5 s.
 
-The machine's 1-minute load average is written beside each row: on a shared machine it says
-how far the figures are from a quiet one's.
+``cpu_median_s``: the CPU time (user + system, every thread) the process used for it (for the
+batch row, by its first frame, as the process counts it): on a loaded machine the wall time
+mostly measures the load, the CPU time stays near what a quiet machine's wall time would be
+(a little above it where threads overlap). The machine's 1-minute load average is written
+beside each row.
 
     .venv/bin/python bench/startup.py [--repeat 5] [--work DIR]
 """
@@ -22,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -48,11 +52,20 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
 
-def _wall(cmd: list[str]) -> float:
-    t = time.perf_counter()
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _wall(cmd: list[str], cpu: list[float] | None = None) -> float:
+    """Wall time of ``cmd``; its CPU time (user + system, all threads) appended to ``cpu``."""
+    c, t = _children_cpu(), time.perf_counter()
     quiet = subprocess.DEVNULL
     subprocess.run(cmd, cwd=REPO, env=_env(), check=True, stdout=quiet, stderr=quiet)
-    return time.perf_counter() - t
+    wall = time.perf_counter() - t
+    if cpu is not None:
+        cpu.append(_children_cpu() - c)
+    return wall
 
 
 def _first_frame(cmd: list[str], out: Path) -> tuple[float, float, dict[str, Any]]:
@@ -80,12 +93,19 @@ def _first_frame(cmd: list[str], out: Path) -> tuple[float, float, dict[str, Any
     return first, wall, diag
 
 
-def _row(what: str, values: list[float], target: float | None, extra: dict[str, Any] | None = None) -> dict:
+def _row(
+    what: str,
+    values: list[float],
+    target: float | None,
+    cpu: list[float],
+    extra: dict[str, Any] | None = None,
+) -> dict:
     med = float(np.median(values))
     return {
         "what": what,
         "median_s": med,
         "best_s": float(min(values)),
+        "cpu_median_s": float(np.median(cpu)) if cpu else None,
         "target_s": target,
         "meets_target": None if target is None else med <= target,
         "runs": len(values),
@@ -105,18 +125,22 @@ def main() -> None:
     py = sys.executable
     rows = []
     for tool, module in TOOLS:
+        cpu: list[float] = []
         try:
-            times = [_wall([py, "-m", module, "--help"]) for _ in range(args.repeat)]
+            times = [_wall([py, "-m", module, "--help"], cpu) for _ in range(args.repeat)]
         except subprocess.CalledProcessError:
             continue  # a tool this tree does not have yet
-        rows.append(_row(f"{tool} --help", times, 0.5 if tool == "torchface-track" else None))
+        rows.append(_row(f"{tool} --help", times, 0.5 if tool == "torchface-track" else None, cpu))
         print(f"  {rows[-1]['what']}: {rows[-1]['median_s']:.2f} s", flush=True)
-    rows.append(_row("import torch", [_wall([py, "-c", "import torch"]) for _ in range(args.repeat)], None))
+    cpu = []
+    rows.append(
+        _row("import torch", [_wall([py, "-c", "import torch"], cpu) for _ in range(args.repeat)], None, cpu)
+    )
 
     from bench.batch import archive
 
     (take,), prior = archive(work, 1, 10)
-    first, walls, own = [], [], []
+    first, walls, own, own_cpu = [], [], [], []
     for k in range(max(1, args.batch_repeat)):
         out = work / "out"
         shutil.rmtree(out, ignore_errors=True)
@@ -125,10 +149,12 @@ def main() -> None:
         first.append(t_first)
         walls.append(wall)
         own.append(diag.get("first_result_s"))
+        own_cpu.append(diag.get("first_result_cpu_s"))
         print(f"  batch run {k + 1}: first frame {t_first:.2f} s (the process says {own[-1]}), "
               f"whole run {wall:.2f} s", flush=True)  # fmt: skip
-    rows.append(_row("batch: first frame", first, 1.5, {"wall_median_s": float(np.median(walls))}))
-    cols = ["what", "median_s", "best_s", "target_s", "meets_target", "runs", "load_1min"]
+    cpu_first = [c for c in own_cpu if c is not None]
+    rows.append(_row("batch: first frame", first, 1.5, cpu_first, {"wall_median_s": float(np.median(walls))}))
+    cols = ["what", "median_s", "best_s", "cpu_median_s", "target_s", "meets_target", "runs", "load_1min"]
     extra = {"batch_walls_s": walls, "batch_first_s": first, "batch_first_result_s_own": own, "take": take}
     report("startup", cols, rows, extra)
 

@@ -11,7 +11,8 @@ Artifacts in ``cfg.out`` (names fixed):
 - ``weights_rig.csv``: the same frames in the rig's own shape names (``torchface.io.table``);
 - ``diagnostics.json``: the run (source, rig, config, status counts, stage timings, frames the
   source skipped, ``first_result_s``: seconds from the process's start to the first tracked
-  frame) and one entry per frame (status, residual RMS, inlier ratio, iterations, timings, reason).
+  frame, ``first_result_cpu_s``: the CPU seconds it had used by then) and one entry per frame
+  (status, residual RMS, inlier ratio, iterations, timings, reason).
 
 Frames are read and decoded a few ahead in a reader thread (``torchface.sensors.prefetch``)
 while the tracker works on the current one; a frame whose files cannot be decoded is skipped
@@ -128,6 +129,7 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
         src = PrefetchSource(open_source(cfg.source), max_frames=cfg.max_frames)
         results: list[FrameResult] = []
         first_result_s: float | None = None
+        first_result_cpu_s: float | None = None
         try:
             try:
                 total = len(src)  # type: ignore[arg-type]
@@ -140,8 +142,11 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
             ) as writer:
                 for frame in src:
                     r = tracker.process(frame)
-                    if not results and (first_result_s := process_age_s()) is not None:
-                        log.info("first frame tracked %.2f s after the process started", first_result_s)
+                    if not results:
+                        first_result_cpu_s = round(time.process_time(), 3)
+                        if (first_result_s := process_age_s()) is not None:
+                            log.info("first frame tracked %.2f s after the process started (%.2f s of CPU)",
+                                     first_result_s, first_result_cpu_s)  # fmt: skip
                     results.append(r)
                     writer.write(r)
                     if progress is not None:
@@ -155,9 +160,12 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
     fps = float(getattr(src, "fps", 0.0)) or 30.0
     # max_frames in the diagnostics: a run cut short is not a finished result of the whole take
     # first_result_s: start-up as a user waits for it, from the process's start to the first
+    # result, and first_result_cpu_s the CPU time the process (all its threads) had used by then:
+    # on a loaded machine the wall time says more about the load than about the start-up
     # result (bench/startup.py); in a worker of track.many, from the worker's start
     o = writer.finish(fps=fps, wall_s=time.perf_counter() - t0, skipped=skipped,
-                      extra={"max_frames": cfg.max_frames, "first_result_s": first_result_s})  # fmt: skip
+                      extra={"max_frames": cfg.max_frames, "first_result_s": first_result_s,
+                             "first_result_cpu_s": first_result_cpu_s})  # fmt: skip
     log.info(
         "tracked %d frames (%s) in %.1f s -> %s", o.frames, o.status_counts, time.perf_counter() - t0, out
     )

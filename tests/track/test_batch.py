@@ -231,8 +231,9 @@ def test_frames_are_decoded_in_the_reader_thread_with_the_same_results(
         np.testing.assert_array_equal(t, tw)
     diag = json.loads((tmp_path / "o" / "diagnostics.json").read_text())
     assert diag["frames"] == 6 and diag["max_frames"] == 6
-    first = diag["first_result_s"]
+    first, cpu = diag["first_result_s"], diag["first_result_cpu_s"]
     assert first is None or first > 0  # seconds since this (long-running) test process started
+    assert cpu > 0 and (first is None or cpu < first * 2 + 1)  # two cores at most, plus ticks
 
 
 def test_a_broken_frame_is_skipped_and_reported(recording: tuple[Path, Path], tmp_path: Path) -> None:
