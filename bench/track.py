@@ -99,15 +99,19 @@ def painted(spec: str, rig: Rig, work: Path) -> str | None:
     return str(path)
 
 
-def prior_for(spec: str, name: str, work: Path, names: str = "rig") -> Path:
-    """The prior fitted on PRIOR_TAKES in the rig's shape names, or (``names="arkit"``) in ARKit's
-    52, which the tracker carries onto the rig through the name mapping."""
+def prior_for(
+    spec: str, name: str, work: Path, names: str = "rig", takes: tuple[Path, ...] = PRIOR_TAKES
+) -> Path:
+    """The prior fitted on ``takes`` (PRIOR_TAKES) in the rig's shape names, or (``names="arkit"``)
+    in ARKit's 52, which the tracker carries onto the rig through the name mapping."""
     from train.prior import PriorConfig, run
 
-    out = work / (f"prior_{name}.npz" if names == "rig" else "prior_arkit.npz")
+    # other takes (bench/settings.py's validation priors): their own cache file
+    on = "" if takes == PRIOR_TAKES else "_on_" + "_".join(p.stem for p in takes)
+    out = work / (f"prior_{name}{on}.npz" if names == "rig" else f"prior_arkit{on}.npz")
     if not out.is_file():
         rig = spec if names == "rig" else None
-        run(PriorConfig(corpus=[str(p) for p in PRIOR_TAKES], out=str(out), rig=rig, holdout=[]))
+        run(PriorConfig(corpus=[str(p) for p in takes], out=str(out), rig=rig, holdout=[]))
     return out
 
 
@@ -116,16 +120,20 @@ NOISES = ("kinect", "none")
 
 
 def sequence(
-    rig: Rig, name: str, work: Path, frames: int, noise: str, seed: int = 3, start_s: float = 60.0
-) -> Path:
+    rig: Rig, name: str, work: Path, frames: int, noise: str, seed: int = 3, start_s: float = 60.0,
+    drive: Path = DRIVE, distance_m: float = 0.75,
+) -> Path:  # fmt: skip
     from torchface.synth.sequence import SynthConfig, synthesize
 
     at = "" if start_s == 60.0 else f"_at{start_s:g}"
+    # another take or distance (bench/settings.py's validation sequences): its own cache folder
+    at += "" if drive == DRIVE else f"_{drive.stem}"
+    at += "" if distance_m == 0.75 else f"_{distance_m:g}m"
     out = work / f"seq_{name}_{noise}_{frames}_{seed}{at}"
     if not (out / "synth.json").is_file():
         cfg = SynthConfig(
-            frames=frames, weights=DRIVE, start_s=start_s, seed=seed, yaw_deg=25.0, pitch_deg=15.0,
-            noise=noise, overwrite=True,
+            frames=frames, weights=drive, start_s=start_s, seed=seed, yaw_deg=25.0, pitch_deg=15.0,
+            noise=noise, distance_m=distance_m, overwrite=True,
         )  # fmt: skip
         synthesize(rig, out, cfg)
     return out

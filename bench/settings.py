@@ -1,0 +1,295 @@
+"""Validation sweep of the expression fit's cost settings (issue 16): vertex subsample
+``expression.solver.max_vertices``, rounds ``outer_iterations`` x ``inner_iterations`` and
+``rigid.max_points``, ranked on data bench/track.py does NOT use.
+
+- validation data, the reverse of bench/track.py's split: the face driven by ``alex_rom_4``
+  (segments at 20 and 95 s, where sigma_im was chosen, configs/track.yaml), each at head
+  distances 0.65 and 0.9 m (the benchmark: 0.75 m), the animation prior fitted on ``alex_rom_3``
+  + ``jmtechart_myslate_3``; synth seed 11 (the benchmark: 3); Kinect noise; both rigs (``default``, the
+  ICT face) tracked with the rig that rendered them; every term on (the default config);
+- per setting and rig: face vertex error (mm) median / p95 pooled over the sequences, eye and
+  mouth p95, ARKit MAE, and each sequence's vertex median and MAE (the spread), with the change
+  against the first setting of the grid (the defaults) on the worst sequence;
+- speed: THREAD CPU time of ``Tracker.process`` (``time.thread_time``, one torch thread), median
+  and p95 over the frames tracked from the previous pose (status ``tracking``; the first frames'
+  detection and multi-start are left out): on a machine shared with other work, wall time
+  measures the neighbours. ``proc/thr`` is the process CPU over the thread CPU of the same calls:
+  about 1 when no other thread (a library pool) does the frame's work out of sight.
+
+The criterion, fixed before the sweep: a setting is ``ok`` when on every sequence its vertex
+median is within +3 % of the defaults' and its ARKit MAE within +0.002, and its pooled vertex
+p95 within +5 %; the recommendation is the ``ok`` setting with the lowest median CPU on each rig.
+
+Sequences, priors and results are cached under ``--work`` (finished rows too, per commit of the
+checkout, so that a refinement re-runs only new settings; ``--fresh`` ignores them).
+
+    .venv/bin/python bench/settings.py [--rigs default,ict] [--frames 60]
+        [--max-vertices 4000,3000,2000,1500] [--outer 2,1] [--inner 4] [--rigid-points 1500]
+        [--seqs 20@0.65,20@0.9,95@0.65,95@0.9] [--work /tmp/torchface-bench-settings] [--fresh]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._common import report  # noqa: E402
+from bench.track import TAKES, prior_for, rig_spec, sequence  # noqa: E402
+from torchface.models.rig import Rig  # noqa: E402
+from torchface.tracking.config import load_config  # noqa: E402
+
+VALIDATION_DRIVE = TAKES / "alex_rom_4.csv"
+VALIDATION_PRIOR_TAKES = (TAKES / "alex_rom_3.csv", TAKES / "jmtechart_myslate_3.csv")
+SEED = 11
+# the criterion (module docstring)
+MAX_VERT_MED_REL = 0.03
+MAX_MAE_ABS = 0.002
+MAX_VERT_P95_REL = 0.05
+
+KNOBS = {  # short name -> config key
+    "mv": "expression.solver.max_vertices",
+    "outer": "expression.solver.outer_iterations",
+    "inner": "expression.solver.inner_iterations",
+    "rp": "rigid.max_points",
+}
+
+
+def overrides_of(setting: dict[str, int]) -> list[str]:
+    return [f"{KNOBS[k]}={v}" for k, v in setting.items()]
+
+
+def tag_of(setting: dict[str, int]) -> str:
+    return "_".join(f"{k}{v}" for k, v in setting.items())
+
+
+def track_timed(
+    seq: Path, rig: Rig, prior: Path | None, overrides: list[str], out: Path
+) -> list[dict[str, Any]]:
+    """Track ``seq`` into ``out`` (the artifacts of track/batch.py, for track.evaluate); per frame
+    its status and the thread / process CPU and wall time of ``Tracker.process`` (ms)."""
+    from torchface.priors.prior_file import load_prior
+    from torchface.sensors.sources import open_source
+    from torchface.tracking.tracker import Tracker
+    from track.outputs import ResultWriter
+
+    cfg = load_config(None, overrides)
+    window = None if prior is None else load_prior(prior).window_prior(torch.float64)
+    tracker = Tracker(rig, cfg, prior=window)
+    frames: list[dict[str, Any]] = []
+    # no prefetch thread: reading is outside the timed call either way, and a plain loop keeps
+    # the process CPU of the call comparable with its thread CPU
+    src = open_source(str(seq))
+    with ResultWriter(
+        out, list(tracker.rig.names), str(seq), "bench", None if prior is None else str(prior), cfg
+    ) as w:
+        for frame in src:
+            c0, p0, t0 = time.thread_time(), time.process_time(), time.perf_counter()
+            r = tracker.process(frame)
+            c1, p1, t1 = time.thread_time(), time.process_time(), time.perf_counter()
+            w.write(r)
+            frames.append({"status": r.status, "cpu_ms": (c1 - c0) * 1e3, "proc_ms": (p1 - p0) * 1e3,
+                           "wall_ms": (t1 - t0) * 1e3})  # fmt: skip
+        w.finish(fps=float(getattr(src, "fps", 0.0)) or 30.0, wall_s=0.0)
+    close = getattr(src, "close", None)
+    if close is not None:
+        close()
+    return frames
+
+
+def setting_row(
+    rig_name: str, rig: Rig, seqs: list[Path], prior: Path | None, setting: dict[str, int], work: Path
+) -> dict[str, Any]:
+    """One row: accuracy pooled and per sequence, thread CPU per tracked frame."""
+    from track.evaluate import evaluate_many
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        pairs, timed = [], []
+        for k, seq in enumerate(seqs):
+            out = work / "out" / f"{rig_name}_{tag_of(setting)}_{k}"
+            timed.extend(track_timed(seq, rig, prior, overrides_of(setting), out))
+            pairs.append((out, seq))
+    finally:
+        torch.set_num_threads(threads)
+    ev = evaluate_many(pairs, rig)
+    per_seq = [evaluate_many([p], rig) for p in pairs]
+    tracking = [f for f in timed if f["status"] == "tracking"]
+    if not tracking:
+        raise RuntimeError(f"{rig_name} {tag_of(setting)}: no frame tracked from the previous pose")
+    cpu = np.array([f["cpu_ms"] for f in tracking])
+    proc = np.array([f["proc_ms"] for f in tracking])
+    wall = np.array([f["wall_ms"] for f in tracking])
+    regions = ev["region_vertex_mm"]
+    return {
+        "rig": rig_name,
+        **setting,
+        "vert_med": ev["vertex_mm"]["median"],
+        "vert_p95": ev["vertex_mm"]["p95"],
+        "eyes_p95": regions.get("eyes", {}).get("p95"),
+        "mouth_p95": regions.get("mouth", {}).get("p95"),
+        "mae": ev["arkit_mae"],
+        "seq_vert_med": [e["vertex_mm"]["median"] for e in per_seq],
+        "seq_mae": [e["arkit_mae"] for e in per_seq],
+        "cpu_med": float(np.median(cpu)),
+        "cpu_p95": float(np.quantile(cpu, 0.95)),
+        "proc_thr": float(proc.sum() / cpu.sum()) if cpu.sum() > 0 else None,
+        "wall_med": float(np.median(wall)),
+        "tracked": len(tracking),
+        "lost": ev["lost"],
+    }
+
+
+def judge(rows: list[dict[str, Any]]) -> None:
+    """Add the change against the rig's first row (the defaults) on the worst sequence and the
+    criterion's verdict (module docstring) to each row."""
+    base: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        b = base.setdefault(r["rig"], r)
+        dv = max(v / v0 - 1.0 for v, v0 in zip(r["seq_vert_med"], b["seq_vert_med"]))
+        dm = max(m - m0 for m, m0 in zip(r["seq_mae"], b["seq_mae"]))
+        dp = r["vert_p95"] / b["vert_p95"] - 1.0
+        r["worst_dvert_%"] = 100.0 * dv
+        r["worst_dmae"] = dm
+        r["dp95_%"] = 100.0 * dp
+        r["ok"] = "yes" if dv <= MAX_VERT_MED_REL and dm <= MAX_MAE_ABS and dp <= MAX_VERT_P95_REL else "no"
+        r["spread_vert"] = f"{min(r['seq_vert_med']):.3f}-{max(r['seq_vert_med']):.3f}"
+        r["spread_mae"] = f"{min(r['seq_mae']):.3f}-{max(r['seq_mae']):.3f}"
+
+
+def _ints(s: str) -> list[int]:
+    return [int(v) for v in s.split(",") if v]
+
+
+def _code_version() -> str:
+    """The tracker's code as git trees (torchface/, track/; -dirty with uncommitted changes there):
+    cached rows of other code are not reused, a commit to bench/ alone keeps them."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        trees = subprocess.run(
+            ["git", "rev-parse", "HEAD:torchface", "HEAD:track"], cwd=root, capture_output=True, text=True
+        ).stdout.split()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "torchface", "track"], cwd=root, capture_output=True, text=True
+        ).stdout.strip()
+    except OSError:
+        return "unknown"
+    return "-".join(t[:10] for t in trees) + ("-dirty" if dirty else "")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rigs", default="default,ict")
+    ap.add_argument("--frames", type=int, default=60, help="frames per sequence")
+    ap.add_argument("--max-vertices", default="4000,3000,2000,1500")
+    ap.add_argument("--outer", default="2,1")
+    ap.add_argument("--inner", default="4")
+    ap.add_argument("--rigid-points", default="1500")
+    ap.add_argument(
+        "--seqs",
+        default="20@0.65,20@0.9,95@0.65,95@0.9",
+        help="START_S@DISTANCE_M of each validation sequence",
+    )
+    ap.add_argument(
+        "--work", default="/tmp/torchface-bench-settings", help="cache of sequences, priors, rows"
+    )
+    ap.add_argument("--fresh", action="store_true", help="re-run settings whose rows are cached")
+    ap.add_argument("--name", default="settings", help="results file bench/results/NAME.json")
+    args = ap.parse_args()
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    seq_specs = [(float(a), float(b)) for a, b in (s.split("@") for s in args.seqs.split(","))]
+    d = load_config(None)
+    default = {"mv": d.expression.solver.max_vertices, "outer": d.expression.solver.outer_iterations,
+               "inner": d.expression.solver.inner_iterations, "rp": d.rigid.max_points}  # fmt: skip
+    grid = [
+        dict(zip(KNOBS, v))
+        for v in itertools.product(
+            _ints(args.max_vertices), _ints(args.outer), _ints(args.inner), _ints(args.rigid_points)
+        )
+    ]
+    grid = [default] + [g for g in grid if g != default]  # the defaults first: the baseline
+    commit = _code_version()
+    cache = work / "rows" / commit
+    cache.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    for rig_name in args.rigs.split(","):
+        got = rig_spec(rig_name, work)
+        if got is None:
+            continue
+        spec, rig = got
+        t0 = time.perf_counter()
+        prior = prior_for(spec, rig_name, work, takes=VALIDATION_PRIOR_TAKES)
+        seqs = [
+            sequence(
+                rig,
+                rig_name,
+                work,
+                args.frames,
+                "kinect",
+                seed=SEED,
+                start_s=s,
+                drive=VALIDATION_DRIVE,
+                distance_m=dist,
+            )  # fmt: skip
+            for s, dist in seq_specs
+        ]
+        print(f"{rig_name}: prior and sequences ready in {time.perf_counter() - t0:.0f} s", flush=True)
+        for setting in grid:
+            key = cache / f"{rig_name}_{tag_of(setting)}_{args.frames}_{args.seqs}.json"
+            if key.is_file() and not args.fresh:
+                row = json.loads(key.read_text())
+            else:
+                t0 = time.perf_counter()
+                row = setting_row(rig_name, rig, seqs, prior, setting, work)
+                key.write_text(json.dumps(row))
+                print(f"  ({time.perf_counter() - t0:.0f} s)", end="")
+            print(
+                f"  {tag_of(setting)}: vertex {row['vert_med']:.3f} / {row['vert_p95']:.2f} mm, "
+                f"MAE {row['mae']:.4f}, CPU {row['cpu_med']:.1f} / {row['cpu_p95']:.1f} ms",
+                flush=True,
+            )
+            rows.append(row)
+    judge(rows)
+    columns = [
+        "rig", *KNOBS, "vert_med", "vert_p95", "eyes_p95", "mouth_p95", "mae", "spread_vert", "spread_mae",
+        "worst_dvert_%", "worst_dmae", "dp95_%", "ok", "cpu_med", "cpu_p95", "proc_thr", "tracked", "lost",
+    ]  # fmt: skip
+    best: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        if r["ok"] == "yes" and (r["rig"] not in best or r["cpu_med"] < best[r["rig"]]["cpu_med"]):
+            best[r["rig"]] = r
+    extra = {
+        "frames": args.frames,
+        "drive": VALIDATION_DRIVE.name,
+        "prior_takes": [p.name for p in VALIDATION_PRIOR_TAKES],
+        "sequences": [{"start_s": s, "distance_m": dist, "seed": SEED} for s, dist in seq_specs],
+        "criterion": {
+            "vert_med_rel": MAX_VERT_MED_REL,
+            "mae_abs": MAX_MAE_ABS,
+            "vert_p95_rel": MAX_VERT_P95_REL,
+        },
+        "code": commit,
+        "recommended": {k: tag_of({n: v[n] for n in KNOBS}) for k, v in best.items()},
+    }
+    # the table with 4 significant digits (vertex medians are a few hundredths of a mm: report's
+    # two decimals would hide the differences); the JSON's "results" keep the full rows
+    shown = [{c: f"{r[c]:.4g}" if isinstance(r[c], float) else r[c] for c in columns} for r in rows]
+    report(args.name, columns, shown, {**extra, "results": rows})
+    for rig_name, r in best.items():
+        print(f"cheapest ok on {rig_name}: {tag_of({n: r[n] for n in KNOBS})} ({r['cpu_med']:.1f} ms CPU)")
+
+
+if __name__ == "__main__":
+    main()
