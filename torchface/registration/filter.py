@@ -32,12 +32,13 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from torchface.config import ranged
 from torchface.errors import TorchfaceError
-from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, matrix_to_axis_angle
+from torchface.geometry.transforms import Rigid, rodrigues
 
 
 @dataclass(frozen=True)
@@ -69,8 +70,11 @@ def rotation_angle_deg(Ra: Tensor, Rb: Tensor) -> Tensor:
 
 def window_weights(speed: float, n: int) -> Tensor:
     """(n,) weights of the poses 0..n-1 frames back (newest first) at a speed ``speed`` >= 0."""
-    j = torch.arange(n, dtype=torch.float64)
-    return torch.exp(-j * speed)
+    return torch.from_numpy(_window_weights(speed, n))
+
+
+def _window_weights(speed: float, n: int) -> np.ndarray:
+    return np.exp(-np.arange(n, dtype=np.float64) * speed)
 
 
 def constant_velocity_coefficients(weights: Tensor) -> Tensor:
@@ -84,13 +88,19 @@ def constant_velocity_coefficients(weights: Tensor) -> Tensor:
         raise TorchfaceError(
             f"weights: expected (n,) >= 0, n >= 1, with a positive one, got {weights.tolist()}"
         )
-    w = weights.to(torch.float64) / weights.max()
-    j = torch.arange(len(w), dtype=torch.float64)
+    return torch.from_numpy(_coefficients(weights.detach().to(torch.float64).cpu().numpy()))
+
+
+def _coefficients(weights: np.ndarray) -> np.ndarray:
+    """``constant_velocity_coefficients`` of checked float64 weights, in numpy: the filter runs
+    once per frame on a handful of numbers, where torch's per-operation cost dominates."""
+    w = weights / weights.max()
+    j = np.arange(len(w), dtype=np.float64)
     s0, s1, s2 = w.sum(), (w * j).sum(), (w * j * j).sum()
     det = s0 * s2 - s1 * s1  # = sum_{k<l} w_k w_l (l - k)^2 >= the weight besides the largest (1)
     if len(w) < 2 or float(det) <= 1e-12:
-        h = torch.zeros_like(w)
-        h[int(torch.argmax(w))] = 1.0
+        h = np.zeros_like(w)
+        h[int(np.argmax(w))] = 1.0
         return h
     return w * (s2 - s1 * j) / det
 
@@ -99,12 +109,23 @@ def fit_constant_velocity(rotations: Tensor, translations: Tensor, weights: Tens
     """The constant-velocity pose at the newest sample. rotations: (n, 3, 3); translations: (n, 3);
     weights: (n,), all newest first -> one pose (float64). Rotations are fitted as
     log(R_0^T R_j) in the tangent space of the newest, R_0."""
-    h = constant_velocity_coefficients(weights)
-    R = rotations.to(torch.float64)
-    tangent = matrix_to_axis_angle(R[0].T @ R)  # (n, 3); exactly zero for the newest
-    a = (h[:, None] * tangent).sum(0)
-    t = (h[:, None] * translations.to(torch.float64)).sum(0)
-    return Rigid(R[0] @ axis_angle_to_matrix(a), t)
+    h = constant_velocity_coefficients(weights).numpy()
+    R, t = _fit_constant_velocity(
+        rotations.detach().to(torch.float64).numpy(), translations.detach().to(torch.float64).numpy(), h
+    )
+    return Rigid(torch.from_numpy(R), torch.from_numpy(t))
+
+
+def _fit_constant_velocity(R: np.ndarray, t: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from scipy.spatial.transform import Rotation
+
+    tangent = Rotation.from_matrix(R[0].T @ R).as_rotvec()  # (n, 3); exactly zero for the newest
+    return R[0] @ rodrigues(h @ tangent), h @ t
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (float(np.trace(Ra.T @ Rb)) - 1) / 2
+    return math.degrees(math.acos(min(max(c, -1.0), 1.0)))  # clamp: acos has infinite slope at +-1
 
 
 class PoseFilter:
@@ -115,8 +136,8 @@ class PoseFilter:
 
     def __init__(self, options: FilterOptions | None = None) -> None:
         self.options = options or FilterOptions()
-        self._R: deque[Tensor] = deque(maxlen=self.options.window)
-        self._t: deque[Tensor] = deque(maxlen=self.options.window)
+        self._R: deque[np.ndarray] = deque(maxlen=self.options.window)  # float64, newest first
+        self._t: deque[np.ndarray] = deque(maxlen=self.options.window)
         self._speeds: deque[float] = deque(maxlen=max(1, self.options.window - 1))
         self.last_speed = 0.0
         self.last_gain = 1.0
@@ -133,20 +154,25 @@ class PoseFilter:
 
     def update(self, pose: Rigid) -> Rigid:
         """Add the newest raw pose (rotation (3, 3), translation (3,)); return the filtered one."""
-        R = pose.rotation.detach().to(torch.float64)
-        t = pose.translation.detach().to(torch.float64)
+        R = pose.rotation.detach().to(torch.float64).cpu().numpy()
+        t = pose.translation.detach().to(torch.float64).cpu().numpy()
         o = self.options
         if self._R:
-            dt = float((t - self._t[0]).norm())
-            dr = float(rotation_angle_deg(R, self._R[0]))
+            dt = float(np.linalg.norm(t - self._t[0]))
+            dr = _angle_deg(R, self._R[0])
             self._speeds.append(max(dt / o.translation_scale_m, dr / o.rotation_scale_deg))
             self.last_speed = max(self._speeds) / o.strength
         self._R.appendleft(R)
         self._t.appendleft(t)
         if len(self._R) <= 2:  # a line through two poses is the newest pose
             self.last_gain = 1.0
-            return Rigid(R.to(pose.rotation.dtype), t.to(pose.translation.dtype))
-        w = window_weights(self.last_speed, len(self._R))
-        self.last_gain = float(constant_velocity_coefficients(w).norm())
-        out = fit_constant_velocity(torch.stack(list(self._R)), torch.stack(list(self._t)), w)
-        return Rigid(out.rotation.to(pose.rotation.dtype), out.translation.to(pose.translation.dtype))
+            Rf, tf = R, t
+        else:
+            h = _coefficients(_window_weights(self.last_speed, len(self._R)))
+            self.last_gain = float(np.linalg.norm(h))
+            Rf, tf = _fit_constant_velocity(np.stack(self._R), np.stack(self._t), h)
+        like_R, like_t = pose.rotation, pose.translation
+        return Rigid(
+            torch.from_numpy(Rf).to(device=like_R.device, dtype=like_R.dtype),
+            torch.from_numpy(tf).to(device=like_t.device, dtype=like_t.dtype),
+        )
