@@ -31,7 +31,7 @@ from torchface.registration.face_model import ExpressionModel
 from torchface.registration.images import FrameImages
 from torchface.registration.options import ExpressionError, ExpressionOptions
 from torchface.registration.terms.base import FitState, FitTerm, Unknowns
-from torchface.registration.terms.geometry import GeometryTerm, associate, geometry_rows
+from torchface.registration.terms.geometry import GeometryTerm, associate
 from torchface.registration.terms.pose_prior import PosePriorTerm
 from torchface.registration.terms.prior import PriorTerm, WindowPriorLike
 from torchface.registration.terms.texture import TextureTarget, TextureTerm
@@ -146,12 +146,13 @@ def start_scores(
     from scipy.spatial import cKDTree
 
     g2 = options.max_distance_m**2
-    A, b, w = geometry_rows(model, pose, associate(model, pose, x, images, options), options)
-    r2 = ((A @ x.unsqueeze(-1)).squeeze(-1) - b) ** 2
-    ok = w > 0
+    view = View.of(model, pose, x, images.K)
+    corr = associate(model, pose, x, images, options, view)
+    r2 = ((view.X - corr.points) * corr.normals).sum(-1) ** 2  # point-to-plane at x
+    ok = corr.valid
     to_data = (r2 * ok).sum(-1) / ok.sum(-1).clamp_min(1)
     to_data = torch.where(ok.float().mean(-1) < 0.3, torch.full_like(to_data, g2), to_data)
-    X = (model.vertices(x) @ pose.rotation.mT + pose.translation.unsqueeze(1)).double()
+    X = view.X.double()
     B, H, W = images.depth.shape
     K = images.K.double()
     fx, fy, cx, cy = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 2, None], K[:, 1, 2, None]

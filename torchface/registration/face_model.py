@@ -36,8 +36,7 @@ class ExpressionModel:
         vertices, and as the shading's normals (a lid or the jaw turns its normals by some tens
         of degrees: a fraction of a per-frame shading the fit spreads over the whole face)
     texture_gain: (N,) texture-term weight per vertex (higher around mouth and eyes)
-    texture_rows: (Nt,) positions in the subsample that carry texture rows, or None for all;
-        texture_deltas_cnk (3, Nt, m) their deltas
+    texture_rows: (Nt,) positions in the subsample that carry texture rows, or None for all
     albedo: (L, N) grey albedo of the subsample from the rig's texture, low-passed at each of
         ``albedo_sigma`` (L,) texels (std); None when the rig has no texture. ``texels_per_m``
         (N,): the texture's resolution around each vertex (texels per metre of surface)
@@ -50,7 +49,6 @@ class ExpressionModel:
     neutral_normals: Tensor
     texture_gain: Tensor
     texture_rows: Tensor | None = None
-    texture_deltas_cnk: Tensor | None = None
     albedo: Tensor | None = None
     albedo_sigma: Tensor | None = None
     texels_per_m: Tensor | None = None
@@ -79,7 +77,6 @@ class ExpressionModel:
             neutral_normals=rig.normals(rig.neutral)[idx].float(),
             texture_gain=gain,
             texture_rows=rows,
-            texture_deltas_cnk=None if rows is None else deltas.permute(2, 1, 0)[:, rows].contiguous(),
             **_albedo_fields(rig, idx),
         )
 
@@ -98,12 +95,11 @@ class ExpressionModel:
             x.shape[0], *self.neutral.shape
         )
 
-    def rows(self, directions: Tensor, texture: bool = False) -> Tensor:
-        """Jacobian rows ``A[b, n, k] = directions[b, n] . deltas[k, n]``: (B, N, 3) -> (B, N, m);
-        ``texture``: the directions are of the ``texture_rows`` vertices only (B, Nt, 3)."""
-        # three fused multiply-adds over (B, N, m): several times faster than the einsum here
-        D = self.deltas_cnk if not texture or self.texture_deltas_cnk is None else self.texture_deltas_cnk
-        # in place: one (B, N, m) array written, no temporaries
+    def rows(self, directions: Tensor, vertices: Tensor | None = None) -> Tensor:
+        """Jacobian rows ``A[n, k] = directions[n] . deltas[k, vertices[n]]``: (K, 3) -> (K, m);
+        ``vertices`` (K,): the rows' positions in the subsample (None: row n is vertex n)."""
+        D = self.deltas_cnk if vertices is None else self.deltas_cnk.index_select(1, vertices)
+        # three fused multiply-adds over (K, m) in place: several times faster than an einsum
         A = directions[..., 0:1] * D[0]
         A.addcmul_(directions[..., 1:2], D[1])
         return A.addcmul_(directions[..., 2:3], D[2])

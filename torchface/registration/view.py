@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from torch import Tensor
 
@@ -16,7 +16,9 @@ class View:
     """The model seen by the camera at one (weights, pose).
 
     X: (B, N, 3) posed vertices, camera frame; n_cam: (B, N, 3) their (neutral) normals;
-    u, v: (B, N) subpixel projections; iz: (B, N) 1 / depth
+    u, v: (B, N) subpixel projections; iz: (B, N) 1 / depth; moved: (B, N, 3) the expression's
+    displacement of each vertex, camera axes: ``R sum_k x_k delta_kv`` (so that ``X - moved`` is
+    the posed neutral)
     """
 
     X: Tensor
@@ -24,19 +26,20 @@ class View:
     u: Tensor
     v: Tensor
     iz: Tensor
+    moved: Tensor
 
     @classmethod
     def of(cls, model: ExpressionModel, pose: Rigid, x: Tensor, K: Tensor) -> View:
         """pose: ``cam_from_head`` (B,); x: (B, m) weights; K: (B, 3, 3)."""
         R, t = pose.rotation, pose.translation
-        X = model.vertices(x) @ R.mT + t.unsqueeze(1)
+        # moved[b, n, :] = R[b] sum_k x[b, k] deltas[k, n, :]
+        moved = (x @ model.deltas.reshape(model.deltas.shape[0], -1)).view(x.shape[0], -1, 3) @ R.mT
+        X = model.neutral @ R.mT + t.unsqueeze(1) + moved
         p = project(X, K)
-        return cls(X, model.neutral_normals @ R.mT, p.u, p.v, p.iz)
+        return cls(X, model.neutral_normals @ R.mT, p.u, p.v, p.iz, moved)
 
     def rows(self, index: Tensor | None) -> View:
         """The view of the vertices ``index`` only (None: all)."""
         if index is None:
             return self
-        return View(
-            self.X[:, index], self.n_cam[:, index], self.u[:, index], self.v[:, index], self.iz[:, index]
-        )
+        return View(*(getattr(self, f.name)[:, index] for f in fields(self)))

@@ -15,6 +15,7 @@ from torchface.registration.face_model import ExpressionModel
 from torchface.registration.images import FrameImages
 from torchface.registration.options import ExpressionError, ExpressionOptions
 from torchface.registration.shading import capture_texture, shaded_albedo
+from torchface.registration.terms.base import jacobian
 from torchface.registration.terms.geometry import associate, geometry_rows
 from torchface.registration.terms.texture import texture_rows
 from torchface.registration.view import View
@@ -71,7 +72,8 @@ def test_geometry_rows_are_the_jacobian_of_point_to_plane(rig, frames) -> None:
     images = images_of(posed, torch.float64)
     x0 = true_weights(rig).double()[None] * 0.8
     corr = associate(model, pose64, x0, images, ExpressionOptions())
-    A, b, w = geometry_rows(model, pose64, corr, ExpressionOptions())
+    rows = geometry_rows(corr, View.of(model, pose64, x0, images.K), ExpressionOptions())
+    A, b = jacobian(model, pose64, rows), rows.b
     assert corr.valid.float().mean() > 0.5
 
     def residual(x: torch.Tensor) -> torch.Tensor:
@@ -102,7 +104,7 @@ def test_texture_rows_are_the_jacobian_of_the_linearised_photometric_residual(
     T = torch.rand(1, N, dtype=torch.float64)
     ones = torch.ones(1, N, dtype=torch.bool)
     rows_ = texture_rows(model, pose64, x0, T, ones, ones, images, ExpressionOptions())
-    A, b = rows_.A, rows_.b
+    A, b = jacobian(model, pose64, rows_), rows_.b
     Kd = images.K
 
     def project(x: torch.Tensor) -> torch.Tensor:
@@ -441,3 +443,36 @@ def test_rig_target_is_fitted_at_the_start_and_gated_by_visibility_only(rig, fra
     bare = ExpressionModel.from_rig(replace(rig, texture=None), opt)
     with pytest.raises(ExpressionError, match="no texture"):
         fit_expression(bare, images, pose, start, opt, texture="rig")
+
+
+@pytest.mark.parametrize("joint", [False, True])
+def test_row_terms_normal_equations_equal_the_dense_rows(rig, frames, joint: bool) -> None:
+    """A row term builds its Jacobian over the accepted rows only: its normal equations equal
+    those of the dense rows (every vertex, rejected ones at weight 0) with the pose columns."""
+    from torchface.registration.terms.base import FitState, Unknowns, pose_columns
+    from torchface.registration.terms.geometry import GeometryTerm
+    from torchface.registration.terms.texture import TextureTerm
+    from torchface.solvers.terms import gauss_newton_system
+
+    pose, _, posed = frames
+    pose64 = Rigid(pose.rotation.double(), pose.translation.double())
+    opt = ExpressionOptions(max_vertices=900)
+    model = ExpressionModel.from_rig(rig.to(torch.float64), opt).to(torch.float64)
+    images = images_of(posed, torch.float64)
+    x = true_weights(rig).double()[None] * 0.7
+    view = View.of(model, pose64, x, images.K)
+    unknowns = Unknowns(rig.num_shapes, joint)
+    center = view.X.mean(1)
+    state = FitState(model, images, opt, pose64, x, view, unknowns, center, x.new_zeros(1, 6), True, False)
+    for term in (GeometryTerm(), TextureTerm("rig")):
+        got = term.normal_equations(state)
+        rows = term.rows(state)
+        J = jacobian(model, pose64, rows)
+        if joint:
+            J = torch.cat((J, pose_columns(rows.points, center, rows.directions)), -1)
+        z = state.z
+        ref = gauss_newton_system((J @ z[0]) - rows.b, J, rows.weight)
+        assert int((rows.weight > 0).sum()) > 50
+        torch.testing.assert_close(got.hessian, ref.hessian, rtol=1e-9, atol=1e-6)
+        torch.testing.assert_close(got.gradient, ref.gradient, rtol=1e-9, atol=1e-8)
+        torch.testing.assert_close(got.cost, ref.cost, rtol=1e-9, atol=1e-12)

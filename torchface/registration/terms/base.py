@@ -113,78 +113,120 @@ class FitTerm(ABC):
 
 @dataclass(frozen=True)
 class Rows:
-    """A data term's weighted rows for one round (``r = A_x x + A_pose d - b``).
+    """A data term's weighted rows for one round, one per vertex: ``r_n = d_n . dX_n - b_n`` to
+    first order in the vertex's move ``dX_n``.
 
-    A: (B, N, m) d r / d x; b: (B, N); weight: (B, N) >= 0 (0: a rejected row);
-    directions: (B, N, 3) camera-frame direction of each row's dependence on its vertex,
-    ``d r / d X``; points: (B, N, 3) those vertices, camera frame.
+    b: (B, N); weight: (B, N) >= 0 (0: a rejected row); directions: (B, N, 3) ``d r / d X`` of
+    each row's vertex, camera frame; points: (B, N, 3) those vertices, camera frame;
+    vertices: (N,) the rows' positions in the model's subsample (None: row n is vertex n).
+
+    The Jacobian in the weights follows: ``A[n, k] = (R^T d_n) . delta_k,v(n)`` (a weight moves
+    vertex v by ``R delta_kv``), and so do the pose columns (``pose_columns``); ``b`` is given
+    at the round's x, i.e. ``r = A x' - b`` in the weights x'.
     """
 
-    A: Tensor
     b: Tensor
     weight: Tensor
     directions: Tensor
     points: Tensor
+    vertices: Tensor | None = None
+
+
+@dataclass(frozen=True)
+class KeptRows:
+    """One sample's accepted rows (weight > 0) with their Jacobian: A (K, P) over the round's
+    unknowns, b (K,), weight (K,)."""
+
+    A: Tensor
+    b: Tensor
+    weight: Tensor
 
 
 class RowTerm(FitTerm):
-    """A data term given by rows (``Rows``): the pose columns and the normal equations follow.
-    ``last`` holds the last round's rows for the statistics at the solution (``rms``)."""
+    """A data term given by rows (``Rows``): the Jacobian, the pose columns and the normal
+    equations follow, over the accepted rows only (a rejected row adds nothing; at a tracker's
+    sizes most of a head's vertices face away or miss the depth). ``last`` holds the last
+    round's accepted rows per sample and ``accepted`` their share, for the statistics at the
+    solution (``rms``)."""
 
     def __init__(self) -> None:
-        self.last: Rows | None = None
+        self.last: list[KeptRows] | None = None
+        self.accepted: Tensor | None = None
 
     @abstractmethod
     def rows(self, state: FitState) -> Rows:
         """This round's rows at ``state``."""
 
     def normal_equations(self, state: FitState) -> NormalEquations:
-        rows = self.last = self.rows(state)
-        A = rows.A
-        if state.unknowns.pose:
-            A = torch.cat((A, pose_columns(rows.points, state.center, rows.directions)), -1)
-        return row_normal_equations(A, rows.b, rows.weight, state.z)
+        rows = self.rows(state)
+        kept = [
+            kept_rows(state.model, state.pose.rotation[i], rows, i, state.center[i], state.unknowns.pose)
+            for i in range(rows.b.shape[0])
+        ]
+        self.last = kept
+        self.accepted = (rows.weight > 0).float().mean(-1)
+        return row_normal_equations(kept, state.z)
 
     def rms(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """At weights x (B, m), with the last round's rows: the RMS of the unweighted residuals
         over the accepted rows (B,) and the fraction of rows accepted (B,)."""
-        if self.last is None:
+        if self.last is None or self.accepted is None:
             nan = x.new_full((x.shape[0],), math.nan)
             return nan, nan
-        A, b, w = self.last.A, self.last.b, self.last.weight
-        ok = w > 0
-        r = torch.where(ok, (A @ x.unsqueeze(-1)).squeeze(-1) - b, 0.0)
-        return ((r * r).sum(-1) / ok.sum(-1).clamp_min(1)).sqrt(), ok.float().mean(-1)
+        m = x.shape[-1]
+        rms = []
+        for k, xi in zip(self.last, x):
+            r = k.A[:, :m] @ xi - k.b
+            rms.append(((r * r).sum() / max(r.numel(), 1)).sqrt())
+        return torch.stack(rms), self.accepted
 
 
-def row_normal_equations(A: Tensor, b: Tensor, w: Tensor, z: Tensor) -> NormalEquations:
-    """Normal equations of ``1/2 sum_n w_n (A_n z - b_n)^2`` at z: A (B, N, P), b, w (B, N), z
-    (B, P). Per sample (B is 1 while tracking), so that a batch gives the per-sample results bit
-    for bit; rejected rows (w = 0) add exact zeros."""
+def kept_rows(model: ExpressionModel, R: Tensor, rows: Rows, i: int, center: Tensor, pose: bool) -> KeptRows:
+    """Sample i's accepted rows with their Jacobian (``Rows``): R (3, 3) its rotation, center (3,)
+    the pose increment's centre, pose: with the 6 pose columns."""
+    keep = (rows.weight[i] > 0).nonzero().squeeze(-1)
+    d = rows.directions[i].index_select(0, keep)
+    vertices = keep if rows.vertices is None else rows.vertices.index_select(0, keep)
+    A = model.rows(d @ R, vertices)  # d @ R = R^T d as row vectors
+    if pose:
+        A = torch.cat((A, pose_columns(rows.points[i].index_select(0, keep), center, d)), -1)
+    return KeptRows(A, rows.b[i].index_select(0, keep), rows.weight[i].index_select(0, keep))
+
+
+def row_normal_equations(kept: list[KeptRows], z: Tensor) -> NormalEquations:
+    """Normal equations of ``1/2 sum_n w_n (A_n z - b_n)^2`` at z (B, P), per sample (B is 1
+    while tracking; each sample's rows are arrays of their own, so that a batch gives the
+    per-sample results bit for bit)."""
     Hs, gs, cs = [], [], []
-    for i in range(z.shape[0]):
-        Ai, wi = sample_of(A, i), w[i]
-        r = Ai @ z[i] - b[i]
-        Aw = Ai * wi.unsqueeze(-1)
+    for k, zi in zip(kept, z):
+        r = k.A @ zi - k.b
+        Aw = k.A * k.weight.unsqueeze(-1)
         # H[p, q] = sum_n A[n, p] w[n] A[n, q]; g[p] = sum_n A[n, p] w[n] r[n]
-        H = Aw.mT @ Ai
+        H = Aw.mT @ k.A
         Hs.append(0.5 * (H + H.mT))  # symmetric to the last bit (the solver checks)
         gs.append(r @ Aw)
-        cs.append(0.5 * (r * r * wi).sum())
+        cs.append(0.5 * (r * r * k.weight).sum())
     return NormalEquations(torch.stack(Hs), torch.stack(gs), torch.stack(cs))
+
+
+def jacobian(model: ExpressionModel, pose: Rigid, rows: Rows) -> Tensor:
+    """The dense Jacobian of every row (accepted or not) in the weights: (B, N, m) (for tests
+    and diagnostics; the fit builds only the accepted rows)."""
+    d = rows.directions @ pose.rotation  # R^T d
+    return torch.stack([model.rows(d[i], rows.vertices) for i in range(d.shape[0])])
 
 
 def pose_columns(X: Tensor, center: Tensor, directions: Tensor) -> Tensor:
     """Jacobian columns of rows ``r = d . (exp([w]) (X - c) + c + tau - q)`` in the pose
-    increment (w, tau) at 0: (B, N, 6) = ((X - c) x d, d).
+    increment (w, tau) at 0: (..., N, 6) = ((X - c) x d, d).
 
-    X: (B, N, 3) posed vertices, camera frame; center: (B, 3) the rotation's centre c (the
-    face's centroid: keeps rotation and translation apart); directions: (B, N, 3) the rows'
+    X: (..., N, 3) posed vertices, camera frame; center: (..., 3) the rotation's centre c (the
+    face's centroid: keeps rotation and translation apart); directions: (..., N, 3) the rows'
     camera-frame directions d (data normals for point-to-plane, d I / d X for texture).
     """
     # d/dw of d . (w x a) = (a x d) . w, the cross product written out (torch.linalg.cross costs
     # several times more at these sizes)
-    a = X - center.unsqueeze(1)
+    a = X - center.unsqueeze(-2)
     ax, ay, az = a.unbind(-1)
     dx, dy, dz = directions.unbind(-1)
     return torch.stack((ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx, dx, dy, dz), dim=-1)

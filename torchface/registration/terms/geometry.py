@@ -61,20 +61,13 @@ def associate(
     return Correspondences(q, nd, ok)
 
 
-def geometry_rows(
-    model: ExpressionModel, pose: Rigid, corr: Correspondences, options: ExpressionOptions
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Point-to-plane rows for fixed correspondences: A (B, N, m), b (B, N), weight (B, N).
-
-    ``r(x) = n . (R (neutral + D x) + t - q) = A x - b`` exactly (linear in x).
-    """
-    R, t = pose.rotation, pose.translation
+def geometry_rows(corr: Correspondences, view: View, options: ExpressionOptions) -> Rows:
+    """Point-to-plane rows for fixed correspondences at the view's x: ``r(x') = n . (X(x') - q)
+    = A x' - b`` exactly (linear in x'), ``b = -n . (X - moved - q)`` (``X - moved``: the posed
+    neutral)."""
     nd, q, ok = corr.normals, corr.points, corr.valid
-    # r = sum_k x_k (R^T n) . delta_k + n . (R neutral + t - q)
-    A = model.rows(nd @ R)  # nd @ R = R^T n as row vectors
-    X0 = model.neutral @ R.mT + t.unsqueeze(1)
-    b = torch.where(ok, -((X0 - q) * nd).sum(-1), 0.0)
-    return A, b, ok.to(A.dtype) / options.sigma_geo_m**2
+    b = torch.where(ok, -((view.X - view.moved - q) * nd).sum(-1), 0.0)
+    return Rows(b, ok.to(b.dtype) / options.sigma_geo_m**2, nd, view.X)
 
 
 class GeometryTerm(RowTerm):
@@ -84,5 +77,4 @@ class GeometryTerm(RowTerm):
 
     def rows(self, state: FitState) -> Rows:
         corr = associate(state.model, state.pose, state.x, state.images, state.options, state.view)
-        A, b, w = geometry_rows(state.model, state.pose, corr, state.options)
-        return Rows(A, b, w, corr.normals, state.view.X)
+        return geometry_rows(corr, state.view, state.options)

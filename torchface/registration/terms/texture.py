@@ -26,7 +26,7 @@ from torchface.registration.face_model import ExpressionModel
 from torchface.registration.images import FrameImages
 from torchface.registration.options import ExpressionOptions
 from torchface.registration.shading import shade
-from torchface.registration.terms.base import FitState, Rows, RowTerm, sample_of
+from torchface.registration.terms.base import FitState, Rows, RowTerm
 from torchface.registration.view import View
 from torchface.registration.visibility import visibility
 
@@ -47,7 +47,6 @@ def texture_rows(
 ) -> Rows:
     """Linearised photometric rows at x of the ``model.texture_rows`` vertices (all N when
     None). texture: (B, N) or (N,) target intensities; texture_valid, visible: (B, N) bool."""
-    R = pose.rotation
     view = (view or View.of(model, pose, x, images.K)).rows(model.texture_rows)
     X, u, v, iz = view.X, view.u, view.v, view.iz
     sel = model.texture_rows
@@ -65,14 +64,13 @@ def texture_rows(
     gfu, gfv = gu * fx * iz, gv * fy * iz
     jz = -(gfu * X[..., 0] + gfv * X[..., 1]) * iz
     jcam = torch.stack((gfu, gfv, jz), dim=-1)  # (B, N, 3) d I / d X_cam
-    A = model.rows(jcam @ R, texture=True)  # R^T j: d I / d X_model
     resid = I - texture
-    # b = A x - resid, per sample (a batch gives the per-sample values bit for bit)
-    b = torch.stack([sample_of(A, i) @ x[i] for i in range(x.shape[0])]) - resid
+    # r(x') ~= resid + jcam . (X(x') - X) = A x' - b with A x = jcam . moved (module docstring)
+    b = (jcam * view.moved).sum(-1) - resid
     ok = inside & texture_valid & visible
     robust = (options.texture_huber / resid.abs().clamp_min(1e-12)).clamp(max=1.0)
     w = ok.to(x.dtype) * robust * gain / options.sigma_im**2
-    return Rows(A, b, w, jcam, X)
+    return Rows(b, w, jcam, X, sel)
 
 
 class TextureTerm(RowTerm):
