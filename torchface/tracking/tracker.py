@@ -151,10 +151,12 @@ class Tracker:
         """(m,) the expression the next frame's ICP registers (a copy)."""
         return self.rigid_stage.model.weights.clone()
 
+    @torch.inference_mode()
     def set_expression(self, weights: Tensor) -> None:
         """Use ``weights`` (m,) as the expression ICP registers from the next frame on."""
         self.rigid_stage.model.set_expression(weights)
 
+    @torch.inference_mode()
     def reset(self) -> None:
         """Forget the pose: the next frame starts from a detection (the expression's history and
         a frame-to-frame texture go too: they belong to the lost track)."""
@@ -165,6 +167,10 @@ class Tracker:
         self.set_expression(self._initial_weights)
 
     # -------------------------------------------------------------- the loop
+    # inference mode: no autograd bookkeeping per operation (measured: a fifth of a frame's CPU
+    # time); every method that changes the tracker's tensors runs in it, so that none of them is
+    # modified in place outside it
+    @torch.inference_mode()
     def process(self, frame: Frame) -> FrameResult:
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
