@@ -22,8 +22,7 @@ from torchface.geometry.transforms import Rigid
 from torchface.registration.face_model import ExpressionModel
 from torchface.registration.images import FrameImages
 from torchface.registration.options import ExpressionError, ExpressionOptions
-from torchface.registration.terms.base import sample_of
-from torchface.registration.view import View
+from torchface.registration.view import View, sample_of
 from torchface.registration.visibility import visibility
 
 MIN_SHADING_VERTICES = 50

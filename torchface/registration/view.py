@@ -43,3 +43,10 @@ class View:
         if index is None:
             return self
         return View(*(getattr(self, f.name)[:, index] for f in fields(self)))
+
+
+def sample_of(t: Tensor, i: int) -> Tensor:
+    """``t[i]`` in memory of its own: BLAS results can depend on where an operand starts in
+    memory, and a batch's sample i > 0 starts mid-buffer; a copy starts where a lone sample's
+    array does, so that a batch gives the per-sample results bit for bit (no copy for B = 1)."""
+    return t[0] if t.shape[0] == 1 else t[i].clone()

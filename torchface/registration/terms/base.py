@@ -230,10 +230,3 @@ def pose_columns(X: Tensor, center: Tensor, directions: Tensor) -> Tensor:
     ax, ay, az = a.unbind(-1)
     dx, dy, dz = directions.unbind(-1)
     return torch.stack((ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx, dx, dy, dz), dim=-1)
-
-
-def sample_of(t: Tensor, i: int) -> Tensor:
-    """``t[i]`` in memory of its own: BLAS results can depend on where an operand starts in
-    memory, and a batch's sample i > 0 starts mid-buffer; a copy starts where a lone sample's
-    array does, so that a batch gives the per-sample results bit for bit (no copy for B = 1)."""
-    return t[0] if t.shape[0] == 1 else t[i].clone()
