@@ -9,6 +9,15 @@ device named by a recording would block or never end), up to a size limit. Given
 ``size``, a decoder refuses an image of another size from its header, before decoding pixels (a
 PNG header may claim gigapixels).
 
+Pixels are decoded by OpenCV where it is installed (the ``detect`` extra) and gives the same
+array as Pillow, else by Pillow: measured on a 640x480 frame, OpenCV decodes an 8-bit RGB PNG in
+~5 ms of CPU where Pillow takes ~8 and a 16-bit depth PNG ~10% faster (bench/decode.py); JPEG
+stays with Pillow (see ``_cv2_color``). Pillow still reads the header first (format, mode, size: the
+checks above and its decompression-bomb limit apply before any pixel is decoded), and OpenCV is
+used only for the layouts whose output is tested to be bit-identical to Pillow's
+(tests/torchface/sensors/test_decode.py). A file OpenCV cannot decode, or decodes to another
+shape, is decoded again by Pillow, so a broken file gets Pillow's error (or its result) as before.
+
 Writers go through ``write_atomic``: data is written to a temporary name in the same directory,
 flushed, fsynced, then ``os.replace``d onto its final name, so a reader (or a process killed
 half-way) never sees a partial file under the final name.
@@ -16,12 +25,15 @@ half-way) never sees a partial file under the final name.
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import re
 import stat
+import struct
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -128,20 +140,116 @@ def _size_error(path: Path, got: tuple[int, int], want: tuple[int, int]) -> Fram
     return FrameDecodeError(path, f"size {got[0]}x{got[1]} differs from the intrinsics' {want[0]}x{want[1]}")
 
 
-def _pil_decode(path: Path, data: bytes, size: tuple[int, int] | None) -> Image.Image:
+def _pil_open(path: Path, data: bytes, size: tuple[int, int] | None) -> Image.Image:
+    """The image's header (format, mode, size) read by Pillow; no pixel is decoded yet."""
     try:
         with warnings.catch_warnings():
             if size is not None:  # checked below, before any pixel is decoded
                 warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             img = Image.open(io.BytesIO(data))
-        if size is not None and img.size != size:
-            raise _size_error(path, img.size, size)  # from the header, before any pixel is decoded
+    except Exception as e:  # PIL raises OSError, SyntaxError, ValueError... for broken files
+        raise FrameDecodeError(path, f"cannot be decoded ({type(e).__name__}: {_short(e)})") from None
+    if size is not None and img.size != size:
+        raise _size_error(path, img.size, size)  # from the header, before any pixel is decoded
+    return img
+
+
+def _pil_load(path: Path, img: Image.Image) -> Image.Image:
+    try:
         img.load()
-    except FrameDecodeError:
-        raise
     except Exception as e:  # PIL raises OSError, SyntaxError, ValueError... for broken files
         raise FrameDecodeError(path, f"cannot be decoded ({type(e).__name__}: {_short(e)})") from None
     return img
+
+
+@functools.cache
+def _cv2() -> Any:
+    """OpenCV's module, or None when it is not installed; imported on the first frame, not at
+    import time (it costs ~0.1 s of start-up)."""
+    try:
+        import cv2
+    except ImportError:
+        return None
+    return cv2
+
+
+def _png_layout(data: bytes) -> tuple[int, int]:
+    """(bit depth, colour type) from the PNG's IHDR chunk; (0, 0), a layout left to Pillow, if
+    IHDR is not the first chunk or the chunks are cut or claim more bytes than the file holds."""
+    if data[12:16] != b"IHDR" or len(data) < 26 or not _png_chunks_whole(data):
+        return 0, 0
+    return data[24], data[25]
+
+
+_PNG_CHUNK_HEAD = struct.Struct(">I4s")
+
+
+def _png_chunks_whole(data: bytes) -> bool:
+    """Whether ``data``'s chunks (length, type, body, CRC) fit in it, up to an IEND chunk.
+
+    OpenCV's PNG reader believes a chunk's length field: a flipped bit there made it spend 4-11 s
+    and gigabytes on a 300-byte file (test_decode.py). Such a file, or a cut one, goes to Pillow."""
+    pos, n = 8, len(data)
+    while pos + 12 <= n:
+        length, kind = _PNG_CHUNK_HEAD.unpack_from(data, pos)
+        pos += 12 + length
+        if length >= 2**31 or pos > n:  # the PNG standard caps lengths at 2^31 - 1
+            return False
+        if kind == b"IEND":
+            return True
+    return False
+
+
+# (bit depth, colour type) of the PNGs OpenCV decodes exactly as Pillow does (test_decode.py):
+# for colour, grey of 2-8 bits, palette of 1-8, grey+alpha, RGB and RGBA of 8 and 16 bits (alpha
+# dropped, grey and palette expanded, 16-bit samples cut to their high byte, as Pillow's
+# convert("RGB") does); 16-bit grey for depth. Other layouts go to Pillow.
+_CV2_COLOR_PNG = {
+    (2, 0),
+    (4, 0),
+    (8, 0),
+    (8, 2),
+    (16, 2),
+    (1, 3),
+    (2, 3),
+    (4, 3),
+    (8, 3),
+    (8, 4),
+    (8, 6),
+    (16, 6),
+}
+_CV2_DEPTH_PNG = {(16, 0)}
+
+
+def _cv2_decode(data: bytes, flags: int, shape: tuple[int, ...], dtype: type) -> np.ndarray | None:
+    """OpenCV's decode of ``data`` if it has the expected shape and dtype, else None."""
+    cv2 = _cv2()
+    if cv2 is None:
+        return None
+    try:
+        arr = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error:
+        return None
+    if arr is None or arr.shape != shape or arr.dtype != dtype:
+        return None
+    return arr
+
+
+def _cv2_color(kind: str, img: Image.Image, data: bytes) -> np.ndarray | None:
+    # JPEG stays with Pillow: where a damaged file's header reads differently to Pillow's own
+    # parser and to libjpeg, or data is missing (libjpeg fills it with grey), OpenCV returns an
+    # image that Pillow refuses (found by test_decode.py's damaged files)
+    cv2 = _cv2()
+    if cv2 is None or kind != "png" or _png_layout(data) not in _CV2_COLOR_PNG:
+        return None
+    w, h = img.size
+    # Pillow ignores EXIF orientation; so must OpenCV
+    rgb = getattr(cv2, "IMREAD_COLOR_RGB", None)
+    flags = (rgb if rgb is not None else cv2.IMREAD_COLOR) | cv2.IMREAD_IGNORE_ORIENTATION
+    arr = _cv2_decode(data, flags, (h, w, 3), np.uint8)
+    if arr is not None and rgb is None:  # OpenCV < 4.11 decodes to BGR only
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+    return arr
 
 
 def _short(e: BaseException, n: int = 120) -> str:
@@ -158,10 +266,15 @@ def read_depth_png(path: str | os.PathLike[str], size: tuple[int, int] | None = 
     path = Path(path)
     data = _read_bytes(path)
     _check_kind(path, data, ("png",))
-    img = _pil_decode(path, data, size)
+    img = _pil_open(path, data, size)
     if img.mode not in ("I;16", "I;16B", "I;16L", "I"):
         raise FrameDecodeError(path, f"expected a 16-bit single-channel depth PNG, got PIL mode {img.mode!r}")
-    arr = np.asarray(img)
+    cv2 = _cv2()
+    if cv2 is not None and _png_layout(data) in _CV2_DEPTH_PNG:
+        fast = _cv2_decode(data, cv2.IMREAD_UNCHANGED, (img.size[1], img.size[0]), np.uint16)
+        if fast is not None:
+            return fast
+    arr = np.asarray(_pil_load(path, img))
     if arr.dtype != np.uint16:
         if arr.min(initial=0) < 0 or arr.max(initial=0) > 65535:
             raise FrameDecodeError(path, "depth values outside the 16-bit range")
@@ -191,11 +304,14 @@ def read_color(
         if arr.dtype != np.uint8:
             raise FrameDecodeError(path, "expected an 8-bit PPM (maxval < 256), got a 16-bit one")
         return arr
-    img = _pil_decode(path, data, size)
+    img = _pil_open(path, data, size)
     # 16-bit colour PNGs open as "RGB" with the low bytes dropped, or as I;16 (grey): refuse the latter
     if img.mode not in ("RGB", "RGBA", "L", "LA", "P", "PA"):
         raise FrameDecodeError(path, f"expected an 8-bit colour image, got PIL mode {img.mode!r}")
-    return np.ascontiguousarray(np.asarray(img.convert("RGB")))
+    fast = _cv2_color(kind, img, data)
+    if fast is not None:
+        return fast
+    return np.ascontiguousarray(np.asarray(_pil_load(path, img).convert("RGB")))
 
 
 _PNM_HEADER = re.compile(rb"\A(P[56])(?:\s|#[^\n]*\n)+(\d+)(?:\s|#[^\n]*\n)+(\d+)(?:\s|#[^\n]*\n)+(\d+)\s")
