@@ -25,7 +25,8 @@ checkout, so that a refinement re-runs only new settings; ``--fresh`` ignores th
 
     .venv/bin/python bench/settings.py [--rigs default,ict] [--frames 60]
         [--max-vertices 4000,3000,2000,1500] [--outer 2,1] [--inner 4] [--rigid-points 1500]
-        [--seqs 20@0.65,20@0.9,95@0.65,95@0.9] [--work /tmp/torchface-bench-settings] [--fresh]
+        [--only MV:OUTER:INNER:RP,...] [--null KEY=VALUE] [--seqs 20@0.65,20@0.9,95@0.65,95@0.9]
+        [--work /tmp/torchface-bench-settings] [--fresh]
 """
 
 from __future__ import annotations
@@ -65,90 +66,135 @@ KNOBS = {  # short name -> config key
 }
 
 
-def overrides_of(setting: dict[str, int]) -> list[str]:
-    return [f"{KNOBS[k]}={v}" for k, v in setting.items()]
+def overrides_of(setting: dict[str, Any]) -> list[str]:
+    return [f"{KNOBS[k]}={v}" for k, v in setting.items() if k in KNOBS] + list(setting.get("null", ()))
 
 
-def tag_of(setting: dict[str, int]) -> str:
-    return "_".join(f"{k}{v}" for k, v in setting.items())
+def tag_of(setting: dict[str, Any]) -> str:
+    tag = "_".join(f"{k}{v}" for k, v in setting.items() if k in KNOBS)
+    return tag + "".join("_null_" + o.replace("=", "-") for o in setting.get("null", ()))
 
 
-def track_timed(
-    seq: Path, rig: Rig, prior: Path | None, overrides: list[str], out: Path
-) -> list[dict[str, Any]]:
-    """Track ``seq`` into ``out`` (the artifacts of track/batch.py, for track.evaluate); per frame
-    its status and the thread / process CPU and wall time of ``Tracker.process`` (ms)."""
+def fit_vertices(rig: Rig, max_vertices: int) -> int:
+    """Vertices the expression fit uses: the subsample is every k-th vertex with an integer k, so
+    max_vertices only takes effect where ceil(n / max_vertices) changes."""
+    from torchface.registration.face_model import ExpressionModel
+    from torchface.registration.options import ExpressionOptions
+
+    return int(ExpressionModel.from_rig(rig, ExpressionOptions(max_vertices=max_vertices)).index.numel())
+
+
+def track_lockstep(
+    seq: Path, rig: Rig, prior: Path | None, settings: list[dict[str, Any]], outs: list[Path]
+) -> list[list[dict[str, Any]]]:
+    """Track ``seq`` once per setting, into ``outs`` (the artifacts of track/batch.py, for
+    track.evaluate), the settings' trackers taking each frame in turn (the order rotating by
+    frame): a change of the machine's load hits them alike, so their CPU times pair frame by
+    frame. Per setting and frame: the status, the fit's Gauss-Newton iterations, and the thread
+    CPU, process CPU and wall time of ``Tracker.process`` (ms)."""
+    from contextlib import ExitStack
+
     from torchface.priors.prior_file import load_prior
     from torchface.sensors.sources import open_source
     from torchface.tracking.tracker import Tracker
     from track.outputs import ResultWriter
 
-    cfg = load_config(None, overrides)
-    window = None if prior is None else load_prior(prior).window_prior(torch.float64)
-    tracker = Tracker(rig, cfg, prior=window)
-    frames: list[dict[str, Any]] = []
+    cfgs = [load_config(None, overrides_of(st)) for st in settings]
+    prior_s = None if prior is None else str(prior)
+    trackers = [
+        Tracker(rig, c, prior=None if prior is None else load_prior(prior).window_prior(torch.float64))
+        for c in cfgs
+    ]
+    frames: list[list[dict[str, Any]]] = [[] for _ in settings]
     # no prefetch thread: reading is outside the timed call either way, and a plain loop keeps
     # the process CPU of the call comparable with its thread CPU
     src = open_source(str(seq))
-    with ResultWriter(
-        out, list(tracker.rig.names), str(seq), "bench", None if prior is None else str(prior), cfg
-    ) as w:
-        for frame in src:
-            c0, p0, t0 = time.thread_time(), time.process_time(), time.perf_counter()
-            r = tracker.process(frame)
-            c1, p1, t1 = time.thread_time(), time.process_time(), time.perf_counter()
-            w.write(r)
-            frames.append({"status": r.status, "cpu_ms": (c1 - c0) * 1e3, "proc_ms": (p1 - p0) * 1e3,
-                           "wall_ms": (t1 - t0) * 1e3})  # fmt: skip
-        w.finish(fps=float(getattr(src, "fps", 0.0)) or 30.0, wall_s=0.0)
+    with ExitStack() as stack:
+        writers = [
+            stack.enter_context(ResultWriter(out, list(t.rig.names), str(seq), "bench", prior_s, c))
+            for out, t, c in zip(outs, trackers, cfgs)
+        ]
+        for k, frame in enumerate(src):
+            for j in (np.arange(len(settings)) + k) % len(settings):
+                c0, p0, t0 = time.thread_time(), time.process_time(), time.perf_counter()
+                r = trackers[j].process(frame)
+                c1, p1, t1 = time.thread_time(), time.process_time(), time.perf_counter()
+                writers[j].write(r)
+                frames[j].append({"status": r.status, "iters": r.expression.get("iterations"),
+                                  "cpu_ms": (c1 - c0) * 1e3, "proc_ms": (p1 - p0) * 1e3,
+                                  "wall_ms": (t1 - t0) * 1e3})  # fmt: skip
+        for w in writers:
+            w.finish(fps=float(getattr(src, "fps", 0.0)) or 30.0, wall_s=0.0)
     close = getattr(src, "close", None)
     if close is not None:
         close()
     return frames
 
 
-def setting_row(
-    rig_name: str, rig: Rig, seqs: list[Path], prior: Path | None, setting: dict[str, int], work: Path
-) -> dict[str, Any]:
-    """One row: accuracy pooled and per sequence, thread CPU per tracked frame."""
+def setting_rows(
+    rig_name: str, rig: Rig, seqs: list[Path], prior: Path | None, settings: list[dict[str, Any]], work: Path
+) -> list[dict[str, Any]]:
+    """A row per setting: accuracy pooled and per sequence, thread CPU per tracked frame, and
+    ``cpu_rel``: the median over frames of its CPU over the first setting's on the same frame
+    (tracked in lockstep: ``track_lockstep``)."""
     from track.evaluate import evaluate_many
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    pairs: list[list[tuple[Path, Path]]] = [[] for _ in settings]
+    timed: list[list[dict[str, Any]]] = [[] for _ in settings]
     try:
-        pairs, timed = [], []
         for k, seq in enumerate(seqs):
-            out = work / "out" / f"{rig_name}_{tag_of(setting)}_{k}"
-            timed.extend(track_timed(seq, rig, prior, overrides_of(setting), out))
-            pairs.append((out, seq))
+            outs = [work / "out" / f"{rig_name}_{tag_of(st)}_{k}" for st in settings]
+            for j, got in enumerate(track_lockstep(seq, rig, prior, settings, outs)):
+                timed[j].extend(got)
+                pairs[j].append((outs[j], seq))
     finally:
         torch.set_num_threads(threads)
-    ev = evaluate_many(pairs, rig)
-    per_seq = [evaluate_many([p], rig) for p in pairs]
-    tracking = [f for f in timed if f["status"] == "tracking"]
-    if not tracking:
-        raise RuntimeError(f"{rig_name} {tag_of(setting)}: no frame tracked from the previous pose")
-    cpu = np.array([f["cpu_ms"] for f in tracking])
-    proc = np.array([f["proc_ms"] for f in tracking])
-    wall = np.array([f["wall_ms"] for f in tracking])
-    regions = ev["region_vertex_mm"]
-    return {
-        "rig": rig_name,
-        **setting,
-        "vert_med": ev["vertex_mm"]["median"],
-        "vert_p95": ev["vertex_mm"]["p95"],
-        "eyes_p95": regions.get("eyes", {}).get("p95"),
-        "mouth_p95": regions.get("mouth", {}).get("p95"),
-        "mae": ev["arkit_mae"],
-        "seq_vert_med": [e["vertex_mm"]["median"] for e in per_seq],
-        "seq_mae": [e["arkit_mae"] for e in per_seq],
-        "cpu_med": float(np.median(cpu)),
-        "cpu_p95": float(np.quantile(cpu, 0.95)),
-        "proc_thr": float(proc.sum() / cpu.sum()) if cpu.sum() > 0 else None,
-        "wall_med": float(np.median(wall)),
-        "tracked": len(tracking),
-        "lost": ev["lost"],
-    }
+    rows = []
+    for setting, pair, frames in zip(settings, pairs, timed):
+        ev = evaluate_many(pair, rig)
+        per_seq = [evaluate_many([p], rig) for p in pair]
+        tracking = [f for f in frames if f["status"] == "tracking"]
+        if not tracking:
+            raise RuntimeError(f"{rig_name} {tag_of(setting)}: no frame tracked from the previous pose")
+        both = [(f["cpu_ms"], b["cpu_ms"]) for f, b in zip(frames, timed[0])
+                if f["status"] == b["status"] == "tracking" and b["cpu_ms"] > 0]  # fmt: skip
+        cpu = np.array([f["cpu_ms"] for f in tracking])
+        proc = np.array([f["proc_ms"] for f in tracking])
+        wall = np.array([f["wall_ms"] for f in tracking])
+        iters = [f["iters"] for f in tracking if f["iters"] is not None]
+        regions = ev["region_vertex_mm"]
+        rows.append({
+            "rig": rig_name,
+            **{k: setting[k] for k in KNOBS},
+            "null": " ".join(setting.get("null", ())),
+            "fit_verts": fit_vertices(rig, setting["mv"]),
+            "vert_med": ev["vertex_mm"]["median"],
+            "vert_p95": ev["vertex_mm"]["p95"],
+            "eyes_p95": regions.get("eyes", {}).get("p95"),
+            "mouth_p95": regions.get("mouth", {}).get("p95"),
+            "mae": ev["arkit_mae"],
+            "seq_vert_med": [e["vertex_mm"]["median"] for e in per_seq],
+            "seq_mae": [e["arkit_mae"] for e in per_seq],
+            "seq_vert_p95": [e["vertex_mm"]["p95"] for e in per_seq],
+            "cpu_med": float(np.median(cpu)),
+            "cpu_p95": float(np.quantile(cpu, 0.95)),
+            "cpu_rel": float(np.median([a / b for a, b in both])) if both else None,
+            "gn_iters": float(np.mean(iters)) if iters else None,
+            "proc_thr": float(proc.sum() / cpu.sum()) if cpu.sum() > 0 else None,
+            "wall_med": float(np.median(wall)),
+            "tracked": len(tracking),
+            "lost": ev["lost"],
+        })  # fmt: skip
+    return rows
+
+
+def setting_row(
+    rig_name: str, rig: Rig, seqs: list[Path], prior: Path | None, setting: dict[str, Any], work: Path
+) -> dict[str, Any]:
+    """``setting_rows`` of one setting."""
+    return setting_rows(rig_name, rig, seqs, prior, [setting], work)[0]
 
 
 def judge(rows: list[dict[str, Any]]) -> None:
@@ -204,6 +250,13 @@ def main() -> None:
     ap.add_argument(
         "--work", default="/tmp/torchface-bench-settings", help="cache of sequences, priors, rows"
     )
+    ap.add_argument(
+        "--null", action="append", default=[], metavar="KEY=VALUE",
+        help="also a row of the defaults with this harmless change (say sigma_geo_m 1 %% off): its distance "
+        "from the defaults is the accuracy's noise floor on these sequences; repeatable",
+    )  # fmt: skip
+    ap.add_argument("--only", default=None, metavar="MV:OUTER:INNER:RP,...",
+                    help="these settings instead of the product of the four lists")  # fmt: skip
     ap.add_argument("--fresh", action="store_true", help="re-run settings whose rows are cached")
     ap.add_argument("--name", default="settings", help="results file bench/results/NAME.json")
     args = ap.parse_args()
@@ -213,13 +266,16 @@ def main() -> None:
     d = load_config(None)
     default = {"mv": d.expression.solver.max_vertices, "outer": d.expression.solver.outer_iterations,
                "inner": d.expression.solver.inner_iterations, "rp": d.rigid.max_points}  # fmt: skip
-    grid = [
+    grid: list[dict[str, Any]] = [
         dict(zip(KNOBS, v))
         for v in itertools.product(
             _ints(args.max_vertices), _ints(args.outer), _ints(args.inner), _ints(args.rigid_points)
         )
     ]
+    if args.only:
+        grid = [dict(zip(KNOBS, _ints(v.replace(":", ",")))) for v in args.only.split(",")]
     grid = [default] + [g for g in grid if g != default]  # the defaults first: the baseline
+    grid += [{**default, "null": [o]} for o in args.null]
     commit = _code_version()
     cache = work / "rows" / commit
     cache.mkdir(parents=True, exist_ok=True)
@@ -246,15 +302,21 @@ def main() -> None:
             for s, dist in seq_specs
         ]
         print(f"{rig_name}: prior and sequences ready in {time.perf_counter() - t0:.0f} s", flush=True)
-        for setting in grid:
-            key = cache / f"{rig_name}_{tag_of(setting)}_{args.frames}_{args.seqs}.json"
-            if key.is_file() and not args.fresh:
-                row = json.loads(key.read_text())
-            else:
-                t0 = time.perf_counter()
-                row = setting_row(rig_name, rig, seqs, prior, setting, work)
-                key.write_text(json.dumps(row))
-                print(f"  ({time.perf_counter() - t0:.0f} s)", end="")
+        keys = [cache / f"{rig_name}_{tag_of(st)}_{args.frames}_{args.seqs}.json" for st in grid]
+        todo = [st for st, key in zip(grid, keys) if args.fresh or not key.is_file()]
+        if todo:
+            # the defaults run again beside every group: cpu_rel pairs against them (lockstep)
+            group = [grid[0]] + [st for st in todo if st is not grid[0]]
+            t0 = time.perf_counter()
+            for st, row in zip(group, setting_rows(rig_name, rig, seqs, prior, group, work)):
+                (cache / f"{rig_name}_{tag_of(st)}_{args.frames}_{args.seqs}.json").write_text(
+                    json.dumps(row)
+                )
+            print(f"  {len(group)} settings in lockstep: {time.perf_counter() - t0:.0f} s", flush=True)
+        for setting, key in zip(grid, keys):
+            row = json.loads(key.read_text())
+            row.setdefault("fit_verts", fit_vertices(rig, row["mv"]))  # rows cached before these columns
+            row.setdefault("null", "")
             print(
                 f"  {tag_of(setting)}: vertex {row['vert_med']:.3f} / {row['vert_p95']:.2f} mm, "
                 f"MAE {row['mae']:.4f}, CPU {row['cpu_med']:.1f} / {row['cpu_p95']:.1f} ms",
@@ -263,12 +325,18 @@ def main() -> None:
             rows.append(row)
     judge(rows)
     columns = [
-        "rig", *KNOBS, "vert_med", "vert_p95", "eyes_p95", "mouth_p95", "mae", "spread_vert", "spread_mae",
-        "worst_dvert_%", "worst_dmae", "dp95_%", "ok", "cpu_med", "cpu_p95", "proc_thr", "tracked", "lost",
+        "rig", *KNOBS, "fit_verts", "null", "vert_med", "vert_p95", "eyes_p95", "mouth_p95", "mae",
+        "spread_vert", "spread_mae",
+        "worst_dvert_%", "worst_dmae", "dp95_%", "ok", "cpu_med", "cpu_p95", "cpu_rel", "gn_iters",
+        "proc_thr", "tracked", "lost",
     ]  # fmt: skip
     best: dict[str, dict[str, Any]] = {}
     for r in rows:
-        if r["ok"] == "yes" and (r["rig"] not in best or r["cpu_med"] < best[r["rig"]]["cpu_med"]):
+        if (
+            r["ok"] == "yes"
+            and not r["null"]
+            and (r["rig"] not in best or r["cpu_med"] < best[r["rig"]]["cpu_med"])
+        ):
             best[r["rig"]] = r
     extra = {
         "frames": args.frames,

@@ -26,18 +26,19 @@ def tiny(tmp_path_factory):
 
 def test_row_runs_the_setting_on_every_sequence(tiny) -> None:
     rig, seqs, root = tiny
-    setting = {"mv": 300, "outer": 1, "inner": 2, "rp": 400}
+    setting = {"mv": 300, "outer": 1, "inner": 2, "rp": 400, "null": ["expression.solver.sigma_geo_m=0.002"]}
     row = setting_row("tiny", rig, seqs, None, setting, root)
+    assert 150 < row["fit_verts"] <= 300  # every k-th vertex: at most max_vertices
     assert len(row["seq_vert_med"]) == len(row["seq_mae"]) == 2
     assert row["tracked"] > 0 and row["cpu_med"] > 0 and row["cpu_p95"] >= row["cpu_med"]
     assert all(math.isfinite(v) for v in (row["vert_med"], row["vert_p95"], row["mae"]))
     # the tracker really ran with the setting (the config each output records)
-    cfg = json.loads((root / "out" / "tiny_mv300_outer1_inner2_rp400_1" / "diagnostics.json").read_text())[
-        "config"
-    ]
+    out = root / "out" / "tiny_mv300_outer1_inner2_rp400_null_expression.solver.sigma_geo_m-0.002_1"
+    cfg = json.loads((out / "diagnostics.json").read_text())["config"]
     assert cfg["expression"]["solver"]["max_vertices"] == 300
     assert cfg["expression"]["solver"]["outer_iterations"] == 1
     assert cfg["rigid"]["max_points"] == 400
+    assert cfg["expression"]["solver"]["sigma_geo_m"] == 0.002
 
 
 def _row(vert: list[float], mae: list[float], p95: float) -> dict:
