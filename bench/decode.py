@@ -8,7 +8,8 @@ decode): the median of ``--repeat`` calls of this thread's CPU time (time.thread
 agents' load on the machine counts less than in wall time. Files: the first frame pair of
 shared/data/sample-tum-ict (PNGs from a renderer outside the project) when it is there, and the
 same pixels written by the project's own encoder (png_bytes) at zlib level 1 (recordings) and 0
-(live capture); without the sample, a synthetic gradient frame.
+(live capture: rows unfiltered), and at level 0 with OpenCV's row filters (as png_bytes wrote
+live recordings before); without the sample, a synthetic gradient frame.
 """
 
 from __future__ import annotations
@@ -82,6 +83,16 @@ def main() -> None:
                 p = Path(tmp) / f"{name}-{level}.png"
                 p.write_bytes(png_bytes(arr, level))
                 files[f"png_bytes level {level} {name}"] = p
+        try:
+            import cv2
+        except ImportError:
+            pass
+        else:  # level 0 as png_bytes wrote it before its rows were left unfiltered
+            for name, arr in (("colour", rgb[..., ::-1]), ("depth", depth)):
+                p = Path(tmp) / f"{name}-0-filtered.png"
+                ok, data = cv2.imencode(".png", np.ascontiguousarray(arr), [cv2.IMWRITE_PNG_COMPRESSION, 0])
+                p.write_bytes(data.tobytes())
+                files[f"level 0 filtered (before) {name}"] = p
         for name, path in files.items():
             read = read_depth_png if "depth" in name else read_color
             after = functools.partial(read, path)

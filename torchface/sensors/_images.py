@@ -380,7 +380,10 @@ def png_bytes(arr: np.ndarray, compress_level: int = 1) -> bytes:
     compress_level: zlib level 0-9; 0 stores without compression (about 3x faster to write
     than 1 and about twice the size: what live recording uses to keep up with the sensor).
     OpenCV's encoder when it is installed (the ``detect`` extra; measured ~2x faster than
-    Pillow's), else Pillow's: the same standard PNG either way."""
+    Pillow's), else Pillow's: the same standard PNG either way. At level 0 OpenCV's rows are
+    left unfiltered: filters only help a compressor, and undoing them was most of the decode
+    (a stored 640x480 frame, measured: depth 3.4 -> 0.8 ms to decode and 5.8 -> 0.9 ms to
+    encode, colour 2.1 -> 1.2 and 13.9 -> 3.0 ms; the file's size is the same)."""
     arr = np.ascontiguousarray(arr)
     try:
         import cv2
@@ -389,7 +392,10 @@ def png_bytes(arr: np.ndarray, compress_level: int = 1) -> bytes:
         Image.fromarray(arr).save(buf, format="PNG", compress_level=compress_level)
         return buf.getvalue()
     bgr = arr[..., ::-1] if arr.ndim == 3 else arr  # OpenCV writes BGR channel order
-    ok, data = cv2.imencode(".png", np.ascontiguousarray(bgr), [cv2.IMWRITE_PNG_COMPRESSION, compress_level])
+    params = [cv2.IMWRITE_PNG_COMPRESSION, compress_level]
+    if compress_level == 0 and hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.10
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(bgr), params)
     if not ok:
         raise ValueError(f"PNG encoding failed for an array of shape {arr.shape} {arr.dtype}")
     return data.tobytes()

@@ -102,11 +102,17 @@ def _chunk(kind: bytes, body: bytes) -> bytes:
     return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
 
 
-def _raw_png(arr: np.ndarray, colour_type: int) -> bytes:
-    """A PNG of a (H, W, C) uint16 array, written by hand (unfiltered rows)."""
+_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
+
+
+def _raw_png(arr: np.ndarray, colour_type: int, interlaced: bool = False) -> bytes:
+    """A PNG of a (H, W[, C]) uint8 or uint16 array written by hand: unfiltered rows, Adam7
+    passes (x0, y0, dx, dy of the PNG standard) when ``interlaced`` (no encoder here writes them)."""
     h, w = arr.shape[:2]
-    rows = b"".join(b"\0" + row.astype(">u2").tobytes() for row in arr)
-    ihdr = struct.pack(">IIBBBBB", w, h, 16, colour_type, 0, 0, 0)
+    big = arr.astype(arr.dtype.newbyteorder(">"))
+    passes = [big[y0::dy, x0::dx] for x0, y0, dx, dy in _ADAM7] if interlaced else [big]
+    rows = b"".join(b"\0" + row.tobytes() for sub in passes if sub.size for row in sub)
+    ihdr = struct.pack(">IIBBBBB", w, h, 8 * arr.dtype.itemsize, colour_type, 0, 0, int(interlaced))
     body = _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", zlib.compress(rows)) + _chunk(b"IEND", b"")
     return b"\x89PNG\r\n\x1a\n" + body
 
@@ -144,6 +150,7 @@ COLOUR_FILES: dict[str, tuple[bytes, bool]] = {
         _with_chunk(_with_chunk(_png(_IM), b"gAMA", struct.pack(">I", 100000)), b"sRGB", b"\0"),
         True,
     ),
+    "png rgb8 interlaced": (_raw_png(_RGB, 2, interlaced=True), True),
     "png rgb8 written by png_bytes": (png_bytes(_RGB), True),
     "png rgb8 stored (level 0)": (png_bytes(_RGB, 0), True),
     "png grey+alpha16 (Pillow)": (_raw_png(_RNG.integers(0, 65536, (19, 27, 2), dtype=np.uint16), 4), False),
@@ -176,14 +183,15 @@ def test_depth_decodes_bit_for_bit_as_pillow(
     depth = _RNG.integers(0, 65536, (19, 27), dtype=np.uint16)
     depth[0, :3] = (0, 1, 65535)  # both ends of the range and a byte-order witness (1 = 0x0001)
     depth[1, :2] = (0x0100, 0x00FF)
-    for i, data in enumerate((png_bytes(depth), png_bytes(depth, 0), _png(Image.fromarray(depth)))):
+    files = (png_bytes(depth), png_bytes(depth, 0), _png(Image.fromarray(depth)), _raw_png(depth, 0, True))
+    for i, data in enumerate(files):
         p = tmp_path / f"d{i}.png"
         p.write_bytes(data)
         fast, slow = _both(lambda p=p: read_depth_png(p, size=(27, 19)), monkeypatch)  # type: ignore[misc]
         assert isinstance(slow, np.ndarray)
         np.testing.assert_array_equal(slow, depth)  # Pillow's decode is the reference it always was
         _assert_same(fast, slow)
-    assert len(imdecode_calls) == 3
+    assert len(imdecode_calls) == 4
 
 
 @pytest.mark.skipif(not SAMPLE.is_dir(), reason="shared/data/sample-tum-ict is not here")
@@ -279,3 +287,30 @@ def test_a_chunk_claiming_more_bytes_than_the_file_goes_to_pillow(
     p.write_bytes(bytes(data))
     np.testing.assert_array_equal(read_color(p, size=(27, 19)), _RGB)
     assert imdecode_calls == []
+
+
+def _filter_types(png: bytes) -> set[int]:
+    """The filter-type bytes of a non-interlaced PNG's rows."""
+    pos, idat = 8, b""
+    w, h, depth, colour = struct.unpack(">IIBB", png[16:26])
+    while pos < len(png):
+        (length,) = struct.unpack(">I", png[pos : pos + 4])
+        if png[pos + 4 : pos + 8] == b"IDAT":
+            idat += png[pos + 8 : pos + 8 + length]
+        pos += 12 + length
+    raw = zlib.decompress(idat)
+    stride = 1 + w * {0: 1, 2: 3}[colour] * depth // 8
+    assert len(raw) == h * stride
+    return {raw[i * stride] for i in range(h)}
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_png_bytes_stores_level_0_rows_unfiltered(level: int) -> None:
+    """Live recordings (level 0) are written without row filters: faster both ways, same pixels."""
+    y, x = np.mgrid[0:40, 0:50]
+    smooth = (x * 5 + y * 3).astype(np.uint8)  # a gradient: the filters an encoder picks are not "none"
+    for arr in (np.dstack([smooth, smooth[::-1], 255 - smooth]), smooth.astype(np.uint16) * 250):
+        data = png_bytes(arr, level)
+        got = np.asarray(Image.open(io.BytesIO(data)))  # Pillow's decode, independent of OpenCV
+        np.testing.assert_array_equal(got, arr)
+        assert (_filter_types(data) == {0}) == (level == 0)
