@@ -17,8 +17,9 @@ convention:
   ``edge_rel * z_centre`` or more (a depth edge; the threshold grows with depth as the sensor's
   noise and steps do).
 - The data normal is ``-(dP/du x dP/dv)`` of the back-projected surface ``P(u, v) = z(u, v)
-  ((u - cx) / fx, (v - cy) / fy, 1)`` with central differences over 2 s pixels, scaled by
-  ``fx fy / z`` (which leaves the direction unchanged):
+  ((u - cx) / fx, (v - cy) / fy, 1)`` by the product rule, with dz/du and dz/dv from central
+  differences over 2 s pixels and the ray's derivative exact, scaled by ``fx fy / z`` (which
+  leaves the direction unchanged):
   ``n ~ (a, b, -(z + x a + y b))`` with ``a = fx dz/du``, ``b = fy dz/dv``, ``x, y`` the
   normalised ray; it faces the camera (n_z < 0).
 """

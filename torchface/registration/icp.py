@@ -285,10 +285,8 @@ def icp_projective(
         tr = np.trace(Hm, axis1=1, axis2=2)
         Hm = Hm + (opt.damping * tr + 1e-12)[:, None, None] * np.eye(6)
         delta = np.zeros((B, 6))
-        try:
-            delta[upd] = -np.linalg.solve(Hm[upd], g[upd, :, None])[..., 0]
-        except np.linalg.LinAlgError:  # a singular system (only without damping): no step
-            upd &= False
+        # the + 1e-12 keeps H positive definite even without damping and data (no LinAlgError)
+        delta[upd] = -np.linalg.solve(Hm[upd], g[upd, :, None])[..., 0]
         R, t = _exp_update_np(R, t, delta)
         iterations += upd
         small = (np.linalg.norm(delta[:, :3], axis=1) < opt.converge_rotation_rad) & (
