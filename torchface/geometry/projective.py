@@ -82,7 +82,8 @@ def _intrinsics(K: Tensor, B: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         K = K.unsqueeze(0)
     if K.ndim != 3 or K.shape[1:] != (3, 3) or K.shape[0] not in (1, B):
         raise ShapeError(f"K: expected ({B}, 3, 3) or (3, 3), got {tuple(K.shape)}")
-    K = K.to(dtype)
+    if K.dtype != dtype:
+        K = K.to(dtype)
     return K.diagonal(dim1=1, dim2=2)[:, :2, None], K[:, :2, 2:]
 
 
@@ -120,10 +121,10 @@ def project(X: Tensor, K: Tensor) -> Projection:
     if X.ndim != 3 or X.shape[-1] != 3:
         raise ShapeError(f"X: expected (B, N, 3), got {tuple(X.shape)}")
     f, c = _intrinsics(K, X.shape[0], X.dtype)
-    Xt = X.transpose(1, 2)  # (B, 3, N)
-    iz = torch.reciprocal(Xt[:, 2].clamp_min(MIN_DEPTH_M))
-    uv = f * Xt[:, :2] * iz.unsqueeze(1) + c  # u = fx x / z + cx, v = fy y / z + cy
-    return Projection(uv[:, 0], uv[:, 1], iz)
+    xy, z = X.transpose(1, 2).split((2, 1), dim=1)  # (B, 2, N), (B, 1, N)
+    iz = torch.reciprocal(z.clamp_min(MIN_DEPTH_M))
+    u, v = (f * xy * iz + c).unbind(1)  # u = fx x / z + cx, v = fy y / z + cy
+    return Projection(u, v, iz.squeeze(1))
 
 
 def lookup(
@@ -154,7 +155,7 @@ def lookup(
     tiny = min(H, W) <= 2 * s  # no pixel has the whole stencil inside: nothing is valid
     # integer pixel maths in floating point is exact below 2^24 (float32's mantissa)
     idx_dtype = dtype if dtype == torch.float64 or H * W + (s + 1) * W < 2**24 else torch.float64
-    lo, hi, rows = _stencil_constants(s, H, W, tiny, dtype, idx_dtype, u.device)
+    lo, hi, coef, offsets = _stencil_constants(s, H, W, tiny, dtype, idx_dtype, u.device)
     r = torch.round(torch.stack((u, v), dim=1))  # (B, 2, N) nearest pixel
     # clamped into the stencil margin; a NaN coordinate (from a NaN point) would become a wild
     # index and NaN results: it goes to the margin's first pixel, and is not ``inside`` (NaN
@@ -165,21 +166,20 @@ def lookup(
         inside = torch.zeros_like(inside)
     # the flat indices of all five stencil pixels, (B, 5, N), in one product:
     # idx[b, k, n] = u + W v + offset_k, offsets (0, -s, s, -s W, s W) = centre, left, right, up, down
-    idx = torch.baddbmm(rows[:, :, 2:], rows[:, :, :2].expand(B, 5, 2), rc.to(idx_dtype)).long()
-    zz = torch.gather(depth.reshape(B, H * W), 1, idx.view(B, -1)).view(B, 5, -1).to(dtype)
-    zz = torch.nan_to_num(zz, nan=0.0)
-    zc = zz[:, 0]
-    edge = (zz[:, 1:] - zc.unsqueeze(1)).abs().amax(dim=1) < edge_rel * zc
+    rci = rc if idx_dtype == dtype else rc.to(idx_dtype)
+    idx = torch.baddbmm(offsets, coef.expand(B, 5, 2), rci).long()
+    zz = torch.gather(depth.reshape(B, H * W), 1, idx.view(B, -1)).view(B, 5, -1)
+    zz = torch.nan_to_num(zz if zz.dtype == dtype else zz.to(dtype), nan=0.0)
+    zc, zn = zz.split((1, 4), dim=1)  # (B, 1, N) centre, (B, 4, N) left, right, up, down
+    ok = (zn - zc).abs().amax(dim=1, keepdim=True) < edge_rel * zc
     # with edge_rel <= 1 a hole among the neighbours differs from a positive centre by
     # z_c >= edge_rel z_c: the edge test rejects it already, only the centre needs checking
-    holes = zc > 0 if edge_rel <= 1 else zz.amin(dim=1) > 0
-    valid = inside & holes & edge
+    ok &= zc > 0 if edge_rel <= 1 else zz.amin(dim=1, keepdim=True) > 0
+    valid = inside & ok.squeeze(1)
     xy = (rc - c) / f  # (B, 2, N) normalised ray of the pixel centre
-    zc1 = zc.unsqueeze(1)
-    points = torch.cat((xy * zc1, zc1), dim=1)
-    ab = (zz[:, 2::2] - zz[:, 1::2]) * (f / (2 * s))  # (right - left, down - up): fx dz/du, fy dz/dv
-    xa = xy * ab
-    n = torch.cat((ab, -(zc + xa[:, 0] + xa[:, 1]).unsqueeze(1)), dim=1)
+    points = torch.cat((xy * zc, zc), dim=1)
+    ab = (zn[:, 1::2] - zn[:, 0::2]) * (f / (2 * s))  # (right - left, down - up): fx dz/du, fy dz/dv
+    n = torch.cat((ab, -(zc + (xy * ab).sum(dim=1, keepdim=True))), dim=1)
     # sqrt of the sum of squares: vector_norm over a middle dim is ~30x slower at this size
     normals = n / (n * n).sum(dim=1, keepdim=True).sqrt().clamp_min(_NORM_EPS)
     return DepthLookup(points.transpose(1, 2), normals.transpose(1, 2), valid, idx[:, 0], inside)
@@ -188,10 +188,10 @@ def lookup(
 @functools.lru_cache(maxsize=64)
 def _stencil_constants(
     s: int, H: int, W: int, tiny: bool, dtype: torch.dtype, idx_dtype: torch.dtype, device: torch.device
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Clamp bounds (2, 1) of (u, v) and the index rows (1, 5, 3) = (1, W, offset) of the
-    stencil; on an image too small for the stencil, any pixel and no offsets (never modified:
-    the cache shares them)."""
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Clamp bounds (2, 1) of (u, v), the index coefficients (1, 5, 2) = (1, W) and offsets
+    (1, 5, 1) of the stencil; on an image too small for the stencil, any pixel and no offsets
+    (never modified: the cache shares them)."""
     if tiny:
         lo = torch.zeros(2, 1, dtype=dtype, device=device)
         hi = torch.tensor(((W - 1,), (H - 1,)), dtype=dtype, device=device)
@@ -201,7 +201,7 @@ def _stencil_constants(
         hi = torch.tensor(((W - 1 - s,), (H - 1 - s,)), dtype=dtype, device=device)
         offsets = (0, -s, s, -s * W, s * W)
     rows = torch.tensor([[1, W, o] for o in offsets], dtype=idx_dtype, device=device).unsqueeze(0)
-    return lo, hi, rows
+    return lo, hi, rows[:, :, :2], rows[:, :, 2:]
 
 
 def depth_at(depth: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:

@@ -225,6 +225,7 @@ def icp_projective(
     cos_view = math.cos(math.radians(opt.max_view_angle_deg))
     rotate = opt.normals == "model"
     ones = wts.new_ones(B, 1, N)
+    ones_t = ones.transpose(1, 2)
     jac_rows = _jacobian_rows(dtype, dev)
 
     # The per-problem part (the pose, the 6 x 6 solve, the update and the status) is B-sized:
@@ -240,8 +241,9 @@ def icp_projective(
 
     for it in range(opt.max_iterations):
         Rt = torch.from_numpy(np.concatenate((R, t[:, :, None]), axis=2)).to(dtype=dtype, device=dev)
-        X = torch.baddbmm(Rt[:, :, 3:], Rt[:, :, :3], pT)  # (B, 3, N) camera frame
-        Nm = torch.bmm(Rt[:, :, :3], mT)
+        Rm, tv = Rt.split((3, 1), dim=2)
+        X = torch.baddbmm(tv, Rm, pT)  # (B, 3, N) camera frame
+        Nm = torch.bmm(Rm, mT)
         proj = project(X.transpose(1, 2), Kb)
         # the depth map is gathered as it is (holes as 0 or NaN): the kernel cleans the 5 N
         # gathered values, not the H W map
@@ -255,13 +257,14 @@ def icp_projective(
         # five dot products in one product and one sum: (B, 5, N) =
         # (n . x, x . x, n_data . n, d . d, e . d) with n the posed model normal, d = x - q
         dots = (torch.stack((Nm, X, nd, d, e), dim=1) * torch.stack((X, X, Nm, d, d), dim=1)).sum(2)
+        nx, xx, ndn, dd, ed = dots.unbind(1)
         # faces the camera: angle between n and the ray back to the camera (-x / |x|)
-        facing = dots[:, 0] < -cos_view * dots[:, 1].sqrt()
-        cand = look.inside & (X[:, 2] > MIN_DEPTH_M) & weighted & facing
+        facing = nx < -cos_view * xx.sqrt()
+        cand = look.inside & (X.select(1, 2) > MIN_DEPTH_M) & weighted & facing
         gate = opt.gate(it)
-        ok = cand & look.valid & (dots[:, 2] > cos_normal) & (dots[:, 3] < gate * gate)
+        ok = cand & look.valid & (ndn > cos_normal) & (dd < gate * gate)
         okf = ok.to(dtype)
-        r = dots[:, 4] * okf
+        r = ed * okf
         # IRLS weight of the Huber loss: w inside the threshold, w huber / |r| outside
         w = wts_h * okf / r.abs().clamp_min(opt.huber_m) if opt.huber_m > 0 else wts * okf
         # J (B, 6, N) in one product: [a x e, e] = M (a', e) with (a', e)[b, 3 j + k, n] =
@@ -270,10 +273,8 @@ def icp_projective(
         J = torch.matmul(jac_rows, ae)
         # [H | g] and this linearisation's statistics in one product, (B, 9, 8):
         # H[b, i, j] = sum_n w J_i J_j, g[b, i] = sum_n w J_i r, then (kept, candidates, sum r^2)
-        lhs = torch.cat(
-            (J * w.unsqueeze(1), okf.unsqueeze(1), cand.to(dtype).unsqueeze(1), r.unsqueeze(1)), 1
-        )
-        rhs = torch.cat((J.transpose(1, 2), r.unsqueeze(-1), ones.transpose(1, 2)), dim=2)
+        lhs = torch.cat((J * w.unsqueeze(1), torch.stack((okf, cand.to(dtype), r), dim=1)), dim=1)
+        rhs = torch.cat((J.transpose(1, 2), r.unsqueeze(-1), ones_t), dim=2)
         host = torch.bmm(lhs, rhs).detach().cpu().numpy().astype(np.float64)
         Hm, g = host[:, :6, :6], host[:, :6, 6]
         now_h = np.stack((host[:, 6, 7], host[:, 7, 7], host[:, 8, 6]), axis=1)
