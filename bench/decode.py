@@ -5,11 +5,12 @@ OpenCV decoded frames, and as on a machine without the detect extra) against the
 
 Each row reads one file through ``read_color`` / ``read_depth_png`` (file read, header checks,
 decode): the median of ``--repeat`` calls of this thread's CPU time (time.thread_time), so other
-agents' load on the machine counts less than in wall time. Files: the first frame pair of
-shared/data/sample-tum-ict (PNGs from a renderer outside the project) when it is there, and the
-same pixels written by the project's own encoder (png_bytes) at zlib level 1 (recordings) and 0
-(live capture: rows unfiltered), and at level 0 with OpenCV's row filters (as png_bytes wrote
-live recordings before); without the sample, a synthetic gradient frame.
+agents' load on the machine counts less than in wall time; the two ways alternate call by call.
+Files: the first frame pair of shared/data/sample-tum-ict (PNGs from a renderer outside the
+project) when it is there, and the same pixels written by the project's own encoder (png_bytes)
+at zlib level 1 (recordings) and 0 (live capture: rows unfiltered), and at level 0 with OpenCV's
+row filters (as png_bytes wrote live recordings before); without the sample, a synthetic
+gradient frame.
 """
 
 from __future__ import annotations
@@ -32,15 +33,18 @@ from torchface.sensors._images import png_bytes, read_color, read_depth_png  # n
 SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "sample-tum-ict"
 
 
-def cpu_ms(fn: Callable[[], object], repeat: int) -> float:
+def cpu_ms(before: Callable[[], object], after: Callable[[], object], repeat: int) -> tuple[float, float]:
+    """Median thread CPU ms of each, called in turn so that a change of load hits both alike."""
     for _ in range(3):
-        fn()
-    times = []
+        before()
+        after()
+    times: tuple[list[float], list[float]] = ([], [])
     for _ in range(repeat):
-        t0 = time.thread_time()
-        fn()
-        times.append((time.thread_time() - t0) * 1e3)
-    return float(np.median(times))
+        for fn, out in ((before, times[0]), (after, times[1])):
+            t0 = time.thread_time()
+            fn()
+            out.append((time.thread_time() - t0) * 1e3)
+    return float(np.median(times[0])), float(np.median(times[1]))
 
 
 def pillow_only(fn: Callable[[], object]) -> Callable[[], object]:
@@ -98,8 +102,7 @@ def main() -> None:
             after = functools.partial(read, path)
             before = pillow_only(after)
             assert np.array_equal(before(), after())  # type: ignore[arg-type]
-            ms_before = cpu_ms(before, args.repeat)
-            ms_after = cpu_ms(after, args.repeat)
+            ms_before, ms_after = cpu_ms(before, after, args.repeat)
             rows.append(
                 {
                     "file": name,
