@@ -13,12 +13,20 @@
 - speed: THREAD CPU time of ``Tracker.process`` (``time.thread_time``, one torch thread), median
   and p95 over the frames tracked from the previous pose (status ``tracking``; the first frames'
   detection and multi-start are left out): on a machine shared with other work, wall time
-  measures the neighbours. ``proc/thr`` is the process CPU over the thread CPU of the same calls:
-  about 1 when no other thread (a library pool) does the frame's work out of sight.
+  measures the neighbours. The settings run in lockstep (each frame through every setting's
+  tracker in turn), so ``cpu_rel``, the median per-frame ratio to the defaults' CPU on the same
+  frame, compares them under the same load (thread CPU still varies some 10-15 % between runs on a
+  loaded machine: compare ``cpu_rel`` within a run, not ``cpu_med`` across runs). ``gn_iters``:
+  the fit's Gauss-Newton iterations per frame (the rounds stop early on convergence).
+  ``proc_thr`` is the process CPU over the thread CPU of the same calls: about 1 when no other
+  thread (a library pool) does the frame's work out of sight;
+- ``--null KEY=VALUE``: a row of the defaults with a harmless change (sigma_geo_m 1 % off): how far
+  it lands from the defaults is the accuracy's noise floor on these sequences (the tracker is
+  sensitive to any perturbation over 60 frames).
 
 The criterion, fixed before the sweep: a setting is ``ok`` when on every sequence its vertex
 median is within +3 % of the defaults' and its ARKit MAE within +0.002, and its pooled vertex
-p95 within +5 %; the recommendation is the ``ok`` setting with the lowest median CPU on each rig.
+p95 within +5 %; the recommendation is the ``ok`` setting with the lowest ``cpu_rel`` on each rig.
 
 Sequences, priors and results are cached under ``--work`` (finished rows too, per commit of the
 checkout, so that a refinement re-runs only new settings; ``--fresh`` ignores them).
@@ -330,13 +338,17 @@ def main() -> None:
         "worst_dvert_%", "worst_dmae", "dp95_%", "ok", "cpu_med", "cpu_p95", "cpu_rel", "gn_iters",
         "proc_thr", "tracked", "lost",
     ]  # fmt: skip
+
+    first = {r["rig"]: r for r in reversed(rows)}  # each rig's defaults
+
+    def cost(r: dict[str, Any]) -> float:  # CPU over the defaults' (rows cached before lockstep: medians)
+        if r.get("cpu_rel") is not None:
+            return float(r["cpu_rel"])
+        return float(r["cpu_med"] / first[r["rig"]]["cpu_med"])
+
     best: dict[str, dict[str, Any]] = {}
     for r in rows:
-        if (
-            r["ok"] == "yes"
-            and not r["null"]
-            and (r["rig"] not in best or r["cpu_med"] < best[r["rig"]]["cpu_med"])
-        ):
+        if r["ok"] == "yes" and not r["null"] and (r["rig"] not in best or cost(r) < cost(best[r["rig"]])):
             best[r["rig"]] = r
     extra = {
         "frames": args.frames,
@@ -356,7 +368,7 @@ def main() -> None:
     shown = [{c: f"{r[c]:.4g}" if isinstance(r[c], float) else r[c] for c in columns} for r in rows]
     report(args.name, columns, shown, {**extra, "results": rows})
     for rig_name, r in best.items():
-        print(f"cheapest ok on {rig_name}: {tag_of({n: r[n] for n in KNOBS})} ({r['cpu_med']:.1f} ms CPU)")
+        print(f"cheapest ok on {rig_name}: {tag_of({n: r[n] for n in KNOBS})} (CPU x{cost(r):.3f})")
 
 
 if __name__ == "__main__":
