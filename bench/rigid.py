@@ -18,8 +18,9 @@ rig the tracker uses at 640x480 with Kinect v1 noise and a wall at 1.6 m:
 ``--speed`` measures only the rigid stage's time (bench/results/rigid_speed.json), on the
 ``motion`` frames: the tracker's ``rigid`` lap per tracked frame (median, p95), and
 ``icp_projective`` alone at the tracker's settings (``rigid.icp``) called from each frame's
-previous raw pose, ``--repeat`` times over the frames (median, p95, and the median of the
-thread's CPU time, which a loaded machine inflates less than the wall clock).
+previous raw pose under ``torch.inference_mode`` as the tracker runs it, ``--repeat`` times over
+the frames (median, p95, and the median of the thread's CPU time, which a loaded machine
+inflates less than the wall clock).
 
     .venv/bin/python bench/rigid.py [--frames 150] [--rigs default,ict] [--speed [--repeat 10]]
 """
@@ -235,12 +236,13 @@ def speed(rig: Rig, frames: list[Frame], repeat: int) -> dict[str, Any]:
         init = Rigid(start.rotation.float()[None], start.translation.float()[None])
         calls.append((depth, frames[i].intrinsics.K(torch.float32), init))
     wall, cpu = [], []
-    for _ in range(repeat):
-        for depth, K, init in calls:
-            t0, c0 = time.perf_counter(), time.thread_time()
-            icp_projective(model.points, model.normals, model.vertex_weights, depth, K, init, opt)
-            wall.append(time.perf_counter() - t0)
-            cpu.append(time.thread_time() - c0)
+    with torch.inference_mode():  # as Tracker.process runs it
+        for _ in range(repeat):
+            for depth, K, init in calls:
+                t0, c0 = time.perf_counter(), time.thread_time()
+                icp_projective(model.points, model.normals, model.vertex_weights, depth, K, init, opt)
+                wall.append(time.perf_counter() - t0)
+                cpu.append(time.thread_time() - c0)
     w, c = np.array(wall) * 1e3, np.array(cpu) * 1e3
     return {
         "frames": len(frames),
