@@ -14,7 +14,6 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from torchface.geometry.projective import depth_at
@@ -78,8 +77,20 @@ def behind_the_model(view: View, front: Tensor, cos: Tensor, K: Tensor) -> Tenso
     B = z.shape[0]
     zbuf = z.new_full((B, Hc * Wc), math.inf)
     zbuf.scatter_reduce_(1, cell, torch.where(front, z, math.inf), "amin")
-    # the 3 x 3 minimum, as the negated 3 x 3 maximum (beyond the box: nothing in front)
-    near = -F.max_pool2d(-zbuf.view(B, 1, Hc, Wc), 3, stride=1, padding=1).view(B, -1)
+    near = _min3x3(zbuf.view(B, Hc, Wc)).view(B, -1)
     c = cos.clamp(MIN_FACING_COS, 1.0)
     tol = ZBUFFER_TOL_M + ZBUFFER_SLOPE_PX * z / K[:, 0, 0, None] * (1 - c * c).sqrt() / c
     return z > torch.gather(near, 1, cell) + tol
+
+
+def _min3x3(img: Tensor) -> Tensor:
+    """(B, H, W) -> the minimum over each pixel's 3 x 3 neighbourhood (beyond the border: +inf),
+    as two separable passes of shifted minima (exact; a pooling primitive costs several times
+    more on these small, per-frame-shaped images)."""
+    rows = img.clone()
+    rows[:, :, 1:] = torch.minimum(rows[:, :, 1:], img[:, :, :-1])
+    rows[:, :, :-1] = torch.minimum(rows[:, :, :-1], img[:, :, 1:])
+    out = rows.clone()
+    out[:, 1:] = torch.minimum(out[:, 1:], rows[:, :-1])
+    out[:, :-1] = torch.minimum(out[:, :-1], rows[:, 1:])
+    return out

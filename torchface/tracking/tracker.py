@@ -182,8 +182,9 @@ class Tracker:
             clock[0] = now
 
         d = np.asarray(frame.depth, dtype=np.float32)
-        # torch.nan_to_num: 4x faster than numpy's here; it copies, so the frame stays intact
-        depth = torch.nan_to_num(torch.from_numpy(d if d.flags.writeable else d.copy()), nan=0.0)
+        # holes may stay NaN: the projective kernel cleans the pixels it gathers and the
+        # expression stage's images clean their copy; nothing writes into this tensor
+        depth = torch.from_numpy(d if d.flags.writeable else d.copy())
         K = frame.intrinsics.K(torch.float32)
         lap("preprocess")
 

@@ -476,3 +476,17 @@ def test_row_terms_normal_equations_equal_the_dense_rows(rig, frames, joint: boo
         torch.testing.assert_close(got.hessian, ref.hessian, rtol=1e-9, atol=1e-6)
         torch.testing.assert_close(got.gradient, ref.gradient, rtol=1e-9, atol=1e-8)
         torch.testing.assert_close(got.cost, ref.cost, rtol=1e-9, atol=1e-12)
+
+
+def test_min3x3_is_the_neighbourhood_minimum() -> None:
+    """The z-buffer's 3 x 3 minimum against a naive loop (borders: only the pixels inside)."""
+    from torchface.registration.visibility import _min3x3
+
+    img = torch.rand(2, 5, 7, generator=torch.Generator().manual_seed(3))
+    img[0, 2, 3] = math.inf
+    got = _min3x3(img)
+    for b in range(2):
+        for i in range(5):
+            for j in range(7):
+                ref = img[b, max(i - 1, 0) : i + 2, max(j - 1, 0) : j + 2].min()
+                assert float(got[b, i, j]) == float(ref)
