@@ -19,7 +19,9 @@ tracked with the exact rig that rendered it:
 - figures per row: face vertex error (head frame, mm) median / p95, the same around the eyes and
   the mouth, ARKit MAE, correlation with the truth of the key shapes, jitter (mean vertex
   acceleration, mm/frame^2) vs the truth's, and speed on one thread: fps from the median and
-  p95 of the whole per-frame time, and the per-stage medians (ms);
+  p95 of the whole per-frame time, the tracking thread's CPU time per frame (median, p95: ms;
+  the wall time also holds what the frame reader thread beside it takes from the core and the
+  memory bus), and the per-stage medians (ms);
 - batch throughput on both cores: two recordings tracked by a pool of two processes vs one
   after another in one process (frames per second over both, and once the workers are up: the
   processes' start, about 2.5 s of importing torch, weighs on two short recordings; see
@@ -166,6 +168,7 @@ def track_row(
     # per-frame speed: frames that tracked from the previous pose (the first lock is a detection)
     frames = [r for r in results if r.status == "tracking"]
     totals = torch.tensor([r.timings_ms["total"] for r in frames])
+    cpu = torch.tensor([r.timings_ms.get("cpu", float("nan")) for r in frames])
     stage = {
         s: float(torch.tensor([r.timings_ms.get(s, 0.0) for r in frames]).median())
         for s in ("preprocess", "rigid", "filter", "expression")
@@ -191,6 +194,8 @@ def track_row(
         jit_gt=jit.get("truth"),
         fps_med=1e3 / float(totals.median()),
         fps_p95=1e3 / float(totals.quantile(0.95)),
+        cpu_med=float(cpu.median()),
+        cpu_p95=float(cpu.quantile(0.95)),
         ms_pre=stage["preprocess"],
         ms_rigid=stage["rigid"],
         ms_expr=stage["expression"],
@@ -329,7 +334,8 @@ def main() -> None:
             tp_rows = throughput(spec, [seqs["kinect"][0], second], prior, work)
     columns = [
         "rig", "variant", "vert_med", "vert_p95", "eyes_med", "mouth_med", "eye_mouth_p95", "mae",
-        *KEYS.values(), "jitter", "jit_gt", "fps_med", "fps_p95", "ms_pre", "ms_rigid", "ms_expr", "lost",
+        *KEYS.values(), "jitter", "jit_gt", "fps_med", "fps_p95", "cpu_med", "cpu_p95",
+        "ms_pre", "ms_rigid", "ms_expr", "lost",
     ]  # fmt: skip
     extra["throughput"] = tp_rows
     name = "track_quick" if args.quick else "track"

@@ -172,7 +172,7 @@ class Tracker:
     # modified in place outside it
     @torch.inference_mode()
     def process(self, frame: Frame) -> FrameResult:
-        t_start = time.perf_counter()
+        t_start, cpu_start = time.perf_counter(), time.thread_time()
         timings: dict[str, float] = {}
         clock = [t_start]
 
@@ -221,6 +221,9 @@ class Tracker:
         if icp is None and followed is not None:
             icp = followed.icp
         timings["total"] = (time.perf_counter() - t_start) * 1e3
+        # this thread's CPU time: what the frame cost, whatever else ran beside it (a reader
+        # thread decoding the next frames, other processes)
+        timings["cpu"] = (time.thread_time() - cpu_start) * 1e3
         return FrameResult(
             index=frame.index,
             timestamp=frame.timestamp,

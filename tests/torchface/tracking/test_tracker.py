@@ -46,7 +46,8 @@ def test_tracks_a_turning_head(sequence: tuple[list, list]) -> None:
     # half-resolution test images and a 2,300-vertex test face: looser than the VGA figures
     assert np.median(rot) < 1.5 and np.median(tr_mm) < 3.0, (rot, tr_mm)
     r = results[-1]
-    assert set(r.timings_ms) >= {"preprocess", "rigid", "filter", "expression", "total"}
+    assert set(r.timings_ms) >= {"preprocess", "rigid", "filter", "expression", "total", "cpu"}
+    assert r.timings_ms["cpu"] > 0
     assert r.weights is not None and r.weights.shape == (1,)
     assert 0 < r.inlier_ratio <= 1 and r.rmse_m < 0.004 and r.iterations >= 1
     d = r.as_dict()
