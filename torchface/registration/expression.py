@@ -50,7 +50,9 @@ class ExpressionResult:
     """Per sample: weights (B, m), solver cost (B,), converged (B,), geometry RMS residual (m),
     inlier ratio of the geometry correspondences, texture RMS residual (intensity), solver
     iterations, with ``joint`` the jointly refined ``cam_from_head`` (B,), and the vertices the
-    texture term found on the measured surface (B, N) (None without a texture term)."""
+    texture term found on the measured surface (B, N) in the frame's first round (None without
+    a texture term): the rounds move the face by a fraction of a pixel, so ``capture_texture``
+    at the solution takes them as its valid vertices."""
 
     weights: Tensor
     cost: Tensor

@@ -113,8 +113,8 @@ class FitTerm(ABC):
 
 @dataclass(frozen=True)
 class Rows:
-    """A data term's weighted rows for one round, one per vertex: ``r_n = d_n . dX_n - b_n`` to
-    first order in the vertex's move ``dX_n``.
+    """A data term's weighted rows for one round, one per vertex: to first order in its vertex's
+    move ``dX_n`` from the round's (pose, x), row n's residual changes by ``d_n . dX_n``.
 
     b: (B, N); weight: (B, N) >= 0 (0: a rejected row); directions: (B, N, 3) ``d r / d X`` of
     each row's vertex, camera frame; points: (B, N, 3) those vertices, camera frame;
