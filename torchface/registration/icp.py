@@ -42,7 +42,7 @@ from torch import Tensor
 from torchface.config import ranged
 from torchface.errors import ShapeError, TorchfaceError
 from torchface.geometry.projective import MIN_DEPTH_M, lookup, project
-from torchface.geometry.transforms import Rigid, axis_angle_to_matrix
+from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, rodrigues
 
 NormalMode = Literal["model", "data"]
 NORMAL_MODES: tuple[str, ...] = ("model", "data")
@@ -328,18 +328,8 @@ def _jacobian_rows(dtype: torch.dtype, device: torch.device) -> Tensor:
 
 
 def _exp_update_np(R: np.ndarray, t: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``exp_update`` in float64 numpy: R (B, 3, 3), t (B, 3), delta (B, 6) (Rodrigues' formula
-    with the same Taylor series near 0 as ``axis_angle_to_matrix``)."""
-    w = delta[:, :3]
-    t2 = (w * w).sum(-1)[:, None, None]
-    th = np.sqrt(np.maximum(t2, 1e-30))
-    small = t2 < 1e-8
-    a = np.where(small, 1 - t2 / 6, np.sin(th) / th)
-    b = np.where(small, 0.5 - t2 / 24, (1 - np.cos(th)) / np.maximum(t2, 1e-30))
-    x, y, z = w[:, 0], w[:, 1], w[:, 2]
-    o = np.zeros_like(x)
-    Kx = np.stack((o, -z, y, z, o, -x, -y, x, o), axis=-1).reshape(-1, 3, 3)
-    dR = np.eye(3) + a * Kx + b * (Kx @ Kx)
+    """``exp_update`` in float64 numpy: R (B, 3, 3), t (B, 3), delta (B, 6)."""
+    dR = rodrigues(delta[:, :3])
     return dR @ R, (dR @ t[:, :, None])[:, :, 0] + delta[:, 3:]
 
 

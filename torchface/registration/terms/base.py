@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 import torch.nn.functional as F
@@ -95,8 +96,9 @@ class FitState:
     first: bool
     initial: bool
 
-    @property
+    @cached_property
     def z(self) -> Tensor:
+        """The round's unknowns at its start, (x, 0): (B, size); every term expands about it."""
         return self.unknowns.start(self.x)
 
 
