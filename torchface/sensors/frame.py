@@ -17,6 +17,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from torchface.geometry.camera import Intrinsics
+from torchface.landmarks.types import Landmarks
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,8 @@ class Frame:
     intrinsics: of the registered pair
     index: position in its source (0-based)
     segment: calibration-capture label of the frame, if any
+    landmarks: the colour image's facial landmarks, when a landmarker ran ahead of the tracker
+        (``torchface.landmarks``); None: not looked for, or no face found
     """
 
     timestamp: float
@@ -37,6 +40,7 @@ class Frame:
     intrinsics: Intrinsics
     index: int = 0
     segment: str | None = None
+    landmarks: Landmarks | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
 
