@@ -40,8 +40,8 @@ class Frame:
     intrinsics: Intrinsics
     index: int = 0
     segment: str | None = None
-    landmarks: Landmarks | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    landmarks: Landmarks | None = None
 
 
 @dataclass(frozen=True)
