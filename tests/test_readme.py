@@ -63,7 +63,9 @@ def test_pyproject_cites_only_files_and_sections_that_exist() -> None:
         assert "PyOpenGL" in _section(section)
 
 
-@pytest.mark.parametrize("extra", ["render", "video", "plots", "detect", "usd", "stream", "kinect"])
+@pytest.mark.parametrize(
+    "extra", ["render", "video", "plots", "detect", "usd", "stream", "kinect", "landmarks"]
+)
 def test_the_first_command_installs_every_runtime_extra(extra: str) -> None:
     assert extra in _setup_value("extras").split(",")
     assert f"`{extra}`" in _section("Set-up: the two commands")
