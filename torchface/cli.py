@@ -80,6 +80,8 @@ def _synth(args: argparse.Namespace) -> None:
         pitch_deg=args.pitch,
         roll_deg=args.roll,
         wall_m=None if args.no_wall else 1.6,
+        appearance=args.appearance,
+        person=args.person,
         overwrite=args.overwrite,
     )
     rig = open_rig(args.rig)
@@ -204,6 +206,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pitch", type=float, default=12.0, help="head pitch amplitude, degrees")
     p.add_argument("--roll", type=float, default=5.0, help="head roll amplitude, degrees")
     p.add_argument("--no-wall", action="store_true", help="no background wall (empty beyond the head)")
+    p.add_argument(
+        "--appearance",
+        choices=["rig", "procedural", "auto"],
+        default="rig",
+        help="rig: its texture (or one skin colour); procedural: painted lips, brows, eyes and a mouth "
+        "that a landmark model can read; auto: the rig's texture if it has one, else procedural",
+    )
+    p.add_argument("--person", type=int, default=0, help="seed of the procedural face's colours (0: default)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing recording in --out")
     p.set_defaults(handler=_synth)
 

@@ -38,6 +38,13 @@ from torchface.models.names import ARKIT52, mapping_for
 from torchface.models.rig import Rig
 from torchface.sensors.tum import write_tum_trajectory
 from torchface.synth.animation import generate_take
+from torchface.synth.appearance import (
+    AppearanceError,
+    FaceLook,
+    gaze_directions,
+    person_appearance,
+    procedural_look,
+)
 from torchface.synth.noise import KinectNoise, color_noise
 from torchface.synth.trajectory import head_trajectory
 
@@ -46,6 +53,7 @@ log = logging.getLogger(__name__)
 Format = Literal["tum", "fakenect", "rec"]
 FORMATS: tuple[str, ...] = ("tum", "fakenect", "rec")
 NOISES: tuple[str, ...] = ("none", "kinect")
+APPEARANCES: tuple[str, ...] = ("rig", "procedural", "auto")
 
 
 class SynthError(TorchfaceError):
@@ -70,6 +78,12 @@ class SynthConfig:
     translation_m: float = 0.03
     wall_m: float | None = 1.6  # a flat background wall at this depth; None = empty
     intrinsics: Intrinsics = field(default_factory=Intrinsics.kinect_v1)
+    # how the face looks: "rig" = its texture, or one uniform skin colour without one;
+    # "procedural" = torchface.synth.appearance's lips, brows, eyes and mouth (what a landmark
+    # model can read), in the colours of synthetic person ``person``; "auto" = the rig's
+    # texture if it has one, else procedural
+    appearance: str = "rig"
+    person: int = 0
     overwrite: bool = False
 
     def __post_init__(self) -> None:
@@ -81,6 +95,8 @@ class SynthConfig:
             raise SynthError(f"frames: expected >= 1, got {self.frames}")
         if self.fps <= 0:
             raise SynthError(f"fps: expected > 0, got {self.fps}")
+        if self.appearance not in APPEARANCES:
+            raise SynthError(f"appearance: expected one of {list(APPEARANCES)}, got {self.appearance!r}")
 
 
 @dataclass(frozen=True)
@@ -117,6 +133,16 @@ def animation_weights(rig: Rig, cfg: SynthConfig) -> tuple[np.ndarray, np.ndarra
     rig_w = mapping.arkit_to_rig(torch.from_numpy(np.clip(arkit, 0.0, 1.0))).numpy()
     rendered = mapping.rig_to_arkit(torch.from_numpy(rig_w)).numpy()
     return times, rig_w, rendered
+
+
+def face_look(rig: Rig, cfg: SynthConfig) -> FaceLook | None:
+    """The procedural look ``cfg.appearance`` asks for, or None to render the rig as it is."""
+    if cfg.appearance == "rig" or (cfg.appearance == "auto" and rig.texture is not None):
+        return None
+    try:
+        return procedural_look(rig, person_appearance(cfg.person))
+    except AppearanceError as e:
+        raise SynthError(f"appearance {cfg.appearance!r}: {e}") from None
 
 
 def _writer(cfg: SynthConfig, out: Path, rig: Rig) -> Any:
@@ -161,12 +187,19 @@ def synthesize(
     noise = KinectNoise() if cfg.noise == "kinect" else None
     K = cfg.intrinsics.K(torch.float64).numpy()
     wall_colour = np.array([150, 150, 140], np.uint8)
+    look = face_look(rig, cfg)
+    gaze = None if look is None else gaze_directions(arkit, look.eye_sides)  # (T, E, 3)
     writer = _writer(cfg, out, rig)
     try:
         with Renderer(cfg.intrinsics) as renderer:
             for i in range(cfg.frames):
                 t1 = time.perf_counter()
-                img = renderer.render_rig(rig, torch.from_numpy(rig_w[i]).float(), poses[i])
+                w = torch.from_numpy(rig_w[i]).float()
+                if look is None:
+                    img = renderer.render_rig(rig, w, poses[i])
+                else:
+                    assert gaze is not None
+                    img = look.render(renderer, rig, w, poses[i], gaze=gaze[i])
                 color, depth = img.color, img.depth
                 assert color is not None
                 if cfg.wall_m is not None:
@@ -204,6 +237,7 @@ def synthesize(
         "rig_vertices": rig.num_vertices,
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(cfg).items()},
         "noise_model": dataclasses.asdict(noise) if noise is not None else None,
+        "appearance": None if look is None else dataclasses.asdict(look.appearance),
         "pose": "groundtruth.txt = cam_from_head; camera OpenCV axes; head frame = rig model frame",
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
     }
