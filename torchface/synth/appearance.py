@@ -463,9 +463,9 @@ def _fit_sphere_centre(points: np.ndarray, radius: float) -> np.ndarray:
 
 def _mouth_interior(ring: np.ndarray, sphere: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A dark ellipsoid filling the mouth behind the inner lip rim ``ring`` (R, 3): as wide as the
-    rim, tall enough for a fully open jaw, its front 6 mm behind the rim."""
+    rim and a little wider, tall enough for a fully open jaw, its front 6 mm behind the rim."""
     c = ring.mean(0)
-    half_w = 0.5 * np.ptp(ring[:, 0]) + 0.002
+    half_w = 0.5 * np.ptp(ring[:, 0]) + 0.006  # past the corners: a wide smile stretches them
     radii = np.array([half_w, 0.025, 0.012])
     centre = np.array([c[0], c[1] - 0.008, ring[:, 2].min() - 0.006 - radii[2]])
     return centre + sphere * radii, tris
