@@ -6,6 +6,8 @@ The energy (the MAP objective of Weise, Bouaziz, Li and Pauly 2011) over weights
 
 - geometry: point-to-plane distances from the posed model to the depth map (``terms.geometry``);
 - texture: model-based optical flow against a target texture (``terms.texture``);
+- landmarks: 2D facial landmarks of the colour image against the projections of their places on
+  the rig (``terms.landmarks``);
 - prior: ``prior_weight * -log p([X_n; x])`` of an animation prior (``terms.prior``);
 - pose prior: with joint refinement, the start pose as a Gaussian (``terms.pose_prior``).
 
@@ -32,6 +34,7 @@ from torchface.registration.images import FrameImages
 from torchface.registration.options import ExpressionError, ExpressionOptions
 from torchface.registration.terms.base import FitState, FitTerm, Unknowns
 from torchface.registration.terms.geometry import GeometryTerm, associate
+from torchface.registration.terms.landmarks import LandmarkTarget, LandmarkTerm
 from torchface.registration.terms.pose_prior import PosePriorTerm
 from torchface.registration.terms.prior import PriorTerm, WindowPriorLike
 from torchface.registration.terms.texture import TextureTarget, TextureTerm
@@ -48,11 +51,13 @@ _SOLVER_DAMPING = 1e-4  # initial Levenberg-Marquardt damping of each round's so
 @dataclass(frozen=True)
 class ExpressionResult:
     """Per sample: weights (B, m), solver cost (B,), converged (B,), geometry RMS residual (m),
-    inlier ratio of the geometry correspondences, texture RMS residual (intensity), solver
-    iterations, with ``joint`` the jointly refined ``cam_from_head`` (B,), and the vertices the
-    texture term found on the measured surface (B, N) in the frame's first round (None without
-    a texture term): the rounds move the face by a fraction of a pixel, so ``capture_texture``
-    at the solution takes them as its valid vertices."""
+    inlier ratio of the geometry correspondences, texture RMS residual (intensity), landmark RMS
+    reprojection error (pixels, over the landmarks kept) and the kept share of the landmarks
+    offered (NaN without a landmark term), solver iterations, with ``joint`` the jointly
+    refined ``cam_from_head`` (B,), and the vertices the texture term found on the measured
+    surface (B, N) in the frame's first round (None without a texture term): the rounds move
+    the face by a fraction of a pixel, so ``capture_texture`` at the solution takes them as its
+    valid vertices."""
 
     weights: Tensor
     cost: Tensor
@@ -60,6 +65,8 @@ class ExpressionResult:
     geometry_rms_m: Tensor
     inlier_ratio: Tensor
     texture_rms: Tensor
+    landmark_rms_px: Tensor
+    landmark_inliers: Tensor
     iterations: Tensor
     cam_from_head: Rigid | None = None  # the refined pose (joint refinement), else None
     on_surface: Tensor | None = None
@@ -77,6 +84,7 @@ def fit_expression(
     history: Tensor | None = None,
     initial: bool = False,
     joint: bool = False,
+    landmarks: LandmarkTarget | None = None,
 ) -> ExpressionResult:
     """Blendshape weights of a batch of frames with the head pose fixed (or refined: ``joint``).
 
@@ -89,7 +97,9 @@ def fit_expression(
     with the correspondence gate shrinking from ``init_distance_m`` to ``max_distance_m``;
     joint: the head pose is 6 more (unbounded) unknowns of the same solve, an increment about the
     face's centroid per round (``terms.base.pose_columns``); the refined pose is
-    ``result.cam_from_head``.
+    ``result.cam_from_head``; landmarks: the frames' landmarks and their points on the rig
+    (``terms.landmarks.LandmarkRig.observe``), or None (no landmark term; also with
+    ``options.landmarks.enabled`` off).
     """
     opt = options or ExpressionOptions()
     if isinstance(texture, str):
@@ -99,7 +109,7 @@ def fit_expression(
             raise ExpressionError("texture='rig': the rig has no texture (uvs and texture) to aim at")
     x0 = x0.clamp(0.0, 1.0)
     if not (initial and opt.init_starts > 0):
-        return _fit_rounds(model, images, pose, x0, opt, texture, prior, history, initial, joint)
+        return _fit_rounds(model, images, pose, x0, opt, texture, prior, history, initial, joint, landmarks)
     # multi-start: S starts per sample, solved as one batch of B * S problems
     B, m = x0.shape
     biggest = model.deltas.norm(dim=-1).amax(dim=-1).topk(min(opt.init_starts, m)).indices
@@ -114,7 +124,8 @@ def fit_expression(
     poses = Rigid(rep(pose.rotation), rep(pose.translation))
     tex = texture if texture is None or isinstance(texture, str) else (rep(texture[0]), rep(texture[1]))
     hist = None if history is None else rep(history)
-    res = _fit_rounds(model, imgs, poses, xs, opt, tex, prior, hist, initial, joint)
+    lmk = None if landmarks is None else landmarks.repeat(S)
+    res = _fit_rounds(model, imgs, poses, xs, opt, tex, prior, hist, initial, joint, lmk)
     if res.cam_from_head is not None:
         poses = res.cam_from_head
     score = start_scores(model, poses, res.weights, imgs, opt, group=S).view(B, S)
@@ -193,12 +204,15 @@ def fit_terms(
     prior: WindowPriorLike | None,
     history: Tensor | None,
     joint: bool,
+    landmarks: LandmarkTarget | None = None,
 ) -> list[FitTerm]:
-    """The terms of one fit: geometry, and as the options and inputs have them texture, the
-    animation prior and (joint) the pose prior."""
+    """The terms of one fit: geometry, and as the options and inputs have them texture,
+    landmarks, the animation prior and (joint) the pose prior."""
     terms: list[FitTerm] = [GeometryTerm()]
     if opt.use_texture and texture is not None:
         terms.append(TextureTerm(texture))
+    if opt.landmarks.enabled and landmarks is not None:
+        terms.append(LandmarkTerm(landmarks))
     if opt.use_prior and prior is not None and history is not None and opt.prior_weight > 0:
         terms.append(PriorTerm(prior, history, opt.prior_weight))
     if joint:
@@ -217,9 +231,14 @@ def _fit_rounds(
     history: Tensor | None,
     initial: bool,
     joint: bool = False,
+    landmarks: LandmarkTarget | None = None,
 ) -> ExpressionResult:
     """The rounds of ``fit_expression`` from one start per sample."""
-    terms = fit_terms(opt, texture, prior, history, joint)
+    if landmarks is not None and landmarks.points.shape[0] != x.shape[0]:
+        raise ExpressionError(
+            f"landmarks: expected {x.shape[0]} samples (one per frame), got {landmarks.points.shape[0]}"
+        )
+    terms = fit_terms(opt, texture, prior, history, joint, landmarks)
     B, m = x.shape
     unknowns = Unknowns(m, joint)
     lower, upper = unknowns.bounds(x)
@@ -261,7 +280,12 @@ def _fit_rounds(
     assert isinstance(geometry, GeometryTerm)
     geo_rms, inliers = geometry.rms(x)
     tex_rms = texture_term.rms(x)[0] if texture_term is not None else torch.full_like(geo_rms, math.nan)
+    landmark_term = next((t for t in terms if isinstance(t, LandmarkTerm)), None)
+    if landmark_term is not None:
+        lmk_rms, lmk_inliers = landmark_term.stats(pose, x, images.K)
+    else:
+        lmk_rms, lmk_inliers = torch.full_like(geo_rms, math.nan), torch.full_like(geo_rms, math.nan)
     return ExpressionResult(
-        x, cost, converged, geo_rms, inliers, tex_rms, iterations, pose if joint else None,
-        None if texture_term is None else texture_term.on_surface,
+        x, cost, converged, geo_rms, inliers, tex_rms, lmk_rms, lmk_inliers, iterations,
+        pose if joint else None, None if texture_term is None else texture_term.on_surface,
     )  # fmt: skip

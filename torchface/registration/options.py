@@ -6,14 +6,79 @@ The energy each setting weighs or gates is in the module docstrings of the terms
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Literal, get_args
 
-from torchface.config import ranged
+from torchface.config import ranged, ranged_items
 from torchface.errors import TorchfaceError
 
 
 class ExpressionError(TorchfaceError):
     """Bad expression-fitting settings or inputs."""
+
+
+RobustLoss = Literal["geman_mcclure", "huber", "none"]
+"""How a landmark's weight falls with its reprojection error (``LandmarkOptions.robust``)."""
+ROBUST_LOSSES: tuple[RobustLoss, ...] = get_args(RobustLoss)
+IrisUse = Literal["auto", "on", "off"]
+"""Whether the iris landmarks take part (``LandmarkOptions.irises``)."""
+IRIS_USES: tuple[IrisUse, ...] = get_args(IrisUse)
+
+
+def _default_groups() -> dict[str, float]:
+    # silhouette points slide along the surface as the head turns: no fixed place on the rig
+    return {"contour": 0.0}
+
+
+@dataclass(frozen=True)
+class LandmarkOptions:
+    """The landmark reprojection term (``terms.landmarks``): 2D landmarks of the colour image
+    against the projections of their places on the rig.
+
+    enabled: use the term when the frame has landmarks and the rig a landmark embedding
+    sigma_px: the landmarks' noise scale (pixels of the colour image)
+    robust, robust_scale_px: iteratively reweighted per landmark from its reprojection error
+        e, recomputed every round: ``geman_mcclure`` ``(c^2 / (c^2 + e^2))^2``, ``huber``
+        ``min(1, c / e)``, ``none``; c = ``robust_scale_px``
+    outlier_px: a landmark whose reprojection error exceeds this is left out of the round
+    min_presence: the landmarker's face score below which a frame's landmarks are not used
+    min_confidence: a landmark of lower confidence is left out (above it, its confidence
+        multiplies its weight)
+    back_facing: also use landmarks whose place on the rig faces away from the camera (the
+        landmarker guesses those)
+    groups: the embedding's group name -> weight in [0, 1] (0 leaves the group out); a landmark
+        in several groups takes the largest of their weights, one in none of the listed groups 1;
+        groups the embedding lacks are skipped
+    irises: the iris landmarks (ids from 468 on): ``auto`` uses them when some shape of the rig
+        moves them (the rig's eyes turn), ``on``, ``off``
+    """
+
+    enabled: bool = True
+    sigma_px: float = ranged(2.0, 0, 1000, lo_open=True)
+    robust: RobustLoss = "geman_mcclure"
+    robust_scale_px: float = ranged(5.0, 0, 1000, lo_open=True)
+    outlier_px: float = ranged(25.0, 0, 10000, lo_open=True)
+    min_presence: float = ranged(0.5, 0, 1)
+    min_confidence: float = ranged(0.0, 0, 1)
+    back_facing: bool = False
+    groups: dict[str, float] = ranged_items(_default_groups, 0, 1)
+    irises: IrisUse = "auto"
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_px", "robust_scale_px", "outlier_px"):
+            if not getattr(self, name) > 0:
+                raise ExpressionError(f"landmarks.{name}: expected > 0, got {getattr(self, name)}")
+        for name in ("min_presence", "min_confidence"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ExpressionError(f"landmarks.{name}: expected in [0, 1], got {getattr(self, name)}")
+        if self.robust not in ROBUST_LOSSES:
+            allowed = list(ROBUST_LOSSES)
+            raise ExpressionError(f"landmarks.robust: expected one of {allowed}, got {self.robust!r}")
+        if self.irises not in IRIS_USES:
+            raise ExpressionError(f"landmarks.irises: expected one of {list(IRIS_USES)}, got {self.irises!r}")
+        for k, v in self.groups.items():
+            if not (isinstance(v, int | float) and 0 <= v <= 1):
+                raise ExpressionError(f"landmarks.groups.{k}: expected a weight in [0, 1], got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -60,6 +125,7 @@ class ExpressionOptions:
     # filter's smoothing survives; 0 = no pose prior
     joint_pose_sigma_deg: float = ranged(0.3, 0, 180)
     joint_pose_sigma_m: float = ranged(0.0005, 0, 1)
+    landmarks: LandmarkOptions = field(default_factory=LandmarkOptions)
 
     def __post_init__(self) -> None:
         for name in ("sigma_geo_m", "sigma_im", "max_distance_m", "edge_rel", "texture_huber"):

@@ -12,8 +12,12 @@ Gauss-Newton majorizer, the pose prior is quadratic. So each round solves a sum 
 expanded about ``z = (x, 0)``.
 
 A data term is a ``RowTerm``: it gives weighted rows ``r = A_x x + A_pose d - b`` with a
-camera-frame direction per row (the point-to-plane normal, d I / d X for intensity); the pose
-columns follow from those directions, so a new data term writes only its rows, in one file.
+camera-frame direction per row (the point-to-plane normal, d I / d X for intensity, a row of the
+pinhole Jacobian for a landmark's pixel coordinate) and the model point it belongs to; the
+weight columns and the pose columns follow from those, so a new data term writes only its rows,
+in one file. A row's point is a vertex of the fit's subsample (``FitState.model``) or of a point
+model of the term's own (``Rows.model``: the landmarks' barycentric points on the rig, say),
+built the same way as the subsample.
 """
 
 from __future__ import annotations
@@ -115,12 +119,14 @@ class FitTerm(ABC):
 
 @dataclass(frozen=True)
 class Rows:
-    """A data term's weighted rows for one round, one per vertex: to first order in its vertex's
+    """A data term's weighted rows for one round, each of one vertex: to first order in its vertex's
     move ``dX_n`` from the round's (pose, x), row n's residual changes by ``d_n . dX_n``.
 
     b: (B, N); weight: (B, N) >= 0 (0: a rejected row); directions: (B, N, 3) ``d r / d X`` of
     each row's vertex, camera frame; points: (B, N, 3) those vertices, camera frame;
-    vertices: (N,) the rows' positions in the model's subsample (None: row n is vertex n).
+    vertices: (N,) the rows' positions in the model (None: row n is vertex n; several rows may
+    share a vertex); model: the point model the rows' vertices belong to (None: the fit's
+    subsample, ``FitState.model``).
 
     The Jacobian in the weights follows: ``A[n, k] = (R^T d_n) . delta_k,v(n)`` (a weight moves
     vertex v by ``R delta_kv``), and so do the pose columns (``pose_columns``); ``b`` is given
@@ -132,6 +138,7 @@ class Rows:
     directions: Tensor
     points: Tensor
     vertices: Tensor | None = None
+    model: ExpressionModel | None = None
 
 
 @dataclass(frozen=True)
@@ -184,8 +191,10 @@ class RowTerm(FitTerm):
 
 
 def kept_rows(model: ExpressionModel, R: Tensor, rows: Rows, i: int, center: Tensor, pose: bool) -> KeptRows:
-    """Sample i's accepted rows with their Jacobian (``Rows``): R (3, 3) its rotation, center (3,)
-    the pose increment's centre, pose: with the 6 pose columns."""
+    """Sample i's accepted rows with their Jacobian (``Rows``): model the fit's (``rows.model``
+    takes its place when given), R (3, 3) the sample's rotation, center (3,) the pose
+    increment's centre, pose: with the 6 pose columns."""
+    model = rows.model if rows.model is not None else model
     keep = (rows.weight[i] > 0).nonzero().squeeze(-1)
     d = rows.directions[i].index_select(0, keep)
     vertices = keep if rows.vertices is None else rows.vertices.index_select(0, keep)
@@ -213,7 +222,9 @@ def row_normal_equations(kept: list[KeptRows], z: Tensor) -> NormalEquations:
 
 def jacobian(model: ExpressionModel, pose: Rigid, rows: Rows) -> Tensor:
     """The dense Jacobian of every row (accepted or not) in the weights: (B, N, m) (for tests
-    and diagnostics; the fit builds only the accepted rows)."""
+    and diagnostics; the fit builds only the accepted rows). ``rows.model`` replaces ``model``
+    when given."""
+    model = rows.model if rows.model is not None else model
     d = rows.directions @ pose.rotation  # R^T d
     return torch.stack([model.rows(d[i], rows.vertices) for i in range(d.shape[0])])
 

@@ -1,0 +1,447 @@
+"""The landmark term: rows against autograd of the full projection, normal equations against the
+dense rows, and what it brings to a fit where depth cannot see the lids.
+
+The embeddings here are made directly (triangles of the rig in chosen regions, random
+barycentric weights): the term must not depend on how an embedding was made.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from torchface.geometry.camera import Intrinsics
+from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, look_at_head
+from torchface.landmarks.types import LANDMARK_COUNT, LandmarkEmbedding, Landmarks
+from torchface.registration.expression import fit_expression
+from torchface.registration.face_model import ExpressionModel
+from torchface.registration.images import FrameImages
+from torchface.registration.options import ExpressionError, ExpressionOptions, LandmarkOptions
+from torchface.registration.terms.base import FitState, Unknowns, jacobian, pose_columns
+from torchface.registration.terms.landmarks import (
+    IRIS_FIRST,
+    LandmarkRig,
+    LandmarkTarget,
+    LandmarkTerm,
+    landmark_model,
+    landmark_rows,
+    robust_weights,
+)
+from torchface.registration.view import View
+
+K = Intrinsics.kinect_v1()
+TRUTH = {"jawOpen": 0.25, "mouthSmileLeft": 0.4, "eyeBlinkLeft": 0.85, "browInnerUp": 0.3}
+"""A wink: the left lid nearly closed, the right open."""
+
+
+@pytest.fixture(scope="module")
+def rig():
+    from torchface.models import open_rig
+
+    return open_rig("default")
+
+
+# regions of the default rig -> (embedding group, triangles); lids are the eye regions without
+# the eyeball, and only their part that a blink moves (the lid's edge)
+PLAN = {
+    "eye_left": 8,
+    "eye_right": 8,
+    "brow_left": 4,
+    "brow_right": 4,
+    "mouth": 10,
+    "nose": 6,
+    "contour": 4,
+    "iris_left": 2,
+    "iris_right": 2,
+}
+
+
+def make_embedding(rig, seed: int = 0) -> LandmarkEmbedding:
+    """Triangles of the rig spread over each group's region, facing forward, random barycentric
+    weights; ids in order (irises from ``IRIS_FIRST``)."""
+    gen = torch.Generator().manual_seed(seed)
+    tri = rig.triangles.long()
+    n = rig.normals(rig.neutral)[tri].mean(1)
+    front = n[:, 2] > 0.5  # the head frame's face looks along +z
+    blink = {s: rig.deltas[rig.index(f"eyeBlink{s.title()}")].norm(dim=-1) for s in ("left", "right")}
+    tris, groups, ids = [], {}, []
+    next_id, next_iris = 0, IRIS_FIRST
+    for group, count in PLAN.items():
+        side = group.rsplit("_", 1)[-1]
+        if group.startswith("eye_"):
+            mask = rig.regions[group] & ~rig.regions[f"eyeball_{side}"]
+            ok = mask[tri].all(1) & (blink[side][tri].min(1).values > 4e-3)
+        elif group.startswith("iris_"):
+            ok = rig.regions[f"eyeball_{side}"][tri].all(1)
+        elif group == "contour":
+            ok = rig.regions["jaw"][tri].all(1) & ~rig.regions["mouth"][tri].any(1)
+        else:
+            ok = rig.regions[group][tri].all(1)
+        cand = (ok & front).nonzero().squeeze(-1)
+        assert cand.numel() >= count, group
+        pick = cand[torch.linspace(0, cand.numel() - 1, count).round().long()]
+        groups[group] = np.arange(len(tris), len(tris) + count)
+        tris.extend(pick.tolist())
+        for _ in range(count):
+            if group.startswith("iris_"):
+                ids.append(next_iris)
+                next_iris += 1
+            else:
+                ids.append(next_id)
+                next_id += 1
+    w = torch.rand(len(tris), 3, generator=gen, dtype=torch.float64) + 0.2
+    return LandmarkEmbedding(
+        ids=np.asarray(ids, dtype=np.int64),
+        vertices=tri[tris].numpy().astype(np.int64),
+        weights=(w / w.sum(1, keepdim=True)).numpy(),
+        groups=groups,
+    )
+
+
+@pytest.fixture(scope="module")
+def embedding(rig):
+    return make_embedding(rig)
+
+
+def truth_weights(rig, values=TRUTH) -> torch.Tensor:
+    w = torch.zeros(rig.num_shapes)
+    for name, v in values.items():
+        w[rig.index(name)] = v
+    return w
+
+
+def pose_at(yaw: float = 0.2, pitch: float = 0.1, dtype=torch.float32) -> Rigid:
+    base = look_at_head(0.7, dtype)
+    R = base.rotation @ axis_angle_to_matrix(torch.tensor([pitch, yaw, 0.0], dtype=dtype))
+    return Rigid(R[None], base.translation[None])
+
+
+def projected(rig, embedding: LandmarkEmbedding, weights: torch.Tensor, pose: Rigid) -> np.ndarray:
+    """The embedding's points on the rig at (weights, pose) projected: (K, 2) pixels."""
+    X = embedding.points(rig.evaluate(weights).double().numpy())
+    Xc = X @ pose.rotation[0].double().numpy().T + pose.translation[0].double().numpy()
+    Kd = K.K(torch.float64).numpy()
+    return np.stack(
+        (Kd[0, 0] * Xc[:, 0] / Xc[:, 2] + Kd[0, 2], Kd[1, 1] * Xc[:, 1] / Xc[:, 2] + Kd[1, 2]), -1
+    )
+
+
+def landmarks_of(embedding: LandmarkEmbedding, uv: np.ndarray, confidence: float = 1.0) -> Landmarks:
+    """A landmarker's output holding ``uv`` at the embedding's ids (NaN elsewhere)."""
+    points = np.full((LANDMARK_COUNT, 2), np.nan)
+    points[embedding.ids] = uv
+    return Landmarks(points, np.full(LANDMARK_COUNT, confidence), presence=0.95)
+
+
+def blank_images(dtype=torch.float64) -> FrameImages:
+    depth = torch.zeros(K.height, K.width)
+    color = np.zeros((K.height, K.width, 3), np.uint8)
+    return FrameImages.prepare(depth, color, K.K(), dtype=dtype)
+
+
+# ------------------------------------------------------------------ the rows
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rows_are_the_jacobian_of_the_projected_rig_points(rig, embedding, seed: int) -> None:
+    """Weight and pose columns and the residual at the linearisation point against autograd of
+    pi(R p_k(x) + t) - u_k, p_k taken from the full rig (not the point model), all in float64."""
+    rig64 = rig.to(torch.float64)
+    model = landmark_model(rig64, embedding, torch.float64)
+    pose = pose_at(dtype=torch.float64)
+    gen = torch.Generator().manual_seed(seed)
+    m = rig.num_shapes
+    x = 0.5 * torch.rand(1, m, generator=gen, dtype=torch.float64)
+    Kd = K.K(torch.float64)[None]
+    obs = torch.from_numpy(projected(rig, embedding, truth_weights(rig), pose))[None]
+    obs = obs + torch.randn(obs.shape, generator=gen, dtype=torch.float64)
+    target = LandmarkTarget(model, obs, torch.ones(obs.shape[:2], dtype=torch.float64))
+    view = View.of(model, pose, x, Kd)
+    opt = LandmarkOptions(back_facing=True, outlier_px=1e4)
+    rows, res = landmark_rows(target, view, Kd, opt)
+    assert bool(res.kept.all())
+    c = view.X.mean(1)
+    A = torch.cat((jacobian(model, pose, rows), pose_columns(rows.points, c, rows.directions)), -1)[0]
+    V = torch.as_tensor(embedding.vertices)
+    W = torch.as_tensor(embedding.weights)
+
+    def residual(z: torch.Tensor) -> torch.Tensor:
+        # the rig's blended vertices (only those of the landmarks' triangles), then their points
+        verts = rig64.neutral[V] + torch.einsum("s,svjc->vjc", z[:m], rig64.deltas[:, V])
+        P = torch.einsum("kj,kjc->kc", W, verts)
+        X = P @ pose.rotation[0].mT + pose.translation[0]
+        X = (X - c) @ axis_angle_to_matrix(z[m : m + 3]).mT + c + z[m + 3 :]  # the pose increment
+        uv = torch.stack(
+            (Kd[0, 0, 0] * X[:, 0] / X[:, 2] + Kd[0, 0, 2], Kd[0, 1, 1] * X[:, 1] / X[:, 2] + Kd[0, 1, 2]), -1
+        )
+        return (uv - obs[0]).reshape(-1)  # u, v of landmark 0, then of landmark 1, ...
+
+    z0 = torch.cat((x[0], torch.zeros(6, dtype=torch.float64)))
+    J = torch.func.jacfwd(residual)(z0)
+    torch.testing.assert_close(A, J, rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(A[:, :m] @ x[0] - rows.b[0], residual(z0), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("joint", [False, True])
+def test_normal_equations_equal_the_dense_rows(rig, embedding, joint: bool) -> None:
+    """Over the kept rows only (an outlier and a back-facing landmark among them at weight 0),
+    the term's normal equations equal those of the dense rows with the pose columns."""
+    from torchface.solvers.terms import gauss_newton_system
+
+    rig64 = rig.to(torch.float64)
+    model = ExpressionModel.from_rig(rig64, ExpressionOptions(max_vertices=300)).to(torch.float64)
+    pose = pose_at(dtype=torch.float64)
+    x = truth_weights(rig).double()[None] * 0.7
+    points = landmark_model(rig64, embedding, torch.float64)
+    obs = torch.from_numpy(projected(rig, embedding, truth_weights(rig), pose))[None]
+    obs[0, 3] += 40.0
+    weight = torch.rand(obs.shape[:2], generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    weight[0, 5] = 0.0
+    target = LandmarkTarget(points, obs, weight)
+    images = blank_images()
+    view = View.of(model, pose, x, images.K)
+    unknowns = Unknowns(rig.num_shapes, joint)
+    center = view.X.mean(1)
+    opt = ExpressionOptions(max_vertices=300)
+    state = FitState(model, images, opt, pose, x, view, unknowns, center, x.new_zeros(1, 6), True, False)
+    term = LandmarkTerm(target)
+    got = term.normal_equations(state)
+    rows = term.rows(state)
+    J = jacobian(model, pose, rows)
+    if joint:
+        J = torch.cat((J, pose_columns(rows.points, center, rows.directions)), -1)
+    ref = gauss_newton_system((J @ state.z[0]) - rows.b, J, rows.weight)
+    kept = rows.weight > 0
+    assert not bool(kept[0, 6:8].any()) and not bool(kept[0, 10:12].any())  # the outlier, the zero weight
+    assert int(kept.sum()) > 60
+    torch.testing.assert_close(got.hessian, ref.hessian, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(got.gradient, ref.gradient, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(got.cost, ref.cost, rtol=1e-9, atol=1e-12)
+
+
+def test_landmark_model_is_the_barycentric_point_of_the_rig(rig, embedding) -> None:
+    model = landmark_model(rig.to(torch.float64), embedding, torch.float64)
+    x = torch.rand(2, rig.num_shapes, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    ref = embedding.points(rig.to(torch.float64).evaluate(x).numpy())
+    np.testing.assert_allclose(model.vertices(x).numpy(), ref, rtol=0, atol=1e-12)
+
+
+def test_robust_weights() -> None:
+    e = torch.tensor([0.0, 2.0, 5.0, 40.0])
+    gm = robust_weights(e, LandmarkOptions(robust_scale_px=5.0))
+    torch.testing.assert_close(gm, torch.tensor([1.0, (25 / 29) ** 2, 0.25, (25 / 1625) ** 2]))
+    hub = robust_weights(e, LandmarkOptions(robust="huber", robust_scale_px=5.0))
+    torch.testing.assert_close(hub, torch.tensor([1.0, 1.0, 1.0, 0.125]))
+    assert torch.equal(robust_weights(e, LandmarkOptions(robust="none")), torch.ones(4))
+
+
+# ------------------------------------------------------------------ the observation
+
+
+def test_groups_irises_and_confidence_weigh_the_landmarks(rig, embedding) -> None:
+    opt = LandmarkOptions()
+    lr = LandmarkRig.of(rig, embedding, opt)
+    g = embedding.groups
+    assert bool((lr.prior[g["contour"]] == 0).all())  # silhouette points: left out by default
+    assert bool((lr.prior[g["eye_left"]] == 1).all()) and bool((lr.prior[g["nose"]] == 1).all())
+    # the default rig's eyes turn (eyeLook* move the eyeballs): irises on under ``auto``
+    iris = torch.as_tensor(np.concatenate((g["iris_left"], g["iris_right"])))
+    assert bool((lr.prior[iris] == 1).all())
+    assert bool((LandmarkRig.of(rig, embedding, replace(opt, irises="off")).prior[iris] == 0).all())
+    fixed_eyes = replace(
+        rig, deltas=rig.deltas * ~(rig.regions["eyeball_left"] | rig.regions["eyeball_right"])[:, None]
+    )
+    assert bool((LandmarkRig.of(fixed_eyes, embedding, opt).prior[iris] == 0).all())
+    assert bool((LandmarkRig.of(fixed_eyes, embedding, replace(opt, irises="on")).prior[iris] == 1).all())
+    weighed = LandmarkRig.of(rig, embedding, replace(opt, groups={"mouth": 0.25, "no_such_group": 0.0}))
+    assert bool((weighed.prior[g["mouth"]] == 0.25).all()) and bool((weighed.prior[g["contour"]] == 1).all())
+
+    uv = projected(rig, embedding, truth_weights(rig), pose_at())
+    lm = landmarks_of(embedding, uv, confidence=0.8)
+    t = lr.observe(lm)
+    assert t is not None and t.points.shape == (1, len(embedding.ids), 2)
+    torch.testing.assert_close(t.weight[0], 0.8 * lr.prior)
+    conf = lm.confidence.copy()
+    conf[embedding.ids[0]] = 0.1
+    low = LandmarkRig.of(rig, embedding, replace(opt, min_confidence=0.5)).observe(
+        replace(lm, confidence=conf)
+    )
+    assert low is not None and float(low.weight[0, 0]) == 0.0 and float(low.weight[0, 1]) > 0
+    assert lr.observe(None) is None
+    assert lr.observe(replace(lm, presence=0.2)) is None  # under min_presence: no face to trust
+
+
+def test_back_facing_landmarks_are_not_offered(rig, embedding) -> None:
+    model = landmark_model(rig, embedding)
+    pose = pose_at(yaw=1.4)  # 80 degrees: the far half of the face looks away
+    uv = torch.from_numpy(projected(rig, embedding, rig.zeros(), pose)).float()[None]
+    target = LandmarkTarget(model, uv, torch.ones(uv.shape[:2]))
+    view = View.of(model, pose, rig.zeros(1), K.K()[None])
+    facing = (view.X * view.n_cam).sum(-1) < 0
+    assert 0 < int(facing.sum()) < facing.numel()
+    _, res = landmark_rows(target, view, K.K()[None], LandmarkOptions())
+    assert torch.equal(res.offered, facing)
+    _, both = landmark_rows(target, view, K.K()[None], LandmarkOptions(back_facing=True))
+    assert bool(both.offered.all())
+
+
+def test_options_are_checked() -> None:
+    with pytest.raises(ExpressionError, match="landmarks.sigma_px: expected > 0"):
+        LandmarkOptions(sigma_px=0)
+    with pytest.raises(ExpressionError, match="landmarks.robust: expected one of"):
+        LandmarkOptions(robust="cauchy")  # type: ignore[arg-type]
+    with pytest.raises(ExpressionError, match="landmarks.groups.lips"):
+        LandmarkOptions(groups={"lips": 2.0})
+
+
+def test_target_shapes_are_checked(rig, embedding) -> None:
+    model = landmark_model(rig, embedding)
+    Kp = len(embedding.ids)
+    with pytest.raises(ExpressionError, match=f"expected points \\(B, {Kp}, 2\\)"):
+        LandmarkTarget(model, torch.zeros(1, Kp, 3), torch.ones(1, Kp))
+    bad = replace(embedding, vertices=embedding.vertices + rig.num_vertices)
+    with pytest.raises(ExpressionError, match="vertex indices outside"):
+        landmark_model(rig, bad)
+
+
+# ------------------------------------------------------------------ fits where depth cannot see the lids
+
+
+@pytest.fixture(scope="module")
+def wink(rig):
+    from torchface.render.offscreen import import_pyrender
+
+    try:
+        import_pyrender()
+    except ImportError as e:
+        pytest.skip(f"renders: needs the 'render' extra ({e})")
+    return (*render_wink(rig), ExpressionModel.from_rig(rig, ExpressionOptions()))
+
+
+def render_wink(rig):
+    """A wink rendered, the depth cut out wherever a lid is, open or closed (every vertex a
+    blink moves by over 0.5 mm, 3 px around it): no depth on the lids."""
+    from torchface.render.offscreen import Renderer
+
+    pose = pose_at()
+    truth = truth_weights(rig)
+    with Renderer(K) as r:
+        out = r.render_rig(rig, truth, pose[0])
+    depth = torch.from_numpy(out.depth).clone()
+    lids = (rig.deltas[rig.index("eyeBlinkLeft")].norm(dim=-1) > 5e-4) | (
+        rig.deltas[rig.index("eyeBlinkRight")].norm(dim=-1) > 5e-4
+    )
+    for w in (truth, rig.zeros(), truth_weights(rig, {"eyeBlinkLeft": 1.0, "eyeBlinkRight": 1.0})):
+        X = pose[0].apply(rig.evaluate(w))[lids]
+        u = (K.fx * X[:, 0] / X[:, 2] + K.cx).round().long()
+        v = (K.fy * X[:, 1] / X[:, 2] + K.cy).round().long()
+        for du in range(-3, 4):
+            for dv in range(-3, 4):
+                depth[(v + dv).clamp(0, K.height - 1), (u + du).clamp(0, K.width - 1)] = 0.0
+    images = FrameImages.prepare(depth, torch.from_numpy(out.color), K.K())
+    return pose, truth, images
+
+
+class Ridge:
+    """A weak Gaussian prior on the weights, ``lam / 2 |x|^2``, standing in for the animation
+    prior: on a few lid points the rig's eye shapes are nearly collinear (blink against squint
+    plus wide plus a downward look), and neither data term tells them apart."""
+
+    n = 0
+
+    def __init__(self, lam: float = 0.3) -> None:
+        self.lam = lam
+
+    def gauss_newton_terms(self, x: torch.Tensor, history: torch.Tensor):
+        B, m = x.shape
+        H = self.lam * torch.eye(m, dtype=x.dtype).expand(B, m, m)
+        return H, self.lam * x, 0.5 * self.lam * (x * x).sum(-1)
+
+
+def wink_fit(rig, embedding, wink, landmarks: Landmarks | None, lopt: LandmarkOptions | None = None):
+    pose, truth, images, model = wink
+    opt = ExpressionOptions(use_texture=False, outer_iterations=3, landmarks=lopt or LandmarkOptions())
+    x0 = truth.clone()
+    for name in ("eyeBlinkLeft", "eyeBlinkRight"):
+        x0[rig.index(name)] = 0.0
+    target = LandmarkRig.of(rig, embedding, opt.landmarks).observe(landmarks)
+    history = x0.new_zeros(1, 0, rig.num_shapes)
+    return fit_expression(
+        model, images, pose, x0[None], opt, landmarks=target, prior=Ridge(), history=history
+    )
+
+
+def noisy_landmarks(rig, embedding, wink, sigma_px: float = 0.5, seed: int = 0) -> np.ndarray:
+    pose, truth = wink[:2]
+    uv = projected(rig, embedding, truth, pose)
+    return uv + sigma_px * np.random.default_rng(seed).standard_normal(uv.shape)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_landmarks_recover_a_wink_depth_cannot_see(rig, embedding, wink, seed: int) -> None:
+    """From the truth with both blinks at 0, landmarks with 0.5 px noise: the left blink is
+    found, the right eye stays open, and the lids' vertices land near the truth's."""
+    truth = wink[1]
+    left, right = rig.index("eyeBlinkLeft"), rig.index("eyeBlinkRight")
+    without = wink_fit(rig, embedding, wink, None)
+    lm = landmarks_of(embedding, noisy_landmarks(rig, embedding, wink, seed=seed))
+    with_ = wink_fit(rig, embedding, wink, lm)
+    assert float(without.weights[0, left]) < 0.2  # depth alone: the lid stays where it started
+    assert abs(float(with_.weights[0, left]) - TRUTH["eyeBlinkLeft"]) < 0.1
+    assert float(with_.weights[0, right]) < 0.1  # a wink stays a wink
+
+    def lid_error(x: torch.Tensor) -> float:
+        eyes = rig.regions["eye_left"] | rig.regions["eye_right"]
+        return float((rig.evaluate(x) - rig.evaluate(truth)).norm(dim=-1)[eyes].max())
+
+    assert lid_error(with_.weights[0]) < 1.5e-3 < 0.5 * lid_error(without.weights[0])
+    assert math.isnan(float(without.landmark_rms_px[0]))
+    assert float(with_.landmark_rms_px[0]) < 1.5 and float(with_.landmark_inliers[0]) == 1.0
+
+
+def test_an_outlier_landmark_is_rejected(rig, embedding, wink) -> None:
+    """One lid landmark 40 px off: the robust fit's weights move by under 0.01; without
+    robustness (no reweighting, no gate) the same landmark pulls them much further."""
+    clean_uv = noisy_landmarks(rig, embedding, wink)
+    bad_uv = clean_uv.copy()
+    k = int(embedding.groups["eye_left"][0])
+    bad_uv[k, 1] += 40.0
+    clean = wink_fit(rig, embedding, wink, landmarks_of(embedding, clean_uv))
+    robust = wink_fit(rig, embedding, wink, landmarks_of(embedding, bad_uv))
+    assert float((robust.weights - clean.weights).abs().max()) < 0.01
+    assert float(robust.landmark_inliers[0]) < 1.0
+    plain = LandmarkOptions(robust="none", outlier_px=1e4)
+    naive_clean = wink_fit(rig, embedding, wink, landmarks_of(embedding, clean_uv), plain)
+    naive = wink_fit(rig, embedding, wink, landmarks_of(embedding, bad_uv), plain)
+    assert float((naive.weights - naive_clean.weights).abs().max()) > 0.05
+
+
+def test_without_landmarks_the_fit_is_the_fit_without_the_term(rig, embedding, wink) -> None:
+    lm = landmarks_of(embedding, noisy_landmarks(rig, embedding, wink))
+    ref = wink_fit(rig, embedding, wink, None)
+    off = wink_fit(rig, embedding, wink, lm, LandmarkOptions(enabled=False))
+    for a, b in ((ref, off),):
+        assert torch.equal(a.weights, b.weights) and torch.equal(a.cost, b.cost)
+    assert math.isnan(float(off.landmark_rms_px[0])) and math.isnan(float(off.landmark_inliers[0]))
+
+
+@pytest.mark.parametrize("joint", [False, True])
+def test_batched_landmark_fit_equals_per_sample(rig, embedding, wink, joint: bool) -> None:
+    pose, truth, images, model = wink
+    opt = ExpressionOptions(use_texture=False)
+    lr = LandmarkRig.of(rig, embedding, opt.landmarks)
+    ta = lr.observe(landmarks_of(embedding, noisy_landmarks(rig, embedding, wink, seed=1)))
+    tb = lr.observe(landmarks_of(embedding, noisy_landmarks(rig, embedding, wink, sigma_px=2.0, seed=2)))
+    assert ta is not None and tb is not None
+    both = LandmarkTarget(lr.model, torch.cat((ta.points, tb.points)), torch.cat((ta.weight, tb.weight)))
+    x0 = torch.stack((torch.zeros(rig.num_shapes), truth * 0.5))
+    poses = Rigid(pose.rotation.expand(2, 3, 3), pose.translation.expand(2, 3))
+    got = fit_expression(model, images.repeat(2), poses, x0, opt, joint=joint, landmarks=both)
+    for i, t in enumerate((ta, tb)):
+        one = fit_expression(model, images, pose, x0[i : i + 1], opt, joint=joint, landmarks=t)
+        assert torch.equal(got.weights[i], one.weights[0])
+        assert torch.equal(got.landmark_rms_px[i], one.landmark_rms_px[0])
