@@ -15,6 +15,10 @@ reported (a warning naming the frame; ``errors``) and passes with ``landmarks=No
 landmarker then starts over with a detection. A frame without a colour image passes with None
 silently. A source's own error ends the iteration as it would without this wrapper.
 
+``with_landmarks(source, enabled)`` is what a tracking command calls: the source unchanged when
+landmarks are off, or when they are on but the runtime or the model bundle is missing (a warning
+saying what to install; the tracker runs without the landmark term), else a ``LandmarkSource``.
+
 The landmark thread of a ``LandmarkSource`` owns its landmarker; when ``source`` is itself a
 ``PrefetchSource`` (batch: decoding in its own thread), decoding, landmarks and tracking form a
 three-stage pipeline.
@@ -28,15 +32,16 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+from torchface.errors import TorchfaceError
 from torchface.geometry.camera import Intrinsics
-from torchface.landmarks.landmarker import Landmarker
+from torchface.landmarks.landmarker import Landmarker, open_landmarker
 from torchface.landmarks.types import Landmarks
 from torchface.sensors.frame import Frame, FrameSource, Skipped
 from torchface.sensors.prefetch import PrefetchSource
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_AHEAD", "LandmarkSource"]
+__all__ = ["DEFAULT_AHEAD", "LandmarkSource", "with_landmarks"]
 
 DEFAULT_AHEAD = 2
 """Frames with landmarks waiting at most: one in the hand-over while the next is being done. More
@@ -168,3 +173,25 @@ class LandmarkSource:
 
     def __repr__(self) -> str:
         return f"LandmarkSource({self.source!r})"
+
+
+def with_landmarks(
+    source: FrameSource, enabled: bool = True, path: str | None = None, ahead: int = DEFAULT_AHEAD,
+    required: bool = False,
+) -> FrameSource | LandmarkSource:  # fmt: skip
+    """``source`` with landmarks found ahead of the consumer, when ``enabled`` and possible.
+
+    path: the model bundle (None: ``bundle.find_bundle``'s search)
+    required: raise (``LandmarkRuntimeMissing``, ``BundleError``) instead of warning and giving
+        ``source`` unchanged when the landmarker cannot be opened
+    """
+    if not enabled:
+        return source
+    try:
+        landmarker = open_landmarker(path, threads=1)
+    except TorchfaceError as e:  # the runtime or the bundle: the tracker can go on without
+        if required:
+            raise
+        log.warning("landmarks are off for this run: %s", e)
+        return source
+    return LandmarkSource(source, landmarker, ahead=ahead)

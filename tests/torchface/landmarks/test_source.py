@@ -3,6 +3,7 @@ a frame whose landmarks fail passes without them; the source's errors and end ar
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -13,7 +14,8 @@ from PIL import Image
 
 from tests._shared import shared_data
 from torchface.geometry.camera import Intrinsics
-from torchface.landmarks.source import LandmarkSource
+from torchface.landmarks.runtime import LandmarkRuntimeMissing
+from torchface.landmarks.source import LandmarkSource, with_landmarks
 from torchface.landmarks.types import LANDMARK_COUNT, Landmarks
 from torchface.sensors._images import SourceError
 from torchface.sensors.frame import Frame, Skipped
@@ -144,3 +146,28 @@ def test_real_landmarker_over_a_prefetched_source() -> None:
         if w is not None:
             assert f.landmarks is not None
             np.testing.assert_allclose(f.landmarks.points, w.points, atol=1e-6)
+
+
+def test_with_landmarks_off_or_unavailable_gives_the_source(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    src = ListSource(colors([5]))
+    assert with_landmarks(src, enabled=False) is src  # type: ignore[arg-type]
+    monkeypatch.setitem(sys.modules, "ai_edge_litert", None)
+    monkeypatch.setitem(sys.modules, "ai_edge_litert.interpreter", None)
+    with caplog.at_level("WARNING"):
+        assert with_landmarks(src) is src  # type: ignore[arg-type]
+    assert "landmarks are off" in caplog.text and "torchface[landmarks]" in caplog.text
+    with pytest.raises(LandmarkRuntimeMissing):
+        with_landmarks(src, required=True)  # type: ignore[arg-type]
+
+
+def test_with_landmarks_on_wraps_the_source() -> None:
+    pytest.importorskip("ai_edge_litert", reason="the landmarks extra (ai-edge-litert) is not installed")
+    bundle = shared_data("mediapipe", "face_landmarker.task")
+    src = ListSource(colors([0, 0]))
+    ls = with_landmarks(src, path=str(bundle))  # type: ignore[arg-type]
+    assert isinstance(ls, LandmarkSource) and ls.source is src
+    assert [f.landmarks for f in ls] == [None, None]  # blank frames: looked at, no face
+    assert ls.stats()["looked"] == 2 and ls.stats()["found"] == 0
+    ls.close()
