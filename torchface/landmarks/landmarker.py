@@ -74,8 +74,8 @@ _SCORE_OUT = "Identity_1"  # (1, 1, 1, 1): the face score's logit
 
 @dataclass(frozen=True)
 class RoiLandmarks:
-    """The landmark model's answer in one ROI: points (478, 3) (x, y image pixels, z in the
-    ROI's x units, relative) and the face score."""
+    """The landmark model's answer in one ROI: points (478, 3) (x, y image pixels; z the model's
+    relative depth scaled like x, in pixels, smaller = nearer the camera) and the face score."""
 
     roi: Roi
     points: np.ndarray
