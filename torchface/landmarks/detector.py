@@ -30,6 +30,7 @@ __all__ = [
     "FaceDetector",
     "decode_boxes",
     "ssd_anchors",
+    "tiles",
     "weighted_nms",
 ]
 
@@ -40,6 +41,8 @@ STRIDES = (8, 16, 16, 16)
 ANCHORS_PER_LAYER = 2  # aspect ratio 1, plus the interpolated scale of aspect ratio 1
 SCORE_CLIP = 100.0
 KEYPOINTS = 6
+ZOOMS = (2.0,)
+"""Tile zooms tried, in turn, when the whole image shows no face (``tiles``)."""
 
 
 @dataclass(frozen=True)
@@ -88,7 +91,7 @@ def decode_boxes(
     centre = raw[:, 0:2] + a
     half = raw[:, 2:4] / 2
     boxes = np.concatenate([centre - half, centre + half], axis=1)
-    kps = raw[:, 4:].reshape(len(raw), -1, 2) + a[:, None, :]
+    kps = raw[:, 4:].reshape(len(raw), (raw.shape[1] - 4) // 2, 2) + a[:, None, :]
     return boxes, kps
 
 
@@ -123,31 +126,77 @@ def weighted_nms(boxes: np.ndarray, kps: np.ndarray, scores: np.ndarray, iou_thr
     return out
 
 
-class FaceDetector:
-    """BlazeFace short range on a whole colour image (letterboxed to 128 x 128, values in [-1, 1])."""
+def tiles(width: int, height: int, zoom: float) -> list[Roi]:
+    """Square ROIs of side max(width, height) / zoom covering the image, neighbours overlapping
+    by half a tile (so a face smaller than half a tile is whole in one of them), row by row."""
+    side = max(width, height) / zoom
 
-    def __init__(self, model: TfliteModel, min_score: float = MIN_SCORE) -> None:
+    def centres(n: int) -> list[float]:
+        if n <= side:
+            return [n / 2]
+        k = math.ceil((n - side) / (side / 2)) + 1
+        return [float(c) for c in np.linspace(side / 2, n - side / 2, k)]
+
+    return [Roi(cx, cy, side, side) for cy in centres(height) for cx in centres(width)]
+
+
+class FaceDetector:
+    """BlazeFace short range on a colour image: the whole image letterboxed to 128 x 128 (values
+    in [-1, 1]), as MediaPipe runs it; and, when that finds no face, on zoomed tiles.
+
+    The zoom is ours, not MediaPipe's: on a 640 x 480 frame the whole-image pass misses faces
+    narrower than about 60 px (the face of a person 1 m or more from a Kinect v1; the Tasks API
+    misses them too), since they are under 12 input pixels; tiles of half the image (``zooms``
+    2: 6 tiles, 1 ms each) bring a 45 px face to 18. Where the whole image finds a face the
+    result is MediaPipe's.
+    """
+
+    def __init__(
+        self, model: TfliteModel, min_score: float = MIN_SCORE, zooms: tuple[float, ...] = ZOOMS
+    ) -> None:
         if model.input_shape != (1, DETECTOR_SIZE, DETECTOR_SIZE, 3):
             raise ValueError(f"{model.name}: input {model.input_shape}, expected a 128 x 128 RGB detector")
         self.model = model
         self.min_score = min_score
+        self.zooms = tuple(zooms)
         self.anchors = ssd_anchors()
 
-    def __call__(self, rgb: np.ndarray, max_faces: int | None = 1) -> list[FaceDetection]:
-        """The faces in ``rgb`` (H, W, 3) uint8, best first (at most ``max_faces``)."""
-        H, W = rgb.shape[:2]
-        roi = letterbox_roi(W, H)
+    def candidates(self, rgb: np.ndarray, roi: Roi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The detector on the square ``roi`` of ``rgb`` (zero outside the image): boxes (N, 4)
+        and keypoints (N, 6, 2) in image pixels, and scores (N,), of the anchors scoring at
+        least ``min_score``, before non-maximum suppression."""
         x = warp(rgb, roi, DETECTOR_SIZE) / np.float32(127.5) - np.float32(1.0)
         out = self.model(x[None])
         raw, logits = out["regressors"][0], out["classificators"][0, :, 0].astype(np.float64)
         scores = 1 / (1 + np.exp(-np.clip(logits, -SCORE_CLIP, SCORE_CLIP)))
         keep = scores >= self.min_score
-        if not keep.any():
-            return []
         boxes, kps = decode_boxes(raw[keep], self.anchors[keep])
+        # the map to the image is a uniform scale and a shift: IoUs and weighted means are the
+        # same before and after it, so suppression can run on image pixels, across tiles
         A = tensor_to_image(roi, DETECTOR_SIZE)
-        faces = []
-        for box, kp, score in weighted_nms(boxes, kps, scores[keep], max_faces=max_faces):
-            corners = apply_affine(A, box.reshape(2, 2)).reshape(4)
-            faces.append(FaceDetection(corners, apply_affine(A, kp), score))
-        return faces
+        return apply_affine(A, boxes.reshape(-1, 2)).reshape(-1, 4), apply_affine(A, kps), scores[keep]
+
+    def __call__(self, rgb: np.ndarray, max_faces: int | None = 1, region: Roi | None = None,
+                 zooms: tuple[float, ...] | None = None) -> list[FaceDetection]:  # fmt: skip
+        """The faces in ``rgb`` (H, W, 3) uint8, best first (at most ``max_faces``).
+
+        region: look only there (a square ROI in image pixels, e.g. around a head found in the
+            depth), no tiles; None: the whole image, then each of ``zooms`` (default
+            ``self.zooms``) in turn until one finds a face.
+        """
+        H, W = rgb.shape[:2]
+        if region is not None:
+            passes = [[Roi(region.cx, region.cy, max(region.w, region.h), max(region.w, region.h))]]
+        else:
+            passes = [[letterbox_roi(W, H)]] + [
+                tiles(W, H, z) for z in (self.zooms if zooms is None else zooms)
+            ]
+        for rois in passes:
+            found = [self.candidates(rgb, r) for r in rois]
+            boxes = np.concatenate([f[0] for f in found])
+            if len(boxes):
+                kps = np.concatenate([f[1] for f in found])
+                scores = np.concatenate([f[2] for f in found])
+                merged = weighted_nms(boxes, kps, scores, max_faces=max_faces)
+                return [FaceDetection(box, kp, score) for box, kp, score in merged]
+        return []

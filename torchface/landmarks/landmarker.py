@@ -4,8 +4,10 @@ made and why the points agree with the mediapipe Tasks API's).
 
 ``open_landmarker(path=None, threads=1)`` -> ``Landmarker``:
 
-- ``detect(rgb)``: the face detector on the whole image, then the landmark model in the ROI of
-  the best face; None when there is no face or the landmark model's face score is < 0.5.
+- ``detect(rgb)``: the face detector on the whole image (and, when that finds none, on zoomed
+  tiles: faces of 38-60 px that MediaPipe's whole-image pass misses, ``detector.FaceDetector``),
+  then the landmark model in the ROI of the best face; None when there is no face or the
+  landmark model's face score is < 0.5.
 - ``track(rgb)``: the same, but when the previous call found a face, the ROI comes from that
   face's landmarks (MediaPipe's tracking mode) and the detector is not run; when the landmark
   model's face score in that ROI drops below 0.5 the detector runs on the same frame (MediaPipe
@@ -108,10 +110,12 @@ class Landmarker:
         self._previous: np.ndarray | None = None  # the last found face's (478, 2) points
 
     # -- the two stages
-    def faces(self, rgb: np.ndarray, max_faces: int | None = 1) -> list[FaceDetection]:
-        """The detector alone: faces in ``rgb``, best first."""
+    def faces(self, rgb: np.ndarray, max_faces: int | None = 1, region: Roi | None = None,
+              zooms: tuple[float, ...] | None = None) -> list[FaceDetection]:  # fmt: skip
+        """The detector alone: faces in ``rgb``, best first (``FaceDetector.__call__``: the
+        whole image then zoomed tiles, or only ``region``)."""
         _check_rgb(rgb)
-        return self.detector(rgb, max_faces)
+        return self.detector(rgb, max_faces, region=region, zooms=zooms)
 
     def in_roi(self, rgb: np.ndarray, roi: Roi) -> RoiLandmarks:
         """The landmark model on the crop ``roi`` of ``rgb``, points mapped back to the image."""

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from torchface.landmarks.detector import decode_boxes, ssd_anchors, weighted_nms
+from torchface.landmarks.detector import decode_boxes, ssd_anchors, tiles, weighted_nms
 from torchface.landmarks.roi import (
     Roi,
     apply_affine,
@@ -146,3 +146,26 @@ def test_numpy_warp_matches_opencv() -> None:
         assert np.abs(a - b).max() <= 3, roi
         assert np.abs(a - b).mean() < 0.5, roi
     assert not warp_numpy(img, rois[3], 64).any()  # all outside: zeros
+
+
+@pytest.mark.parametrize(
+    ("width", "height", "zoom"), [(640, 480, 2.0), (640, 480, 3.0), (1280, 720, 2.0), (100, 300, 2.0)]
+)
+def test_tiles_hold_every_small_square_whole(width: int, height: int, zoom: float) -> None:
+    rois = tiles(width, height, zoom)
+    side = max(width, height) / zoom
+    assert all(r.w == r.h == pytest.approx(side) and r.rotation == 0 for r in rois)
+    # any square of half a tile's side inside the image lies whole inside some tile
+    rng = np.random.default_rng(4)
+    half = side / 2
+    for _ in range(300):
+        x0 = rng.uniform(0, max(width - half, 0))
+        y0 = rng.uniform(0, max(height - half, 0))
+        x1, y1 = min(x0 + half, width), min(y0 + half, height)
+        assert any(
+            r.cx - side / 2 - 1e-9 <= x0
+            and x1 <= r.cx + side / 2 + 1e-9
+            and r.cy - side / 2 - 1e-9 <= y0
+            and y1 <= r.cy + side / 2 + 1e-9
+            for r in rois
+        ), (x0, y0)

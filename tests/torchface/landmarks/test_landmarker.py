@@ -13,6 +13,7 @@ from PIL import Image
 
 from tests._shared import shared_data
 from torchface.errors import ShapeError, TorchfaceError
+from torchface.landmarks.detector import iou
 from torchface.landmarks.landmarker import (
     SUBJECT_LEFT_EYE,
     SUBJECT_LEFT_IRIS,
@@ -21,6 +22,7 @@ from torchface.landmarks.landmarker import (
     Landmarker,
     open_landmarker,
 )
+from torchface.landmarks.roi import Roi
 from torchface.landmarks.runtime import LandmarkRuntimeMissing
 
 REFERENCE = Path(__file__).parent / "data" / "tasks_reference.npz"
@@ -156,6 +158,36 @@ def test_track_follows_without_detecting(landmarker: Landmarker, frames: dict[st
     finally:
         landmarker.detector = detector
         landmarker.reset()
+
+
+def shrunk(rgb: np.ndarray, scale: float, shift: tuple[int, int]) -> tuple[np.ndarray, int, int]:
+    """The image scaled by ``scale`` (a face as if farther away) on a grey canvas of the same size,
+    its corner at (x0, y0) = centred + shift."""
+    img = Image.fromarray(rgb).resize(
+        (round(rgb.shape[1] * scale), round(rgb.shape[0] * scale)), Image.BILINEAR
+    )
+    canvas = np.full_like(rgb, 128)
+    x0, y0 = (rgb.shape[1] - img.width) // 2 + shift[0], (rgb.shape[0] - img.height) // 2 + shift[1]
+    canvas[y0 : y0 + img.height, x0 : x0 + img.width] = np.asarray(img)
+    return canvas, x0, y0
+
+
+def test_a_small_face_is_found_on_zoomed_tiles(landmarker: Landmarker, frames: dict[str, np.ndarray]) -> None:
+    rgb = first(frames)
+    base = landmarker.detect(rgb)
+    assert base is not None
+    small, x0, y0 = shrunk(rgb, 0.5, (120, -60))  # a face of ~47 px: a person at ~1.5 m
+    # the whole-image pass (MediaPipe's) sees it at 9 input pixels and misses it
+    assert landmarker.faces(small, zooms=()) == []
+    got = landmarker.detect(small)
+    assert got is not None and landmarker.last_detection is not None
+    err = np.linalg.norm(got.points - (base.points * 0.5 + [x0, y0]), axis=1)
+    assert np.median(err) < 1.0, np.median(err)  # image pixels of the small face
+    # a region around it (say from the depth) finds it in one pass
+    found = landmarker.faces(small, region=Roi(x0 + 160, y0 + 120, 200, 200))
+    assert len(found) == 1
+    # the same face (another crop moves the box by a few pixels)
+    assert iou(found[0].box, landmarker.last_detection.box[None])[0] > 0.8
 
 
 def test_blank_and_noise_give_none(landmarker: Landmarker) -> None:
