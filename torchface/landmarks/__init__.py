@@ -9,3 +9,15 @@ The runtime that finds the points in a colour image: ``landmarker`` (``open_land
 (``runtime``) with our own crops (``roi``) and face detector decoding (``detector``);
 ``source.LandmarkSource`` runs it in a thread ahead of the tracker.
 """
+
+from typing import Any
+
+
+def __getattr__(name: str) -> Any:
+    # ``from torchface.landmarks import open_landmarker`` without importing the runtime (and
+    # OpenCV) for everything that only needs the types (every frame source does)
+    if name in ("open_landmarker", "Landmarker"):
+        from torchface.landmarks import landmarker
+
+        return getattr(landmarker, name)
+    raise AttributeError(f"module 'torchface.landmarks' has no attribute {name!r}")
