@@ -6,6 +6,7 @@ protocol: null          # capture protocol (null = configs/capture.yaml)
 reaggregate: true       # fuse the capture again against the template at the fitted identity
 texture: true           # bake the neutral scan's colours into the rig's UV texture
 texture_size: 512       # [16, 8192] texels per side of the baked texture
+landmarks: true         # write USER_RIG.landmarks.npz (where MediaPipe's landmarks sit on the rig) when the landmarks extra is installed
 min_expressions: 8      # [0, 1000] expression scans (besides the neutral) a capture must give, else an error naming the missing ones
 picture_shapes: [jawOpen, mouthSmileLeft, eyeBlinkLeft]   # shown template vs user in the report picture
 

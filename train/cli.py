@@ -108,6 +108,19 @@ def _rig(args: argparse.Namespace) -> None:
     print(f"  report {res.report_path}" + (f", picture {res.picture_path}" if res.picture_path else ""))
 
 
+def _embed(args: argparse.Namespace) -> None:
+    from train.embed import run
+
+    res = run(args.rig, args.out, args.detector)
+    if args.json:
+        print_json(res.report)
+        return
+    rep = res.report
+    print(f"wrote {res.path} ({rep['landmarks']} landmarks, {rep['seconds']:.1f} s)")
+    for g, d in rep["groups"].items():
+        print(f"  {g:20s} {d['n']:3d} landmarks, views' spread {d['spread_mm_median']:.2f} mm (median)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="torchface-train", description=__doc__)
     add_common(parser)
@@ -193,6 +206,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(handler=_rig)
+
+    p = sub.add_parser("embed", help="where the landmark model's 478 points sit on a rig (its embedding)")
+    p.add_argument("--rig", required=True, metavar="RIG", help="rig file or 'default'")
+    p.add_argument(
+        "--out", default=None, metavar="FILE", help="embedding to write (default: RIG.landmarks.npz)"
+    )
+    p.add_argument("--detector", default=None, metavar="MODULE:FACTORY", help="another landmark detector")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(handler=_embed)
     return parser
 
 

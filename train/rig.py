@@ -71,6 +71,7 @@ class RigConfig:
     reaggregate: bool = True  # fuse the capture a second time against the identity-fitted template
     texture: bool = True
     texture_size: int = ranged(512, 16, 8192)
+    landmarks: bool = True  # write the rig's landmark embedding beside it (needs the landmarks extra)
     min_expressions: int = ranged(8, 0, 1000)  # expression scans (besides the neutral) needed to build a rig
     picture_shapes: list[str] = field(default_factory=lambda: ["jawOpen", "mouthSmileLeft", "eyeBlinkLeft"])
     identity: IdentityConfig = field(default_factory=IdentityConfig)
@@ -360,6 +361,11 @@ def run(cfg: RigConfig, progress: Progress | None = None) -> RigResult:
     res = build_user_rig(template, scans, generic, cfg, neutral=protocol.names[0], progress=progress)
     out = Path(str(cfg.out))
     save_rig(res.rig, out)
+    embedding = None
+    if cfg.landmarks:
+        from train.embed import write_beside
+
+        embedding = write_beside(res.rig, out)
     report_path = Path(cfg.report) if cfg.report else out.with_suffix(".report.json")
     picture = report_path.with_suffix(".png")
     picture_path: Path | None = None
@@ -376,6 +382,7 @@ def run(cfg: RigConfig, progress: Progress | None = None) -> RigResult:
             "template_path": str(cfg.template),
             "rig": str(out),
             "picture": None if picture_path is None else str(picture_path),
+            "landmark_embedding": embedding,
             "problems": problems,
             "aggregate_passes": passes,
             "aggregate": {

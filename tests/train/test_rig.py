@@ -131,7 +131,7 @@ def test_cli_on_a_synthetic_capture(tmp_path: Path) -> None:
     cfg = tmp_path / "rig.yaml"
     cfg.write_text(
         "texture_size: 128\nnonrigid: {stiffness: [10.0], iterations: 2}\nebfr: {alternations: 2}\n"
-        "min_expressions: 2\n"
+        "min_expressions: 2\nlandmarks: false\n"  # the embedding: tests/train/test_embed.py
     )
     out, rep_path = tmp_path / "user.npz", tmp_path / "user.json"
     argv = ["rig", "--capture", f"rec:{cap}", "--template", "default", "--out", str(out)]
@@ -141,6 +141,7 @@ def test_cli_on_a_synthetic_capture(tmp_path: Path) -> None:
     rep = json.loads(rep_path.read_text())
     assert rep["scans"] == ["neutral", "jaw_open", "smile"]
     assert any("blink_left" in p for p in rep["problems"])
+    assert rep["landmark_embedding"] is None and not (tmp_path / "user.landmarks.npz").exists()
     assert Path(rep["picture"]).is_file() and rig.texture is not None
     G = torch.from_numpy(protocol.weights_for(template.names)[:3]).double()
     face = template.regions["face"]

@@ -700,11 +700,6 @@ def detector_from_spec(spec: str | None) -> Detector:
 
 def default_detector() -> Detector:
     """The landmark runtime's full-frame detector; ``EmbeddingError`` saying what to install."""
-    try:
-        from torchface.landmarks.landmarker import open_landmarker  # type: ignore[import-not-found]
-    except ImportError as e:
-        raise EmbeddingError(
-            "making a landmark embedding needs the landmark runtime: pip install 'torchface[landmarks]'"
-        ) from e
-    lm = open_landmarker()
-    return lm.detect  # type: ignore[no-any-return]
+    from torchface.landmarks.landmarker import open_landmarker
+
+    return open_landmarker().detect
