@@ -99,6 +99,7 @@ class LandmarkSource:
     def __init__(self, source: FrameSource, landmarker: Landmarker, ahead: int = DEFAULT_AHEAD,
                  name: str = "landmarks") -> None:  # fmt: skip
         self.source = source
+        self.path = getattr(source, "path", None)  # as the source names itself, for messages
         self.landmarker = landmarker
         self.errors: list[tuple[int, str]] = []
         self.found = 0
