@@ -90,17 +90,17 @@ expression:                 # the non-rigid stage: blendshape weights by a MAP f
     init_start_weight: 0.6  # [0, 1]
     joint_pose_sigma_deg: 0.3  # [0, 180] joint refinement: Gaussian prior on the refined pose (0 = none)
     joint_pose_sigma_m: 0.0005 # [0, 1]
-    landmarks:              # 2D facial landmarks of the colour image against their places on the rig (the
+  landmarks:                # 2D facial landmarks of the colour image against their places on the rig (the
                             # rig's landmark embedding); used when a frame has landmarks, else the fit runs without
-      enabled: true
-      sigma_px: 2.0         # (0, 1000] noise scale of a landmark (pixels of the colour image)
-      robust: geman_mcclure # geman_mcclure | huber | none: a landmark's weight falls with its error e,
+    enabled: true
+    sigma_px: 2.0           # (0, 1000] noise scale of a landmark (pixels of the colour image)
+    robust: geman_mcclure   # geman_mcclure | huber | none: a landmark's weight falls with its error e,
                             # recomputed every round ((c^2 / (c^2 + e^2))^2, min(1, c / e), 1)
-      robust_scale_px: 5.0  # (0, 1000] c
-      outlier_px: 25.0      # (0, 10000] a landmark further than this from its projection is left out
-      min_presence: 0.5     # [0, 1] the landmarker's face score below which the frame's landmarks go unused
-      min_confidence: 0.0   # [0, 1] a landmark below this confidence is left out (else it scales the weight)
-      back_facing: false    # also landmarks whose place on the rig faces away from the camera (guessed)
-      groups: {contour: 0.0}  # [0, 1] embedding group -> weight (0 = left out; a point in several groups takes
+    robust_scale_px: 5.0    # (0, 1000] c
+    outlier_px: 25.0        # (0, 10000] a landmark further than this from its projection is left out
+    min_presence: 0.5       # [0, 1] the landmarker's face score below which the frame's landmarks go unused
+    min_confidence: 0.0     # [0, 1] a landmark below this confidence is left out (else it scales the weight)
+    back_facing: false      # also landmarks whose place on the rig faces away from the camera (guessed)
+    groups: {contour: 0.0}  # [0, 1] embedding group -> weight (0 = left out; a point in several groups takes
                             # the largest, in none 1); contour: silhouette points slide along the face
-      irises: auto          # auto (when the rig's eyes turn: some shape moves the iris points) | on | off
+    irises: auto            # auto (when the rig's eyes turn: some shape moves the iris points) | on | off

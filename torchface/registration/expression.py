@@ -98,8 +98,8 @@ def fit_expression(
     joint: the head pose is 6 more (unbounded) unknowns of the same solve, an increment about the
     face's centroid per round (``terms.base.pose_columns``); the refined pose is
     ``result.cam_from_head``; landmarks: the frames' landmarks and their points on the rig
-    (``terms.landmarks.LandmarkRig.observe``), or None (no landmark term; also with
-    ``options.landmarks.enabled`` off).
+    (``terms.landmarks.LandmarkRig.observe``; the term's settings travel with them), or None
+    (no landmark term; also with their ``options.enabled`` off).
     """
     opt = options or ExpressionOptions()
     if isinstance(texture, str):
@@ -211,7 +211,7 @@ def fit_terms(
     terms: list[FitTerm] = [GeometryTerm()]
     if opt.use_texture and texture is not None:
         terms.append(TextureTerm(texture))
-    if opt.landmarks.enabled and landmarks is not None:
+    if landmarks is not None and landmarks.options.enabled:
         terms.append(LandmarkTerm(landmarks))
     if opt.use_prior and prior is not None and history is not None and opt.prior_weight > 0:
         terms.append(PriorTerm(prior, history, opt.prior_weight))

@@ -6,7 +6,7 @@ The energy each setting weighs or gates is in the module docstrings of the terms
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal, get_args
 
 from torchface.config import ranged, ranged_items
@@ -33,7 +33,9 @@ def _default_groups() -> dict[str, float]:
 @dataclass(frozen=True)
 class LandmarkOptions:
     """The landmark reprojection term (``terms.landmarks``): 2D landmarks of the colour image
-    against the projections of their places on the rig.
+    against the projections of their places on the rig. They travel with the fit's landmark
+    target (``terms.landmarks.LandmarkTarget``), not in ``ExpressionOptions``: the tracker's
+    config has them as ``expression.landmarks``.
 
     enabled: use the term when the frame has landmarks and the rig a landmark embedding
     sigma_px: the landmarks' noise scale (pixels of the colour image)
@@ -125,7 +127,6 @@ class ExpressionOptions:
     # filter's smoothing survives; 0 = no pose prior
     joint_pose_sigma_deg: float = ranged(0.3, 0, 180)
     joint_pose_sigma_m: float = ranged(0.0005, 0, 1)
-    landmarks: LandmarkOptions = field(default_factory=LandmarkOptions)
 
     def __post_init__(self) -> None:
         for name in ("sigma_geo_m", "sigma_im", "max_distance_m", "edge_rel", "texture_huber"):

@@ -6,8 +6,8 @@ filter), ``detect`` (detection on a loss), ``loss`` (when a frame counts as lost
 defaults, applies the YAML file's sections, then ``key.sub=value`` overrides (values parsed as
 YAML scalars), by ``torchface.config.load``. An unknown key, a value of the wrong type, out of
 range or not one of a setting's choices (``detect.method``, ``rigid.icp.normals``,
-``expression.texture_reference``) is a ``ConfigError`` naming the key and what is allowed;
-nothing falls back to a default silently.
+``expression.texture_reference``, ``expression.landmarks.robust``) is a ``ConfigError`` naming
+the key and what is allowed; nothing falls back to a default silently.
 
 >>> from torchface.config import ConfigError
 >>> try:
@@ -30,7 +30,7 @@ from torchface.errors import TorchfaceError
 from torchface.registration.detect import DetectOptions
 from torchface.registration.filter import FilterOptions
 from torchface.registration.icp import IcpOptions, RegionWeights
-from torchface.registration.options import ExpressionOptions
+from torchface.registration.options import ExpressionOptions, LandmarkOptions
 
 TextureReference = Literal["rig", "previous", "first"]
 """Where the texture term's target intensities come from (``ExpressionConfig``)."""
@@ -107,13 +107,15 @@ class ExpressionConfig:
     ``first`` (the first tracked frame, kept; shading changes with pose and expression bias
     it). ``joint``: after the rigid stage, refine the head pose (6 unbounded unknowns) together
     with the weights in the same solve, instead of fitting the weights with the filtered pose
-    fixed."""
+    fixed. ``landmarks``: the landmark term (``torchface.registration.terms.landmarks``), used on
+    the frames that carry landmarks when the rig has a landmark embedding."""
 
     fit: bool = True
     weights: dict[str, float] = ranged_items(dict, 0, 1)
     texture_reference: TextureReference = "rig"
     joint: bool = True
     solver: ExpressionOptions = field(default_factory=ExpressionOptions)
+    landmarks: LandmarkOptions = field(default_factory=LandmarkOptions)
 
     def __post_init__(self) -> None:
         ref = self.texture_reference

@@ -13,6 +13,11 @@ needs from earlier frames of the same track:
   ``previous``;
 - whether the next fit starts fresh (the start, or after a ``reset``: a recovery).
 
+A frame's landmarks (``Frame.landmarks``) join the fit as the landmark term
+(``expression.landmarks``) when the rig has a landmark embedding; their places on the rig
+(``LandmarkRig``) are made once, at the first frame that has landmarks. A frame without
+landmarks is fitted without the term.
+
 With ``expression.joint`` the fit refines the head pose too, and ``ExpressionStep`` carries the
 refined pose. With ``expression.fit: false`` the stage returns the expression it is given.
 """
@@ -27,12 +32,14 @@ import torch
 from torch import Tensor
 
 from torchface.geometry.transforms import Rigid
+from torchface.landmarks.types import LandmarkEmbedding, Landmarks
 from torchface.models.rig import Rig
 from torchface.priors.runtime import MappedWindowPrior, WindowPrior
 from torchface.registration.expression import ExpressionResult, fit_expression
 from torchface.registration.face_model import ExpressionModel, face_box
 from torchface.registration.images import FrameImages
 from torchface.registration.shading import capture_texture
+from torchface.registration.terms.landmarks import LandmarkRig, LandmarkTarget
 from torchface.tracking.config import ExpressionConfig, TextureReference
 
 log = logging.getLogger(__name__)
@@ -44,7 +51,9 @@ class ExpressionStep:
 
     weights: (m,) the frame's weights (fitted, or the expression it was given, copied)
     cam_from_head: the jointly refined pose (float64 (3, 3), (3,)), or None (not joint, no fit)
-    stats: the fit's statistics (geometry/texture RMS, inliers, iterations, cost); {} without a fit
+    stats: the fit's statistics (geometry/texture RMS, inliers, landmark RMS in pixels and the
+        kept share of the landmarks, NaN without the landmark term, iterations, cost); {} without
+        a fit
     """
 
     weights: Tensor
@@ -55,14 +64,22 @@ class ExpressionStep:
 class ExpressionStage:
     """``fit(frame images, pose, expression) -> ExpressionStep`` per tracked frame (module docstring).
 
-    prior: a ``WindowPrior`` in the rig's shape names, or None (no prior term)
+    prior: a ``WindowPrior`` in the rig's shape names, or None (no prior term); embedding: the
+    rig's landmark embedding, or None (no landmark term)
     """
 
     def __init__(
-        self, rig: Rig, config: ExpressionConfig, prior: WindowPrior | MappedWindowPrior | None = None
+        self,
+        rig: Rig,
+        config: ExpressionConfig,
+        prior: WindowPrior | MappedWindowPrior | None = None,
+        embedding: LandmarkEmbedding | None = None,
     ) -> None:
         self._config = config
         self._model = ExpressionModel.from_rig(rig, config.solver) if config.fit else None
+        self._rig = rig
+        self._embedding = embedding
+        self._landmarks: LandmarkRig | None = None  # made at the first frame with landmarks
         # the prior for a history of k = 0..n previous solutions (index k)
         self._priors = [] if prior is None else [prior.shorter(k) for k in range(prior.n + 1)]
         self._keep = 0 if prior is None else prior.n  # previous solutions the prior looks at
@@ -84,14 +101,31 @@ class ExpressionStage:
         if self.reference == "previous":
             self._texture = None
 
+    def landmark_target(self, landmarks: Landmarks | None) -> LandmarkTarget | None:
+        """The landmark term's target of a frame's landmarks, or None (no landmarks, the term
+        off, no embedding, a face score under ``min_presence``)."""
+        opt = self._config.landmarks
+        if landmarks is None or not opt.enabled or self._embedding is None or self._model is None:
+            return None
+        if self._landmarks is None:
+            self._landmarks = LandmarkRig.of(self._rig, self._embedding, opt)
+        return self._landmarks.observe(landmarks)
+
     def fit(
-        self, color: np.ndarray, depth: Tensor, K: Tensor, cam_from_head: Rigid, expression: Tensor
+        self,
+        color: np.ndarray,
+        depth: Tensor,
+        K: Tensor,
+        cam_from_head: Rigid,
+        expression: Tensor,
+        landmarks: Landmarks | None = None,
     ) -> ExpressionStep:
         """The weights at ``cam_from_head`` (refining it too when joint), from ``expression``.
 
         color: (H, W, 3) uint8 RGB; depth: (H, W) metres, 0 missing; K: (3, 3) float32
         cam_from_head: float64 (3, 3), (3,); expression: (m,) float32, the warm start and the
-            expression whose projection bounds the face box
+            expression whose projection bounds the face box; landmarks: the colour image's, or
+            None
         """
         if self._model is None:
             return ExpressionStep(expression.clone())  # each result its own tensor
@@ -119,6 +153,7 @@ class ExpressionStage:
             history=history,
             initial=self._fresh,
             joint=self._config.joint,
+            landmarks=self.landmark_target(landmarks),
         )
         refined = None
         if res.cam_from_head is not None:  # joint refinement: the frame's pose is the refined one
@@ -140,6 +175,8 @@ def _stats(res: ExpressionResult) -> dict[str, float]:
         "geometry_rms_m": float(res.geometry_rms_m[0]),
         "inlier_ratio": float(res.inlier_ratio[0]),
         "texture_rms": float(res.texture_rms[0]),
+        "landmark_rms_px": float(res.landmark_rms_px[0]),
+        "landmark_inliers": float(res.landmark_inliers[0]),
         "iterations": float(res.iterations[0]),
         "cost": float(res.cost[0]),
     }

@@ -35,6 +35,7 @@ from torch import Tensor
 from torchface.config import ConfigError
 from torchface.errors import ShapeNameError
 from torchface.geometry.transforms import Rigid
+from torchface.landmarks.types import LandmarkEmbedding
 from torchface.models.rig import Rig
 from torchface.priors.runtime import MappedWindowPrior, PriorNamesError, WindowPrior, prior_for_rig
 from torchface.registration.detect import FaceDetection
@@ -62,7 +63,8 @@ class FrameResult:
     cam_from_head_raw: the ICP pose before filtering, or None
     weights: (m,) blendshape weights of this frame (fitted, or the fixed expression), or None
     rmse_m, inlier_ratio, iterations, converged: of the last ICP run on this frame
-    expression: the expression fit's statistics (geometry/texture RMS, inliers), if it ran
+    expression: the expression fit's statistics (geometry/texture RMS, inliers, landmark RMS in
+        pixels and the kept share of the landmarks), if it ran
     detection: the detection used on this frame, if any
     reason: why the frame is lost (or what preceded a recovery); "" otherwise
     timings_ms: per stage, plus ``total``
@@ -114,11 +116,18 @@ class Tracker:
     Live capture and batch runs use the same object. ``prior``: a ``WindowPrior``
     (``torchface.priors.runtime``) or None; one in other names (ARKit's) is carried onto the
     rig's shapes through the linear name mapping. ``weights`` (m,) fixes the expression
-    (default: the configured ``expression.weights``, else neutral).
+    (default: the configured ``expression.weights``, else neutral). ``embedding``: the rig's
+    landmark embedding (``torchface.landmarks``): the frames' landmarks join the expression fit
+    (``expression.landmarks``); None: they are not used.
     """
 
     def __init__(
-        self, rig: Rig, config: TrackConfig | None = None, prior: Any = None, weights: Tensor | None = None
+        self,
+        rig: Rig,
+        config: TrackConfig | None = None,
+        prior: Any = None,
+        weights: Tensor | None = None,
+        embedding: LandmarkEmbedding | None = None,
     ) -> None:
         self.rig = rig.to(dtype=torch.float32)
         self.config = config or TrackConfig()
@@ -139,7 +148,7 @@ class Tracker:
         self.rigid_stage = RigidStage(self.rig, c.rigid, c.loss, c.detect, w)
         self.status_machine = StatusMachine()
         self.filter = PoseFilter(c.filter)
-        self.expression_stage = ExpressionStage(self.rig, c.expression, self.prior)
+        self.expression_stage = ExpressionStage(self.rig, c.expression, self.prior, embedding)
 
     # ------------------------------------------------------------------ state
     @property
@@ -243,7 +252,9 @@ class Tracker:
 
     def _fit(self, frame: Frame, depth: Tensor, K: Tensor, cam_from_head: Rigid) -> ExpressionStep:
         """The expression stage at ``cam_from_head``; its weights become what ICP registers next."""
-        step = self.expression_stage.fit(frame.color, depth, K, cam_from_head, self.rigid_stage.model.weights)
+        step = self.expression_stage.fit(
+            frame.color, depth, K, cam_from_head, self.rigid_stage.model.weights, frame.landmarks
+        )
         self.set_expression(step.weights)
         return step
 

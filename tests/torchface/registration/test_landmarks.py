@@ -120,11 +120,13 @@ def pose_at(yaw: float = 0.2, pitch: float = 0.1, dtype=torch.float32) -> Rigid:
     return Rigid(R[None], base.translation[None])
 
 
-def projected(rig, embedding: LandmarkEmbedding, weights: torch.Tensor, pose: Rigid) -> np.ndarray:
+def projected(
+    rig, embedding: LandmarkEmbedding, weights: torch.Tensor, pose: Rigid, camera: Intrinsics = K
+) -> np.ndarray:
     """The embedding's points on the rig at (weights, pose) projected: (K, 2) pixels."""
     X = embedding.points(rig.evaluate(weights).double().numpy())
     Xc = X @ pose.rotation[0].double().numpy().T + pose.translation[0].double().numpy()
-    Kd = K.K(torch.float64).numpy()
+    Kd = camera.K(torch.float64).numpy()
     return np.stack(
         (Kd[0, 0] * Xc[:, 0] / Xc[:, 2] + Kd[0, 2], Kd[1, 1] * Xc[:, 1] / Xc[:, 2] + Kd[1, 2]), -1
     )
@@ -159,10 +161,10 @@ def test_rows_are_the_jacobian_of_the_projected_rig_points(rig, embedding, seed:
     Kd = K.K(torch.float64)[None]
     obs = torch.from_numpy(projected(rig, embedding, truth_weights(rig), pose))[None]
     obs = obs + torch.randn(obs.shape, generator=gen, dtype=torch.float64)
-    target = LandmarkTarget(model, obs, torch.ones(obs.shape[:2], dtype=torch.float64))
-    view = View.of(model, pose, x, Kd)
     opt = LandmarkOptions(back_facing=True, outlier_px=1e4)
-    rows, res = landmark_rows(target, view, Kd, opt)
+    target = LandmarkTarget(model, obs, torch.ones(obs.shape[:2], dtype=torch.float64), opt)
+    view = View.of(model, pose, x, Kd)
+    rows, res = landmark_rows(target, view, Kd)
     assert bool(res.kept.all())
     c = view.X.mean(1)
     A = torch.cat((jacobian(model, pose, rows), pose_columns(rows.points, c, rows.directions)), -1)[0]
@@ -283,9 +285,9 @@ def test_back_facing_landmarks_are_not_offered(rig, embedding) -> None:
     view = View.of(model, pose, rig.zeros(1), K.K()[None])
     facing = (view.X * view.n_cam).sum(-1) < 0
     assert 0 < int(facing.sum()) < facing.numel()
-    _, res = landmark_rows(target, view, K.K()[None], LandmarkOptions())
+    _, res = landmark_rows(target, view, K.K()[None])
     assert torch.equal(res.offered, facing)
-    _, both = landmark_rows(target, view, K.K()[None], LandmarkOptions(back_facing=True))
+    _, both = landmark_rows(replace(target, options=LandmarkOptions(back_facing=True)), view, K.K()[None])
     assert bool(both.offered.all())
 
 
@@ -364,11 +366,11 @@ class Ridge:
 
 def wink_fit(rig, embedding, wink, landmarks: Landmarks | None, lopt: LandmarkOptions | None = None):
     pose, truth, images, model = wink
-    opt = ExpressionOptions(use_texture=False, outer_iterations=3, landmarks=lopt or LandmarkOptions())
+    opt = ExpressionOptions(use_texture=False, outer_iterations=3)
     x0 = truth.clone()
     for name in ("eyeBlinkLeft", "eyeBlinkRight"):
         x0[rig.index(name)] = 0.0
-    target = LandmarkRig.of(rig, embedding, opt.landmarks).observe(landmarks)
+    target = LandmarkRig.of(rig, embedding, lopt or LandmarkOptions()).observe(landmarks)
     history = x0.new_zeros(1, 0, rig.num_shapes)
     return fit_expression(
         model, images, pose, x0[None], opt, landmarks=target, prior=Ridge(), history=history
@@ -433,11 +435,13 @@ def test_without_landmarks_the_fit_is_the_fit_without_the_term(rig, embedding, w
 def test_batched_landmark_fit_equals_per_sample(rig, embedding, wink, joint: bool) -> None:
     pose, truth, images, model = wink
     opt = ExpressionOptions(use_texture=False)
-    lr = LandmarkRig.of(rig, embedding, opt.landmarks)
+    lr = LandmarkRig.of(rig, embedding, LandmarkOptions())
     ta = lr.observe(landmarks_of(embedding, noisy_landmarks(rig, embedding, wink, seed=1)))
     tb = lr.observe(landmarks_of(embedding, noisy_landmarks(rig, embedding, wink, sigma_px=2.0, seed=2)))
     assert ta is not None and tb is not None
-    both = LandmarkTarget(lr.model, torch.cat((ta.points, tb.points)), torch.cat((ta.weight, tb.weight)))
+    both = LandmarkTarget(
+        lr.model, torch.cat((ta.points, tb.points)), torch.cat((ta.weight, tb.weight)), ta.options
+    )
     x0 = torch.stack((torch.zeros(rig.num_shapes), truth * 0.5))
     poses = Rigid(pose.rotation.expand(2, 3, 3), pose.translation.expand(2, 3))
     got = fit_expression(model, images.repeat(2), poses, x0, opt, joint=joint, landmarks=both)
@@ -445,3 +449,68 @@ def test_batched_landmark_fit_equals_per_sample(rig, embedding, wink, joint: boo
         one = fit_expression(model, images, pose, x0[i : i + 1], opt, joint=joint, landmarks=t)
         assert torch.equal(got.weights[i], one.weights[0])
         assert torch.equal(got.landmark_rms_px[i], one.landmark_rms_px[0])
+
+
+# ------------------------------------------------------------------ the tracker
+
+
+@pytest.fixture(scope="module")
+def wink_take(rig, embedding):
+    """Four frames (QVGA) of the default rig turning a little while the left lid closes (a
+    wink), each carrying landmarks: the embedding's points projected, 0.3 px noise.
+    (frames, truths)"""
+    from torchface.render.offscreen import Renderer, import_pyrender
+    from torchface.sensors.frame import Frame
+
+    try:
+        import_pyrender()
+    except ImportError as e:
+        pytest.skip(f"renders: needs the 'render' extra ({e})")
+    rng = np.random.default_rng(7)
+    frames, truths = [], []
+    cam = K.scaled(0.5)
+    with Renderer(cam) as r:
+        for i in range(4):
+            w = truth_weights(rig, {"eyeBlinkLeft": 0.9 * i / 3, "jawOpen": 0.1})
+            pose = pose_at(yaw=0.1 + 0.01 * i)
+            out = r.render_rig(rig, w, pose[0])
+            depth = np.where(out.depth > 0, out.depth, 1.6).astype(np.float32)
+            color = np.where((out.depth > 0)[..., None], out.color, 90).astype(np.uint8)
+            uv = projected(rig, embedding, w, pose, cam) + 0.3 * rng.standard_normal((len(embedding.ids), 2))
+            frames.append(Frame(i / 30, color, depth, cam, index=i, landmarks=landmarks_of(embedding, uv)))
+            truths.append(w)
+    return frames, truths
+
+
+def test_the_tracker_uses_the_frames_landmarks(rig, embedding, wink_take) -> None:
+    """With the rig's embedding the frames' landmarks join the fit (their statistics per frame);
+    without an embedding, without landmarks in the frames, or with the term off, the tracker
+    gives the same weights bit for bit."""
+    from torchface.tracking.config import load_config
+    from torchface.tracking.tracker import Tracker
+
+    frames, truths = wink_take
+    bare = [replace(f, landmarks=None) for f in frames]
+    cfg = load_config(None, ["expression.solver.use_texture=false"])
+    off = load_config(None, ["expression.solver.use_texture=false", "expression.landmarks.enabled=false"])
+
+    def run(config, take, emb):
+        tracker = Tracker(rig, config, embedding=emb)
+        return [tracker.process(f) for f in take]
+
+    used = run(cfg, frames, embedding)
+    plain = run(cfg, frames, None)
+    assert all(r.status in ("init", "tracking") for r in used + plain)
+    for r in used:
+        assert r.expression["landmark_rms_px"] < 2.0 and r.expression["landmark_inliers"] > 0.9
+        assert r.as_dict()["expression"]["landmark_rms_px"] is not None
+    for r in plain:
+        assert (
+            math.isnan(r.expression["landmark_rms_px"])
+            and r.as_dict()["expression"]["landmark_inliers"] is None
+        )
+    for other in (run(cfg, bare, embedding), run(off, frames, embedding)):
+        for a, b in zip(plain, other, strict=True):
+            assert a.weights is not None and b.weights is not None and torch.equal(a.weights, b.weights)
+    left = rig.index("eyeBlinkLeft")
+    assert max(abs(float(r.weights[left] - t[left])) for r, t in zip(used, truths)) < 0.15

@@ -44,7 +44,10 @@ def test_a_fit_reports_its_statistics_and_refines_the_pose_only_when_joint(joint
     depth = torch.from_numpy(np.nan_to_num(frame.depth.astype(np.float32)))
     start = head_pose(2.0, 0.0, 0.0)  # a degree off, as an ICP pose may be
     step = stage.fit(frame.color, depth, frame.intrinsics.K(torch.float32), start, rig.zeros())
-    assert set(step.stats) == {"geometry_rms_m", "inlier_ratio", "texture_rms", "iterations", "cost"}
+    assert set(step.stats) == {
+        "geometry_rms_m", "inlier_ratio", "texture_rms", "landmark_rms_px", "landmark_inliers",
+        "iterations", "cost",
+    }  # fmt: skip
     assert step.weights.shape == (rig.num_shapes,) and bool(((step.weights >= 0) & (step.weights <= 1)).all())
     assert step.stats["geometry_rms_m"] < 0.002  # a noise-free render of the rig itself
     if joint:

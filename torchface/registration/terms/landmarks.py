@@ -25,7 +25,7 @@ wink).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -98,12 +98,13 @@ class LandmarkTarget:
 
     model: the K points (``landmark_model``); points: (B, K, 2) observed pixels (non-finite:
     not observed); weight: (B, K) >= 0 each landmark's prior weight (confidence x group; 0:
-    left out)
+    left out); options: the term's settings (``enabled`` off: the fit runs without the term)
     """
 
     model: ExpressionModel
     points: Tensor
     weight: Tensor
+    options: LandmarkOptions = field(default_factory=LandmarkOptions)
 
     def __post_init__(self) -> None:
         K = self.model.neutral.shape[0]
@@ -116,9 +117,8 @@ class LandmarkTarget:
 
     def repeat(self, S: int) -> LandmarkTarget:
         """Each sample S times in a row (the starts of a multi-start fit)."""
-        return LandmarkTarget(
-            self.model, self.points.repeat_interleave(S, dim=0), self.weight.repeat_interleave(S, dim=0)
-        )
+        rep = lambda t: t.repeat_interleave(S, dim=0)  # noqa: E731
+        return LandmarkTarget(self.model, rep(self.points), rep(self.weight), self.options)
 
 
 @dataclass(frozen=True)
@@ -170,7 +170,7 @@ class LandmarkRig:
         weight = torch.where(ok, self.prior.to(dtype) * conf.clamp(0.0, 1.0), 0.0)
         if not bool((weight > 0).any()):
             return None
-        return LandmarkTarget(self.model, torch.where(ok[:, None], points, 0.0)[None], weight[None])
+        return LandmarkTarget(self.model, torch.where(ok[:, None], points, 0.0)[None], weight[None], opt)
 
 
 def robust_weights(error: Tensor, options: LandmarkOptions) -> Tensor:
@@ -197,9 +197,10 @@ class LandmarkResiduals:
     kept: Tensor
 
 
-def landmark_residuals(target: LandmarkTarget, view: View, options: LandmarkOptions) -> LandmarkResiduals:
+def landmark_residuals(target: LandmarkTarget, view: View) -> LandmarkResiduals:
     """The reprojection residuals of the target's points seen in ``view`` (the view of
     ``target.model``) and which landmarks they gate in (module docstring)."""
+    options = target.options
     obs = target.points
     X = view.X
     offered = (target.weight > 0) & torch.isfinite(obs).all(-1) & (X[..., 2] > MIN_DEPTH_M)
@@ -211,12 +212,12 @@ def landmark_residuals(target: LandmarkTarget, view: View, options: LandmarkOpti
     return LandmarkResiduals(error, offered, kept)
 
 
-def landmark_rows(
-    target: LandmarkTarget, view: View, K: Tensor, options: LandmarkOptions
-) -> tuple[Rows, LandmarkResiduals]:
+def landmark_rows(target: LandmarkTarget, view: View, K: Tensor) -> tuple[Rows, LandmarkResiduals]:
     """Two linearised rows per landmark at the view's (pose, x) (module docstring): row 2k is
-    landmark k's u, row 2k + 1 its v. view: of ``target.model``; K: (B, 3, 3)."""
-    res = landmark_residuals(target, view, options)
+    landmark k's u, row 2k + 1 its v. view: of ``target.model``; K: (B, 3, 3); the settings
+    are ``target.options``."""
+    options = target.options
+    res = landmark_residuals(target, view)
     X, iz = view.X, view.iz
     fx, fy = K[:, 0, 0, None], K[:, 1, 1, None]
     zero = torch.zeros_like(iz)
@@ -255,7 +256,7 @@ class LandmarkTerm(RowTerm):
 
     def rows(self, state: FitState) -> Rows:
         view = View.of(self.target.model, state.pose, state.x, state.images.K)
-        rows, self.residuals = landmark_rows(self.target, view, state.images.K, state.options.landmarks)
+        rows, self.residuals = landmark_rows(self.target, view, state.images.K)
         return rows
 
     def stats(self, pose: Rigid, x: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
