@@ -18,7 +18,7 @@ texture on the default rig (``SynthConfig(appearance="auto")``):
 The animation prior is fitted on the other takes (``alex_rom_4``, ``jmtechart_myslate_3``), as
 in ``bench/track.py`` (the template's prior for ``ict-person``).
 
-Landmarks: our landmarker (``torchface.landmarks.open_landmarker``, its ``track`` over the frames
+Landmarks: our landmarker (``torchface.landmarks.landmarker.open_landmarker``, its ``track`` over the frames
 in order) on the rendered colour frames, cached beside each take (``landmarks.npz``); never the
 ground truth. Variants (``--variants``): ``without`` (the default config, no landmarks in the
 frames) and ``with`` (the same takes, the frames carrying the cached landmarks,
@@ -66,6 +66,7 @@ LANDMARKS_FILE = "landmarks.npz"
 SETS = ("ict", "default", "ict-person")
 VARIANTS = ("without", "with")
 WITH_OVERRIDES = ["expression.landmarks.enabled=true"]
+WITHOUT_OVERRIDES = ["expression.landmarks.enabled=false"]  # where the config has the term
 
 
 @dataclass
@@ -152,7 +153,7 @@ def our_landmarker() -> Callable[[], Any] | None:
     """How to open our landmark runtime (checked by opening it once), or None with the reason
     printed while it is not on this branch or does not open."""
     try:
-        from torchface.landmarks import open_landmarker  # type: ignore[attr-defined]
+        from torchface.landmarks.landmarker import open_landmarker
     except ImportError as e:
         print(f"no landmark runtime on this branch ({e}): 'with' rows left out")
         return None
@@ -281,7 +282,7 @@ def row_for(ts: TakeSet, takes: str, variant: str, work: Path, landmarker: Any) 
         if marks is not None:
             found += int(np.load(marks)["found"].sum())
         out = work / "out" / f"{ts.name}_{takes}_{variant}_{k}"
-        results += track_take(ts, seq, out, WITH_OVERRIDES if use else [], marks)
+        results += track_take(ts, seq, out, WITH_OVERRIDES if use else without_overrides(), marks)
         pairs.append((out, seq))
     ev = evaluate_many(pairs, ts.rig, ts.truth_rig)
     std = truth_std(seqs)
@@ -311,6 +312,17 @@ def row_for(ts: TakeSet, takes: str, variant: str, work: Path, landmarker: Any) 
     row["_eval"] = ev
     row["_truth_std"] = std
     return row
+
+
+def without_overrides() -> list[str]:
+    """The term off, on a branch whose config has it (frames without landmarks skip it anyway)."""
+    from torchface.tracking.config import load_config
+
+    try:
+        load_config(None, WITHOUT_OVERRIDES)
+    except ValueError:
+        return []
+    return WITHOUT_OVERRIDES
 
 
 GAIN_COLS = ("vert_med", "eyes_med", "mouth_med", "mae", *KEYS.values())

@@ -17,8 +17,12 @@ mouth to place its points. ``procedural_look(rig, appearance)`` builds, from wha
   open and a closed eye render differently;
 - a dark mouth interior where the skin has a mouth opening: an ellipsoid behind the inner lips.
 
-The eyeballs and the mouth interior are rigid in the head frame and are drawn in colour and in
-depth (a Kinect sees them too); the tracked rig does not have them.
+The eyeballs and the mouth interior are rigid in the head frame. They are drawn in colour, and
+in depth only when asked (``render(solid=True)``, ``SynthConfig(solid_look=True)``): the tracked
+rig does not have them, and in depth they sit where a closed lid would be, so that a depth-only
+fit reads open eyes as closed (measured on 90 frames of the exact ICT rig: eyeBlinkLeft
+correlation 0.95 -> 0.36),
+which is what real Kinect frames do to the template but not what the bare rig's renders did.
 
 ``person_appearance(seed)`` draws a synthetic person's colours: skin tone from light to dark, lip
 and brow colours that go with it, iris colour, the amount of tone variation.
@@ -41,13 +45,14 @@ from torchface.geometry.transforms import Rigid
 from torchface.models.rig import Rig
 
 if TYPE_CHECKING:
-    from torchface.render.offscreen import Renderer, RenderOutput
+    from torchface.render.offscreen import Renderer
 
 __all__ = [
     "Appearance",
     "AppearanceError",
     "FaceLook",
     "gaze_directions",
+    "LookRender",
     "person_appearance",
     "procedural_look",
 ]
@@ -211,16 +216,38 @@ class FaceLook:
         cam_from_head: Rigid,
         gaze: np.ndarray | None = None,
         identity_coeffs: Tensor | None = None,
-    ) -> RenderOutput:
-        """Render the rig at ``weights`` (m,) and pose ``cam_from_head`` with this look."""
+        solid: bool = True,
+    ) -> LookRender:
+        """Render the rig at ``weights`` (m,) and pose ``cam_from_head`` with this look.
+
+        solid: the eyeballs and the mouth interior are in the depth map too (a Kinect sees
+            them); False: the depth is the skin's alone (holes at the eyes and the mouth, as a
+            render of the bare rig), the colour still shows them
+        """
         w = torch.as_tensor(weights, dtype=rig.neutral.dtype)
-        verts, tris, cols = self.mesh(rig, rig.evaluate(w, identity_coeffs), gaze)
+        skin = rig.evaluate(w, identity_coeffs)
+        verts, tris, cols = self.mesh(rig, skin, gaze)
         R = cam_from_head.rotation.double().numpy()
         t = cam_from_head.translation.double().numpy()
         verts_cam = verts @ R.T + t
-        return renderer.render_mesh(
-            verts_cam, tris, vertex_colors=self.linear_colors(cols), color=(1.0, 1.0, 1.0)
-        )
+        colors = self.linear_colors(cols)
+        out = renderer.render_mesh(verts_cam, tris, vertex_colors=colors, color=(1.0, 1.0, 1.0))
+        assert out.color is not None
+        if solid or not len(self.extra_vertices):
+            return LookRender(out.color, out.depth, out.depth)
+        bare = renderer.render_mesh(verts_cam[: rig.num_vertices], rig.triangles, depth_only=True)
+        return LookRender(out.color, bare.depth, out.depth)
+
+
+@dataclass(frozen=True)
+class LookRender:
+    """color: (H, W, 3) uint8; depth: (H, W) float32 metres, 0 = nothing (the skin's alone
+    unless the render was solid); color_depth: the depth of what the colour shows (0 where the
+    colour is background)."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    color_depth: np.ndarray
 
 
 # ----------------------------------------------------------------------------------- gaze
@@ -285,7 +312,11 @@ def procedural_look(rig: Rig, appearance: Appearance | None = None) -> FaceLook:
         c[2] -= EYEBALL_RECESS_M
         centres.append(c)
         sides.append(side)
-        parts_v.append(c + EYEBALL_RADIUS_M * sphere)
+        # wide enough to reach the corners (the outer one sits deeper than the sphere's fit):
+        # an ellipsoid, stretched along x only
+        reach = np.abs(ring[:, 0] - c[0]).max() + 0.0015
+        r = EYEBALL_RADIUS_M
+        parts_v.append(c + sphere * np.array([max(r, reach), r, r]))
         parts_t.append(sphere_tris + offset)
         parts_c.append(eye_colors)
         offset += len(sphere)

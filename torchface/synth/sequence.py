@@ -84,6 +84,7 @@ class SynthConfig:
     # texture if it has one, else procedural
     appearance: str = "rig"
     person: int = 0
+    solid_look: bool = False  # the procedural eyeballs and mouth interior in depth too
     overwrite: bool = False
 
     def __post_init__(self) -> None:
@@ -197,15 +198,15 @@ def synthesize(
                 w = torch.from_numpy(rig_w[i]).float()
                 if look is None:
                     img = renderer.render_rig(rig, w, poses[i])
+                    color, depth, color_depth = img.color, img.depth, img.depth
                 else:
                     assert gaze is not None
-                    img = look.render(renderer, rig, w, poses[i], gaze=gaze[i])
-                color, depth = img.color, img.depth
+                    got = look.render(renderer, rig, w, poses[i], gaze=gaze[i], solid=cfg.solid_look)
+                    color, depth, color_depth = got.color, got.depth, got.color_depth
                 assert color is not None
                 if cfg.wall_m is not None:
-                    empty = depth <= 0
-                    depth = np.where(empty, np.float32(cfg.wall_m), depth)
-                    color = np.where(empty[..., None], wall_colour, color)
+                    depth = np.where(depth <= 0, np.float32(cfg.wall_m), depth)
+                    color = np.where((color_depth <= 0)[..., None], wall_colour, color)
                 t2 = time.perf_counter()
                 if noise is not None:
                     depth = noise.apply(depth, K, rng)

@@ -114,6 +114,21 @@ def test_a_closed_eye_renders_other_pixels_than_an_open_one(ict: Rig, look: Face
     np.testing.assert_allclose(wink_img[right].astype(int), open_img[right].astype(int), atol=3)
 
 
+def test_the_rigid_parts_are_in_depth_only_when_solid(ict: Rig, look: FaceLook, renderer) -> None:
+    pose = look_at_head(0.6)
+    bare = renderer.render_rig(ict, None, pose, depth_only=True).depth
+    flat = look.render(renderer, ict, ict.zeros(), pose, solid=False)
+    solid = look.render(renderer, ict, ict.zeros(), pose, solid=True)
+    np.testing.assert_array_equal(flat.depth, bare)
+    np.testing.assert_array_equal(flat.color, solid.color)
+    np.testing.assert_array_equal(solid.depth, solid.color_depth)
+    box = eye_box(ict, "left", pose, renderer.intrinsics)
+    hole = bare[box] <= 0  # the eye opening: nothing in the bare rig's depth
+    assert hole.sum() >= 10
+    assert (flat.color_depth[box][hole] > 0).all()  # the eyeball fills the opening in colour
+    np.testing.assert_array_equal(solid.depth[box][hole] > 0, flat.color_depth[box][hole] > 0)
+
+
 def test_gaze_follows_the_look_shapes() -> None:
     a = np.zeros((3, len(ARKIT52)))
     a[1, ARKIT52.index("eyeLookOutLeft")] = 1.0  # the left eye turns to the subject's left: +x
