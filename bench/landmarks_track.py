@@ -22,7 +22,8 @@ Landmarks: our landmarker (``torchface.landmarks.landmarker.open_landmarker``, i
 in order) on the rendered colour frames, cached beside each take (``landmarks.npz``); never the
 ground truth. Variants (``--variants``): ``without`` (the default config, no landmarks in the
 frames) and ``with`` (the same takes, the frames carrying the cached landmarks,
-``expression.landmarks.enabled=true``). ``with`` rows are left out, with a note, while the
+``expression.landmarks.enabled=true``). Both detect the face from depth (``detect.method=depth``:
+see ``BASE_OVERRIDES``). ``with`` rows are left out, with a note, while the
 landmark runtime or the term is not on this branch.
 
 Figures per row (pooled over the set's takes, ``track.evaluate.evaluate_many``): face vertex
@@ -65,8 +66,13 @@ MOVES = 0.05  # a key shape's correlation counts where its truth's std reaches t
 LANDMARKS_FILE = "landmarks.npz"
 SETS = ("ict", "default", "ict-person")
 VARIANTS = ("without", "with")
-WITH_OVERRIDES = ["expression.landmarks.enabled=true"]
-WITHOUT_OVERRIDES = ["expression.landmarks.enabled=false"]  # where the config has the term
+# detection from the depth blob in both variants: on these renders the Haar cascade finds the
+# face in colour and its box starts ICP 35 degrees off, a lock the tracker never leaves
+# (measured on the ICT rig: rotation error 34.8 degrees median over 90 frames; 0.15 from the
+# depth blob); detection is bench/detection.py's subject, the expression fit this one's
+BASE_OVERRIDES = ["detect.method=depth"]
+WITH_OVERRIDES = [*BASE_OVERRIDES, "expression.landmarks.enabled=true"]
+WITHOUT_OVERRIDES = [*BASE_OVERRIDES, "expression.landmarks.enabled=false"]  # where the config has the term
 
 
 @dataclass
@@ -321,7 +327,7 @@ def without_overrides() -> list[str]:
     try:
         load_config(None, WITHOUT_OVERRIDES)
     except ValueError:
-        return []
+        return BASE_OVERRIDES
     return WITHOUT_OVERRIDES
 
 
