@@ -248,6 +248,12 @@ def track_take(ts: TakeSet, seq: Path, out: Path, overrides: list[str], marks: P
     cfg = load_config(None, overrides)
     t0 = time.perf_counter()
     tracker = open_tracker(ts.spec, str(ts.prior), cfg)
+    if marks is not None:  # the term needs the rig's landmark embedding (stored or made once)
+        from torchface.landmarks.embedding import embedding_for
+        from torchface.tracking.tracker import Tracker
+
+        rig = tracker.rig
+        tracker = Tracker(rig, cfg, prior=tracker.prior, embedding=embedding_for(ts.rig))
     source: Any = open_source(str(seq))
     if marks is not None:
         source = WithLandmarks(source, marks)
