@@ -637,14 +637,21 @@ def find_embedding(rig: Rig) -> tuple[MadeEmbedding, Path] | None:
     return None
 
 
-def embedding_for(rig: Rig, detect: Detector | None = None) -> LandmarkEmbedding:
+def embedding_for(rig: Rig, detect: Detector | None = None, *, make: bool = True) -> LandmarkEmbedding:
     """The landmark embedding of ``rig``: stored (beside the rig, shipped, cached) or made now.
 
     detect: the detector to make one with (default: the landmark runtime's, ``open_landmarker``)
+    make: False: only a stored one (``EmbeddingError`` when there is none), never the seconds of
+        renders and detections that making takes (a live tracker's first frame)
     """
     found = find_embedding(rig)
     if found is not None:
         return found[0].embedding
+    if not make:
+        raise EmbeddingError(
+            f"{rig.meta.get('source_file') or rig.meta.get('name', 'rig')}: no stored landmark embedding "
+            "(make one with 'torchface-train embed --rig RIG')"
+        )
     if detect is None:
         detect = default_detector()
     made = make_embedding(rig, detect)

@@ -269,6 +269,12 @@ def test_embedding_for_makes_once_then_caches(
     np.testing.assert_array_equal(again.vertices, first.vertices)
 
 
+def test_embedding_for_stored_only(dome: Rig, tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("TORCHFACE_CACHE_DIR", str(tmp_path / "empty"))
+    with pytest.raises(E.EmbeddingError, match="no stored landmark embedding"):
+        E.embedding_for(dome, make=False)
+
+
 def test_embedding_for_prefers_the_file_beside_the_rig(made: E.MadeEmbedding, dome: Rig, tmp_path) -> None:
     rig_path = tmp_path / "user.npz"
     rig = Rig(
@@ -325,6 +331,32 @@ def test_default_rig_embedding_is_stored_and_sided() -> None:
         other = name.replace("left", "RIGHT").replace("right", "left").replace("RIGHT", "right")
         assert np.linalg.norm((p - V[lm[name]])[:2]) < 6 * MM, name
         assert np.linalg.norm(p - V[lm[name]]) < np.linalg.norm(p - V[lm[other]]), name
+
+
+def _lids_follow_the_blink(rig: Rig, blink_left: str) -> None:
+    """The embedded upper-lid landmarks sit on the lid margin: the middle ones move with the rig's
+    own left blink by most of its largest travel; the right lid's do not move at all."""
+    emb = E.embedding_for(rig, _no_detector, make=False)
+    w = rig.zeros()
+    w[rig.index(blink_left)] = 1.0
+    X0, X1 = rig.neutral.double().numpy(), rig.evaluate(w).double().numpy()
+    moved = np.linalg.norm(emb.points(X1) - emb.points(X0), axis=1)
+    travel = float(np.linalg.norm(X1 - X0, axis=1).max())
+    upper = moved[emb.groups["eyelid_upper_left"]]
+    assert upper[2:5].min() > 0.65 * travel, (upper, travel)
+    assert moved[emb.groups["eyelid_lower_left"]].max() < upper.max()
+    for g in ("eyelid_upper_right", "eyelid_lower_right", "brow_right"):
+        assert moved[emb.groups[g]].max() < 1e-4, g
+
+
+def test_default_rig_lids_follow_its_blink() -> None:
+    from torchface.models.default_rig import default_rig
+
+    _lids_follow_the_blink(default_rig(), "eyeBlinkLeft")
+
+
+def test_ict_lids_follow_its_blink(ict_face: Rig) -> None:
+    _lids_follow_the_blink(ict_face, "eyeBlink_L")
 
 
 @pytest.fixture(scope="module")
