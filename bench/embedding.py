@@ -13,7 +13,13 @@ alone. Rows per rig and landmark group:
   +-18 deg with pitch +-6, yaw 8 at 0.8 m, yaw -32), the distance in pixels between the
   landmark model's detection and the projection of the embedding's point, median over the
   group's landmarks and the views (``p90_px``: their 90th percentile);
-- ``frontal_px``: the same for the embedding made from the frontal view alone.
+- ``frontal_px``: the same for the embedding made from the frontal view alone;
+- ``canonical_mm``: the distance of the embedded points from MediaPipe's canonical face fitted
+  to them by a similarity (``torchface.landmarks.canonical``; median over the group): how the
+  rig's proportions differ from the canonical face's (not an error of the embedding);
+- ``canon_px``: ``reproj_px`` of the alternative this module did not choose, the canonical face
+  moved onto the rig (that similarity: a best case, fitted to the measured points) and snapped
+  to the rig's skin (closest point), landmark by landmark.
 Extra: the seconds each embedding took to make (render + detect + back-project + fuse).
 JSON: bench/results/embedding.json.
 """
@@ -63,12 +69,24 @@ def reprojection_px(
 
 
 def bench_rig(name: str, rig: Rig, detect: E.Detector) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    from torchface.landmarks.canonical import canonical_face, canonical_residuals, fitted_canonical
+    from torchface.landmarks.surface import closest_points
+
     made = E.make_embedding(rig, detect)
+    V = rig.neutral.double().numpy()
+    C = canonical_face()
+    canon = canonical_residuals(made.embedding, V, C)
+    # the alternative: the canonical face carried onto the rig, each point snapped to the skin
+    skin, _ = E.landmark_surfaces(rig)
+    ids_c = made.embedding.ids[made.embedding.ids < 468]
+    snap = closest_points(fitted_canonical(made.embedding, V, C)[ids_c], V, skin)
+    canon_emb = E.LandmarkEmbedding(ids_c, skin[snap.triangle], snap.bary)
     frontal = E.make_embedding(rig, detect, (E.View(0.0),), min_views=1)
     images = E.render_views(rig, HELD_OUT)
     detections = [detect(img) for img in images]
     err = reprojection_px(made.embedding, rig, detections, HELD_OUT)
     err_f = reprojection_px(frontal.embedding, rig, detections, HELD_OUT)
+    err_c = reprojection_px(canon_emb, rig, detections, HELD_OUT)  # ids_c: the first len(ids_c)
     # the frontal-only embedding may hold other landmarks: compare on the ids both hold
     where_f = {int(i): k for k, i in enumerate(frontal.embedding.ids)}
     rows = []
@@ -88,6 +106,12 @@ def bench_rig(name: str, rig: Rig, detect: E.Detector) -> tuple[list[dict[str, A
                 "reproj_px": float(np.nanmedian(e)),
                 "p90_px": float(np.nanpercentile(e, 90)),
                 "frontal_px": float(np.nanmedian(e_f)) if e_f.size else None,
+                "canon_px": float(np.nanmedian(err_c[:, pos[pos < len(ids_c)]]))
+                if (pos < len(ids_c)).any()
+                else None,
+                "canonical_mm": float(np.nanmedian(canon[pos]) * 1e3)
+                if np.isfinite(canon[pos]).any()
+                else None,
             }
         )
     extra = {
@@ -126,7 +150,7 @@ def main() -> None:
         print(f"{name}: made in {made_s:.1f} s ({x['landmarks']} landmarks), frontal-only {front_s:.1f} s")
     report(
         "embedding",
-        ["rig", "group", "n", "spread_mm", "reproj_px", "p90_px", "frontal_px"],
+        ["rig", "group", "n", "spread_mm", "reproj_px", "p90_px", "frontal_px", "canon_px", "canonical_mm"],
         rows,
         {"per_rig": extra, "held_out_views": [[v.yaw_deg, v.pitch_deg, v.distance_m] for v in HELD_OUT]},
     )

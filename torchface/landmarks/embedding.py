@@ -16,8 +16,12 @@ surface as the head turns. A landmark term leaves both groups out.
 Why rendering and back-projection: the renders measure where *this* detector puts each landmark
 on *this* surface (lid and lip contours land on the rig's own lid and lip edges, wherever its
 artist drew them), and the spread across views says which landmarks are stable. The alternative,
-fitting the bundle's canonical face geometry (468 vertices) to the neutral, is not built: it
-would transfer the canonical face's proportions rather than measure the detector on the rig.
+MediaPipe's canonical face (``torchface.landmarks.canonical``) carried onto the rig by a
+similarity and snapped to its skin, predicts the detector in held-out views worse, even with the
+similarity fitted to the measured points (``bench/embedding.py``, median px over all landmarks:
+1.0 against 3.0 on the default rig, 1.05 against 1.7 on ICT; eyelids 0.5-0.8 against 2.1-3.1 on
+the default rig); fusing 7 views rather than the frontal one alone gains less (1.03 against 1.07
+px overall), mostly on the nose, the irises and the silhouette.
 
 Storage (``save_embedding``/``load_embedding``): one ``.npz`` (no pickles) with ``format =
 "torchface-landmark-embedding"`` and ``version``; besides the embedding it holds the fused

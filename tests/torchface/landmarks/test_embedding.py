@@ -392,3 +392,53 @@ def test_ict_lids_lie_near_the_kits_eye_contour_and_left_is_left(ict_face: Rig) 
         if left in emb.groups:
             assert _mean_x(emb, V, left) > 0.01 > -0.01 > _mean_x(emb, V, right), left
     assert "iris_left" not in emb.groups  # the face part has no eyeballs
+
+
+# ------------------------------------------------------------ the canonical face
+@pytest.fixture(scope="module")
+def canonical() -> np.ndarray:
+    from torchface.landmarks.canonical import canonical_face
+
+    return canonical_face(shared_data("mediapipe", "face_landmarker.task"))
+
+
+def test_canonical_face_is_in_the_rig_frame(canonical: np.ndarray) -> None:
+    assert canonical.shape == (468, 3)
+    assert canonical[263, 0] > 0.03 and canonical[33, 0] < -0.03  # the subject's left is +x
+    assert canonical[1, 2] > canonical[263, 2]  # the nose tip is in front (+z)
+    extent = canonical.max(axis=0) - canonical.min(axis=0)
+    assert 0.12 < extent[0] < 0.2 and 0.12 < extent[1] < 0.22  # a face, in metres
+
+
+def test_canonical_similarity_recovers_a_known_transform(canonical: np.ndarray) -> None:
+    from torchface.geometry.transforms import rodrigues
+    from torchface.landmarks.canonical import similarity
+
+    R = rodrigues(np.array([0.2, -0.4, 0.1]))
+    dst = 1.3 * canonical @ R.T + [0.01, -0.02, 0.5]
+    s, R2, t = similarity(canonical, dst)
+    assert s == pytest.approx(1.3, abs=1e-9)
+    np.testing.assert_allclose(R2, R, atol=1e-9)
+    np.testing.assert_allclose(t, [0.01, -0.02, 0.5], atol=1e-9)
+
+
+def test_ict_embedding_has_the_canonical_layout_and_a_mirrored_one_not(
+    ict_face: Rig, canonical: np.ndarray
+) -> None:
+    """A check independent of how the embedding is made: after a similarity, the embedded points
+    lie within a few mm of MediaPipe's canonical face; with left and right swapped, centimetres."""
+    from scipy.spatial import cKDTree
+
+    from torchface.landmarks.canonical import canonical_residuals
+
+    emb = E.embedding_for(ict_face, _no_detector, make=False)
+    V = ict_face.neutral.double().numpy()
+    r = canonical_residuals(emb, V, canonical)
+    assert np.nanmedian(r) < 4 * MM
+    # the canonical face's own mirror map: vertex i <-> the vertex nearest (-x, y, z)
+    _, mirror = cKDTree(canonical).query(canonical * [-1.0, 1.0, 1.0])
+    face = emb.ids < 468
+    swapped = LandmarkEmbedding(mirror[emb.ids[face]], emb.vertices[face], emb.weights[face], {})
+    r_swapped = canonical_residuals(swapped, V, canonical)
+    eyes = np.isin(swapped.ids, np.concatenate([group_ids(g) for g in PAIRED if not g.startswith("iris")]))
+    assert np.median(r_swapped[eyes]) > 15 * MM
