@@ -357,6 +357,7 @@ def view_points_for(
     Face-mesh landmarks whose ray meets the skin keep that point; those whose ray meets another
     part (an eyeball, the mouth's inside) or nothing take the nearest skin edge
     (``nearest_edge_points``). Irises keep a hit on an eyeball only (a lid in front: none).
+    Points of confidence 0 (the runtime's mark for a point outside the image) are none.
     """
     pts, hit = back_project(lm.points, K, R, t, vertices, drawn)
     key = lambda F: {tuple(sorted(f)) for f in F.tolist()}
@@ -372,6 +373,8 @@ def view_points_for(
     redo = np.flatnonzero(~on_skin & ~is_iris)
     if len(redo):
         out[redo] = nearest_edge_points(lm.points[redo], K, R, t, vertices, skin)
+    # a point the detector has no pixels for (outside the image: confidence 0) is its guess
+    out[lm.confidence <= 0.0] = np.nan
     return out
 
 

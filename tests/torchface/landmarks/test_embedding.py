@@ -76,6 +76,25 @@ def test_a_view_that_disagrees_is_outvoted_and_flagged(
     assert m.spread_mm[others].max() < 1e-5
 
 
+def test_points_without_confidence_are_not_used(
+    dome: Rig, truth: tuple[np.ndarray, np.ndarray, np.ndarray]
+) -> None:
+    det = ProjectingDetector(dome, truth[2], VIEWS)
+
+    def half_blind(rgb: np.ndarray) -> Landmarks | None:
+        lm = det(rgb)
+        assert lm is not None
+        conf = lm.confidence.copy()
+        p = lm.points.copy()
+        if int(rgb[0, 0, 0]) < 3:  # three of four views have no pixels for landmark 7
+            conf[7], p[7] = 0.0, (1e4, 1e4)
+        return Landmarks(p, conf, 1.0)
+
+    m = E.make_embedding(dome, half_blind, VIEWS, images=view_images(len(VIEWS)))
+    assert 7 not in m.embedding.ids.tolist()  # one view is fewer than min_views = 2
+    assert len(m.embedding.ids) == 467
+
+
 def test_too_few_faces_is_an_error(dome: Rig) -> None:
     with pytest.raises(E.EmbeddingError, match="found a face in 0 of 4"):
         E.make_embedding(dome, lambda rgb: None, VIEWS, images=view_images(len(VIEWS)))
