@@ -14,9 +14,11 @@ needs from earlier frames of the same track:
 - whether the next fit starts fresh (the start, or after a ``reset``: a recovery).
 
 A frame's landmarks (``Frame.landmarks``) join the fit as the landmark term
-(``expression.landmarks``) when the rig has a landmark embedding; their places on the rig
-(``LandmarkRig``) are made once, at the first frame that has landmarks. A frame without
-landmarks is fitted without the term.
+(``expression.landmarks``) when the rig has a landmark embedding; the embedding (given, or got
+from a callable such as ``torchface.landmarks.embedding.embedding_for``) and the landmarks'
+points on the rig (``LandmarkRig``) are made once, at the first frame that has landmarks: a run
+whose frames carry none never asks for them. A frame without landmarks is fitted without the
+term; an embedding that cannot be had turns the term off for the run (a warning says why).
 
 With ``expression.joint`` the fit refines the head pose too, and ``ExpressionStep`` carries the
 refined pose. With ``expression.fit: false`` the stage returns the expression it is given.
@@ -25,12 +27,14 @@ refined pose. With ``expression.fit: false`` the stage returns the expression it
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from torchface.errors import TorchfaceError
 from torchface.geometry.transforms import Rigid
 from torchface.landmarks.types import LandmarkEmbedding, Landmarks
 from torchface.models.rig import Rig
@@ -43,6 +47,9 @@ from torchface.registration.terms.landmarks import LandmarkRig, LandmarkTarget
 from torchface.tracking.config import ExpressionConfig, TextureReference
 
 log = logging.getLogger(__name__)
+
+EmbeddingSource = LandmarkEmbedding | Callable[[], LandmarkEmbedding]
+"""A rig's landmark embedding, or how to get it when the first frame with landmarks comes."""
 
 
 @dataclass(frozen=True)
@@ -65,7 +72,8 @@ class ExpressionStage:
     """``fit(frame images, pose, expression) -> ExpressionStep`` per tracked frame (module docstring).
 
     prior: a ``WindowPrior`` in the rig's shape names, or None (no prior term); embedding: the
-    rig's landmark embedding, or None (no landmark term)
+    rig's landmark embedding or a callable that gets it (``EmbeddingSource``), or None (no
+    landmark term)
     """
 
     def __init__(
@@ -73,7 +81,7 @@ class ExpressionStage:
         rig: Rig,
         config: ExpressionConfig,
         prior: WindowPrior | MappedWindowPrior | None = None,
-        embedding: LandmarkEmbedding | None = None,
+        embedding: EmbeddingSource | None = None,
     ) -> None:
         self._config = config
         self._model = ExpressionModel.from_rig(rig, config.solver) if config.fit else None
@@ -108,7 +116,15 @@ class ExpressionStage:
         if landmarks is None or not opt.enabled or self._embedding is None or self._model is None:
             return None
         if self._landmarks is None:
-            self._landmarks = LandmarkRig.of(self._rig, self._embedding, opt)
+            embedding = self._embedding
+            if callable(embedding):
+                try:
+                    embedding = embedding()
+                except TorchfaceError as e:  # no stored embedding and none can be made here
+                    log.warning("the landmark term is off for this run: %s", e)
+                    self._embedding = None
+                    return None
+            self._landmarks = LandmarkRig.of(self._rig, embedding, opt)
         return self._landmarks.observe(landmarks)
 
     def fit(

@@ -42,7 +42,7 @@ from torchface.registration.detect import FaceDetection
 from torchface.registration.filter import PoseFilter
 from torchface.sensors.frame import Frame
 from torchface.tracking.config import TrackConfig
-from torchface.tracking.expression import ExpressionStage, ExpressionStep
+from torchface.tracking.expression import EmbeddingSource, ExpressionStage, ExpressionStep
 from torchface.tracking.rigid import Acquisition, RigidStage, RigidStep
 from torchface.tracking.status import Status, StatusMachine
 
@@ -117,8 +117,9 @@ class Tracker:
     (``torchface.priors.runtime``) or None; one in other names (ARKit's) is carried onto the
     rig's shapes through the linear name mapping. ``weights`` (m,) fixes the expression
     (default: the configured ``expression.weights``, else neutral). ``embedding``: the rig's
-    landmark embedding (``torchface.landmarks``): the frames' landmarks join the expression fit
-    (``expression.landmarks``); None: they are not used.
+    landmark embedding (``torchface.landmarks``) or a callable that gets it at the first frame
+    with landmarks: the frames' landmarks join the expression fit (``expression.landmarks``);
+    None: they are not used.
     """
 
     def __init__(
@@ -127,7 +128,7 @@ class Tracker:
         config: TrackConfig | None = None,
         prior: Any = None,
         weights: Tensor | None = None,
-        embedding: LandmarkEmbedding | None = None,
+        embedding: EmbeddingSource | None = None,
     ) -> None:
         self.rig = rig.to(dtype=torch.float32)
         self.config = config or TrackConfig()
@@ -262,7 +263,10 @@ class Tracker:
 def open_tracker(rig_spec: str, prior_path: str | None, config: TrackConfig) -> Tracker:
     """A ``Tracker`` of the rig ``rig_spec`` (a rig file or ``default``) with the animation
     prior file ``prior_path`` (None: no prior): fitted in the rig's shape names, or in others
-    that map onto them (ARKit's: ``torchface.priors.runtime.prior_for_rig``); errors name the file."""
+    that map onto them (ARKit's: ``torchface.priors.runtime.prior_for_rig``); errors name the file.
+    The rig's landmark embedding (stored beside it, shipped or cached, else made by the landmark
+    runtime: ``torchface.landmarks.embedding.embedding_for``) is got at the first frame that
+    carries landmarks."""
     from torchface.models import open_rig
     from torchface.priors.prior_file import PriorFileError, load_prior
 
@@ -273,4 +277,10 @@ def open_tracker(rig_spec: str, prior_path: str | None, config: TrackConfig) -> 
             prior = prior_for_rig(load_prior(prior_path).window_prior(torch.float64), rig.names)
         except PriorNamesError as e:
             raise PriorFileError(f"{prior_path}: {e}") from None
-    return Tracker(rig, config, prior=prior)
+
+    def embedding() -> LandmarkEmbedding:
+        from torchface.landmarks.embedding import embedding_for
+
+        return embedding_for(rig)
+
+    return Tracker(rig, config, prior=prior, embedding=embedding)

@@ -514,3 +514,35 @@ def test_the_tracker_uses_the_frames_landmarks(rig, embedding, wink_take) -> Non
             assert a.weights is not None and b.weights is not None and torch.equal(a.weights, b.weights)
     left = rig.index("eyeBlinkLeft")
     assert max(abs(float(r.weights[left] - t[left])) for r, t in zip(used, truths)) < 0.15
+
+
+def test_the_embedding_is_got_once_at_the_first_frame_with_landmarks(rig, embedding, caplog) -> None:
+    """A callable embedding is asked for at the first frame with landmarks, once; one that
+    cannot be had turns the term off for the run, with a warning, and is not asked again."""
+    from torchface.errors import TorchfaceError
+    from torchface.tracking.config import ExpressionConfig
+    from torchface.tracking.expression import ExpressionStage
+
+    bare = replace(rig, texture=None)  # no albedo levels to make: a faster stage
+    calls = []
+
+    def found() -> LandmarkEmbedding:
+        calls.append("found")
+        return embedding
+
+    def missing() -> LandmarkEmbedding:
+        calls.append("missing")
+        raise TorchfaceError("no stored embedding and no landmark runtime")
+
+    lm = landmarks_of(embedding, projected(rig, embedding, rig.zeros(), pose_at()))
+    stage = ExpressionStage(bare, ExpressionConfig(), embedding=found)
+    assert stage.landmark_target(None) is None and calls == []
+    assert stage.landmark_target(lm) is not None and stage.landmark_target(lm) is not None
+    assert calls == ["found"]
+    off = ExpressionStage(bare, ExpressionConfig(landmarks=LandmarkOptions(enabled=False)), embedding=found)
+    assert off.landmark_target(lm) is None and calls == ["found"]
+    failing = ExpressionStage(bare, ExpressionConfig(), embedding=missing)
+    with caplog.at_level("WARNING"):
+        assert failing.landmark_target(lm) is None and failing.landmark_target(lm) is None
+    assert calls == ["found", "missing"]
+    assert "landmark term is off for this run: no stored embedding" in caplog.text
