@@ -25,7 +25,7 @@ def _dome_and_detector() -> tuple[Rig, ProjectingDetector]:
 def test_write_beside_then_embedding_for_finds_it(tmp_path, monkeypatch) -> None:
     rig, det = _dome_and_detector()
     monkeypatch.setattr(E, "DEFAULT_VIEWS", VIEWS)
-    monkeypatch.setattr(E, "render_views", lambda rig, views, K=None: view_images(len(views)))
+    monkeypatch.setattr(E, "render_views", lambda rig, views, *a: view_images(len(views)))
     rig_path = save_rig(rig, tmp_path / "user.npz")
     rep = embed.write_beside(rig, rig_path, det)
     assert rep is not None and rep["landmarks"] == 468
@@ -40,7 +40,7 @@ def test_write_beside_then_embedding_for_finds_it(tmp_path, monkeypatch) -> None
 
 def test_write_beside_without_a_face_logs_and_writes_nothing(tmp_path, monkeypatch, caplog) -> None:
     rig, _ = _dome_and_detector()
-    monkeypatch.setattr(E, "render_views", lambda rig, views, K=None: view_images(len(views)))
+    monkeypatch.setattr(E, "render_views", lambda rig, views, *a: view_images(len(views)))
     with caplog.at_level(logging.WARNING):
         assert embed.write_beside(rig, tmp_path / "user.npz", lambda rgb: None) is None
     assert "no landmark embedding" in caplog.text and "found a face in 0" in caplog.text

@@ -2,10 +2,12 @@
 
 Making one (``make_embedding``): the rig's neutral is rendered in a few views (frontal and small
 yaw/pitch turns about the face's centre, at a Kinect-like distance with Kinect v1 intrinsics;
-with the rig's texture, else a plain appearance: skin, red lips where the rig names its lip
-contour, white eyeballs with a dark iris), the landmark detector runs on each render, and each
-detected point's pixel ray is cast exactly onto the rendered mesh (``surface.raycast``), which
-gives its point on the neutral in the model frame. The views are fused per landmark: the
+with the rig's texture, else the synthetic takes' procedural look where the rig names its
+Multi-PIE landmarks, else plain skin with white eyeballs: ``drawn_mesh``), the landmark
+detector runs on each render, and each detected point's pixel ray is cast exactly onto the
+rendered mesh (``surface.raycast``), which gives its point on the neutral in the model frame
+(a ray through an opening of the skin, between closed lips or into the eye, takes the opening's
+nearest edge: ``nearest_edge_points``). The views are fused per landmark: the
 per-coordinate median of its points, then the closest point of the landmark's surface (the face
 skin; the eyeballs for the irises) as a triangle and barycentric weights. ``spread_mm``: the
 median distance of the views' points from the fused point. Landmarks further than
@@ -19,9 +21,11 @@ artist drew them), and the spread across views says which landmarks are stable. 
 MediaPipe's canonical face (``torchface.landmarks.canonical``) carried onto the rig by a
 similarity and snapped to its skin, predicts the detector in held-out views worse, even with the
 similarity fitted to the measured points (``bench/embedding.py``, median px over all landmarks:
-1.0 against 3.0 on the default rig, 1.05 against 1.7 on ICT; eyelids 0.5-0.8 against 2.1-3.1 on
+1.0 against 3.0 on the default rig, 1.0 against 1.9 on ICT; eyelids 0.5-0.8 against 2.1-3.1 on
 the default rig); fusing 7 views rather than the frontal one alone gains less (1.03 against 1.07
-px overall), mostly on the nose, the irises and the silhouette.
+px overall on the default rig, 0.99 against 1.05 on ICT), mostly on the nose, the irises and the
+silhouette. On ICT (no texture) the procedural look rather than plain skin halves the views'
+spread on the lids (0.5 against 1 mm) and puts the lip corners on the kit's own.
 
 Storage (``save_embedding``/``load_embedding``): one ``.npz`` (no pickles) with ``format =
 "torchface-landmark-embedding"`` and ``version``; besides the embedding it holds the fused
@@ -66,7 +70,7 @@ log = logging.getLogger(__name__)
 
 EMBEDDING_FORMAT = "torchface-landmark-embedding"
 EMBEDDING_VERSION = 1
-MAKER_VERSION = 1
+MAKER_VERSION = 2
 """Bump when ``make_embedding``'s result changes for the same rig: it keys the cache."""
 
 UNSTABLE_MM = 3.0
@@ -173,7 +177,6 @@ SKIN = (200, 154, 128)
 SCLERA = (235, 232, 226)
 IRIS = (70, 50, 35)
 PUPIL = (10, 10, 10)
-LIPS = (170, 90, 90)
 HIDDEN_PARTS = ("lacrimal_fluid", "eye_blend", "eye_occlusion", "eyelashes")
 """Region name prefixes of see-through parts (ICT's whole head) left out of the renders: drawn
 opaque, its lash cards read as a dark band under each eye and its tear films hide the eyes."""
@@ -181,8 +184,8 @@ opaque, its lash cards read as a dark band under each eye and its tear films hid
 
 def vertex_colours(rig: Rig) -> np.ndarray:
     """(V, 3) uint8 for a rig without a texture: skin; on eyeballs a white sclera with a dark
-    iris and pupil around the ball's forward pole (model +z); red lips inside the outer lip
-    contour where the rig's landmarks name it (``_inside_outer_lips``).
+    iris and pupil around the ball's forward pole (model +z). For rigs that name neither a
+    texture nor their Multi-PIE landmarks (``drawn_mesh`` prefers both).
 
     Brows stay skin-coloured: rigs mark them by broad regions (ICT: skin within 1 cm of its brow
     landmarks), and a dark blob that size pulls MediaPipe's brow points to its middle; the brow
@@ -190,8 +193,6 @@ def vertex_colours(rig: Rig) -> np.ndarray:
     """
     V = rig.neutral.detach().cpu().double().numpy()
     col = np.tile(np.array(SKIN, dtype=np.uint8), (len(V), 1))
-    lips = _inside_outer_lips(rig, V)
-    col[lips] = LIPS
     for side in ("left", "right"):
         mask = rig.regions.get(f"eyeball_{side}")
         if mask is None or not bool(mask.any()):
@@ -208,24 +209,6 @@ def vertex_colours(rig: Rig) -> np.ndarray:
         col[idx[ang < 13.0]] = PUPIL
         log.debug("eyeball %s: radius %.1f mm", side, r * 1e3)
     return col
-
-
-def _inside_outer_lips(rig: Rig, V: np.ndarray) -> np.ndarray:
-    """(V,) bool: vertices inside the outer lip contour seen from the front (model x-y), where
-    the rig names it (Multi-PIE 48-59 as ``mp68_48``... : ICT's kit and rigs made from it), and
-    within 1 cm of the contour's depth; all False otherwise."""
-    names = [f"mp68_{i}" for i in range(48, 60)]
-    inside = np.zeros(len(V), dtype=bool)
-    if not all(n in rig.landmarks for n in names):
-        return inside
-    poly = V[[rig.landmarks[n] for n in names]]
-    x, y = V[:, 0], V[:, 1]
-    # even-odd rule: count the polygon edges a ray towards +x crosses
-    for a, b in zip(poly, np.roll(poly, -1, axis=0)):
-        crosses = (a[1] > y) != (b[1] > y)
-        xs = a[0] + (y - a[1]) * (b[0] - a[0]) / np.where(b[1] != a[1], b[1] - a[1], 1.0)
-        inside ^= crosses & (x < xs)
-    return inside & (np.abs(V[:, 2] - poly[:, 2].mean()) < 0.01)
 
 
 def render_triangles(rig: Rig) -> np.ndarray:
@@ -261,28 +244,77 @@ def landmark_surfaces(rig: Rig) -> tuple[np.ndarray, np.ndarray | None]:
     return skin, (iris if iris is not None and len(iris) else None)
 
 
-def render_views(rig: Rig, views: Sequence[View], intrinsics: Intrinsics | None = None) -> list[np.ndarray]:
+@dataclass(frozen=True)
+class DrawnMesh:
+    """What the renders draw, in the model frame: the rig's vertices first (indices < V mean the
+    rig's), then any parts the appearance adds (eyeballs, a mouth interior).
+
+    vertices: (N, 3); triangles: (G, 3); colours: (N, 3) uint8 linear vertex colours, or None
+    when the rig's own texture is drawn; appearance: "texture", "procedural" or "plain"
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    colours: np.ndarray | None
+    appearance: str
+
+
+def drawn_mesh(rig: Rig) -> DrawnMesh:
+    """The rig's neutral as the renders draw it: with its texture when it has one; else the
+    synthetic takes' procedural look (``torchface.synth.appearance``: lips, brows, lash lines,
+    eyeballs and a mouth interior in the skin's openings) where the rig names its Multi-PIE 68
+    landmarks, so that the detector reads the same face in the renders as in those takes; else
+    the plain ``vertex_colours``. See-through parts (``HIDDEN_PARTS``) are left out."""
+    V = rig.neutral.detach().cpu().double().numpy()
+    F = render_triangles(rig)
+    if rig.texture is not None and rig.uvs is not None:
+        return DrawnMesh(V, F, None, "texture")
+    from torchface.synth.appearance import AppearanceError, procedural_look
+
+    try:
+        look = procedural_look(rig)
+    except AppearanceError as e:
+        log.debug("plain appearance: %s", e)
+        return DrawnMesh(V, F, vertex_colours(rig), "plain")
+    balls = np.zeros(len(V), dtype=bool)
+    for side in ("left", "right"):
+        m = rig.regions.get(f"eyeball_{side}")
+        if m is not None:
+            balls |= m.cpu().numpy()
+    if balls.any():
+        # the rig has eyes of its own (ICT's whole head: eyeballs, mouth socket, teeth): the
+        # look's added parts would sit in front of them; its skin colours, the rig's own eyes
+        cols = look.linear_colors(look.colors)
+        cols[balls] = look.linear_colors(vertex_colours(rig)[balls])
+        return DrawnMesh(V, F, cols, "procedural")
+    verts = np.concatenate([V, look.extra_vertices])
+    tris = np.concatenate([F, look.extra_triangles + len(V)])
+    cols = look.linear_colors(np.concatenate([look.colors, look.extra_colors]))
+    return DrawnMesh(verts, tris.astype(np.int64), cols, "procedural")
+
+
+def render_views(
+    rig: Rig, views: Sequence[View], intrinsics: Intrinsics | None = None, mesh: DrawnMesh | None = None
+) -> list[np.ndarray]:
     """The rig's neutral seen in each view: (H, W, 3) uint8 RGB images (needs ``render``)."""
     from torchface.render.offscreen import Renderer
 
     K = intrinsics or Intrinsics.kinect_v1()
-    V = rig.neutral.detach().cpu().double().numpy()
-    F = render_triangles(rig)
+    mesh = mesh or drawn_mesh(rig)
     centre = face_centre(rig)
-    textured = rig.texture is not None and rig.uvs is not None
-    colours = None if textured else vertex_colours(rig)
+    textured = mesh.colours is None
     images = []
     with Renderer(K, background=(40, 40, 40)) as r:
         for view in views:
             R, t = view_pose(view, centre)
-            cam = V @ R.T + t
+            cam = mesh.vertices @ R.T + t
             out = r.render_mesh(
                 cam.astype(np.float32),
-                F,
+                mesh.triangles,
                 uvs=rig.uvs if textured else None,
                 texture=rig.texture if textured else None,
-                vertex_colors=colours,
-                color=(1.0, 1.0, 1.0) if colours is not None else (0.78, 0.60, 0.50),
+                vertex_colors=mesh.colours,
+                color=(1.0, 1.0, 1.0),
             )
             if out.color is None:  # pyrender gives colour unless asked for depth only
                 raise EmbeddingError("render_views: the renderer returned no colour image")
@@ -417,12 +449,12 @@ def make_embedding(
     views = tuple(DEFAULT_VIEWS if views is None else views)
     K = intrinsics or Intrinsics.kinect_v1()
     Km = K.K(torch.float64).numpy()
+    drawn = drawn_mesh(rig)
     if images is None:
-        images = render_views(rig, views, K)
+        images = render_views(rig, views, K, drawn)
     if len(images) != len(views):
         raise EmbeddingError(f"make_embedding: {len(images)} images for {len(views)} views")
     V = rig.neutral.detach().cpu().double().numpy()
-    F_all = render_triangles(rig)
     skin, iris = landmark_surfaces(rig)
     centre = face_centre(rig)
     name = rig.meta.get("name", "rig")
@@ -435,7 +467,7 @@ def make_embedding(
             continue
         found += 1
         R, t = view_pose(view, centre)
-        view_points[i] = view_points_for(lm, Km, R, t, V, F_all, skin, iris)
+        view_points[i] = view_points_for(lm, Km, R, t, drawn.vertices, drawn.triangles, skin, iris)
     if found < min_views:
         raise EmbeddingError(
             f"{name}: the landmark detector found a face in {found} of {len(views)} renders "
@@ -475,7 +507,7 @@ def make_embedding(
         "views": [[v.yaw_deg, v.pitch_deg, v.distance_m] for v in views],
         "views_with_face": found,
         "intrinsics": [K.width, K.height, K.fx, K.fy, K.cx, K.cy],
-        "textured": rig.texture is not None,
+        "appearance": drawn.appearance,
         "seconds": round(seconds, 3),
     }
     return MadeEmbedding(emb, points, spread_k * 1e3, used[ids], view_points, views, seconds, meta)

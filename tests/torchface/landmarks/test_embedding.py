@@ -278,7 +278,7 @@ def test_embedding_for_makes_once_then_caches(
 ) -> None:
     monkeypatch.setenv("TORCHFACE_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setattr(E, "DEFAULT_VIEWS", VIEWS)
-    monkeypatch.setattr(E, "render_views", lambda rig, views, K=None: view_images(len(views)))
+    monkeypatch.setattr(E, "render_views", lambda rig, views, *a: view_images(len(views)))
     det = ProjectingDetector(dome, truth[2], VIEWS)
     first = E.embedding_for(dome, det)
     assert det.calls == len(VIEWS)
@@ -461,3 +461,14 @@ def test_ict_embedding_has_the_canonical_layout_and_a_mirrored_one_not(
     r_swapped = canonical_residuals(swapped, V, canonical)
     eyes = np.isin(swapped.ids, np.concatenate([group_ids(g) for g in PAIRED if not g.startswith("iris")]))
     assert np.median(r_swapped[eyes]) > 15 * MM
+
+
+def test_drawn_mesh_appearance(dome: Rig, ict_face: Rig) -> None:
+    plain = E.drawn_mesh(dome)
+    assert plain.appearance == "plain" and len(plain.vertices) == dome.num_vertices
+    # ICT's face part has no texture but names its Multi-PIE landmarks: the synthetic takes'
+    # look, with eyeballs and a mouth interior added behind its openings
+    look = E.drawn_mesh(ict_face)
+    assert look.appearance == "procedural" and len(look.vertices) > ict_face.num_vertices
+    assert look.colours is not None and len(look.colours) == len(look.vertices)
+    np.testing.assert_array_equal(look.vertices[: ict_face.num_vertices], ict_face.neutral.double().numpy())
