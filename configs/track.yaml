@@ -101,6 +101,7 @@ expression:                 # the non-rigid stage: blendshape weights by a MAP f
     min_presence: 0.5       # [0, 1] the landmarker's face score below which the frame's landmarks go unused
     min_confidence: 0.0     # [0, 1] a landmark below this confidence is left out (else it scales the weight)
     back_facing: false      # also landmarks whose place on the rig faces away from the camera (guessed)
-    groups: {contour: 0.0}  # [0, 1] embedding group -> weight (0 = left out; a point in several groups takes
-                            # the largest, in none 1); contour: silhouette points slide along the face
+    groups: {contour: 0.0, unstable: 0.25}  # [0, 1] embedding group -> weight (0 = left out; a point's weight
+                            # is the product over the listed groups it is in); measured on renders: contour
+                            # 3.4-4.2 px off (silhouette points slide), unstable 2.2-2.9 px, lids and lips ~1 px
     irises: auto            # auto (when the rig's eyes turn: some shape moves the iris points) | on | off

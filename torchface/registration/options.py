@@ -26,8 +26,12 @@ IRIS_USES: tuple[IrisUse, ...] = get_args(IrisUse)
 
 
 def _default_groups() -> dict[str, float]:
-    # silhouette points slide along the surface as the head turns: no fixed place on the rig
-    return {"contour": 0.0}
+    # measured on renders of the default and ICT rigs (our landmarker against the embedding's
+    # points projected at the truth): lids, lips, corners 0.6-1.3 px median; ``unstable``
+    # (points whose place differed between the embedding's views) 2.2-2.9 px, so a quarter of
+    # the weight (1 / error^2); ``contour`` 3.4-4.2 px, and silhouette points slide along the
+    # surface as the head turns: no fixed place on the rig
+    return {"contour": 0.0, "unstable": 0.25}
 
 
 @dataclass(frozen=True)
@@ -48,9 +52,10 @@ class LandmarkOptions:
         multiplies its weight)
     back_facing: also use landmarks whose place on the rig faces away from the camera (the
         landmarker guesses those)
-    groups: the embedding's group name -> weight in [0, 1] (0 leaves the group out); a landmark
-        in several groups takes the largest of their weights, one in none of the listed groups 1;
-        groups the embedding lacks are skipped
+    groups: the embedding's group name -> weight in [0, 1] (0 leaves the group out); a
+        landmark's weight is the product of the weights of the listed groups it is in (1 in
+        none), so a quality group (``unstable``) scales whatever else the point is; groups the
+        embedding lacks are skipped
     irises: the iris landmarks (ids from 468 on): ``auto`` uses them when some shape of the rig
         moves them (the rig's eyes turn), ``on``, ``off``
     """

@@ -93,6 +93,8 @@ def make_embedding(rig, seed: int = 0) -> LandmarkEmbedding:
             else:
                 ids.append(next_id)
                 next_id += 1
+    # a quality group across the others (as the embedding maker's ``unstable``)
+    groups["unstable"] = np.array([groups["mouth"][0], groups["mouth"][1], groups["nose"][0]])
     w = torch.rand(len(tris), 3, generator=gen, dtype=torch.float64) + 0.2
     return LandmarkEmbedding(
         ids=np.asarray(ids, dtype=np.int64),
@@ -249,7 +251,8 @@ def test_groups_irises_and_confidence_weigh_the_landmarks(rig, embedding) -> Non
     lr = LandmarkRig.of(rig, embedding, opt)
     g = embedding.groups
     assert bool((lr.prior[g["contour"]] == 0).all())  # silhouette points: left out by default
-    assert bool((lr.prior[g["eye_left"]] == 1).all()) and bool((lr.prior[g["nose"]] == 1).all())
+    assert bool((lr.prior[g["eye_left"]] == 1).all()) and bool((lr.prior[g["nose"][1:]] == 1).all())
+    assert bool((lr.prior[g["unstable"]] == 0.25).all())
     # the default rig's eyes turn (eyeLook* move the eyeballs): irises on under ``auto``
     iris = torch.as_tensor(np.concatenate((g["iris_left"], g["iris_right"])))
     assert bool((lr.prior[iris] == 1).all())
@@ -259,8 +262,11 @@ def test_groups_irises_and_confidence_weigh_the_landmarks(rig, embedding) -> Non
     )
     assert bool((LandmarkRig.of(fixed_eyes, embedding, opt).prior[iris] == 0).all())
     assert bool((LandmarkRig.of(fixed_eyes, embedding, replace(opt, irises="on")).prior[iris] == 1).all())
-    weighed = LandmarkRig.of(rig, embedding, replace(opt, groups={"mouth": 0.25, "no_such_group": 0.0}))
-    assert bool((weighed.prior[g["mouth"]] == 0.25).all()) and bool((weighed.prior[g["contour"]] == 1).all())
+    # a point's weight: the product over the listed groups it is in
+    groups = {"mouth": 0.5, "unstable": 0.25, "no_such_group": 0.0}
+    weighed = LandmarkRig.of(rig, embedding, replace(opt, groups=groups)).prior
+    assert bool((weighed[g["mouth"][2:]] == 0.5).all()) and bool((weighed[g["mouth"][:2]] == 0.125).all())
+    assert float(weighed[g["nose"][0]]) == 0.25 and bool((weighed[g["contour"]] == 1).all())
 
     uv = projected(rig, embedding, truth_weights(rig), pose_at())
     lm = landmarks_of(embedding, uv, confidence=0.8)

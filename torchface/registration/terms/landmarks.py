@@ -140,15 +140,16 @@ class LandmarkRig:
     def of(cls, rig: Rig, embedding: LandmarkEmbedding, options: LandmarkOptions) -> LandmarkRig:
         model = landmark_model(rig, embedding)
         K = model.neutral.shape[0]
-        best = torch.full((K,), -1.0)
+        prior = torch.ones(K)
         for name, weight in options.groups.items():
             if name not in embedding.groups:
                 continue  # a group this embedding lacks: skipped, as a rig's missing regions
             members = torch.as_tensor(embedding.groups[name], dtype=torch.long)
             if members.numel() and (members.min() < 0 or members.max() >= K):
                 raise ExpressionError(f"landmark embedding: group {name!r} indexes outside [0, {K})")
-            best[members] = best[members].clamp_min(float(weight))
-        prior = torch.where(best < 0, 1.0, best)
+            inside = torch.zeros(K, dtype=torch.bool)
+            inside[members] = True  # a group listing a point twice still counts once
+            prior = torch.where(inside, prior * float(weight), prior)
         ids = torch.as_tensor(embedding.ids, dtype=torch.long)
         iris = ids >= IRIS_FIRST
         moves = float(model.deltas[:, iris].norm(dim=-1).amax()) > IRIS_MOVES_M if bool(iris.any()) else False
