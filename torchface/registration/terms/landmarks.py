@@ -14,7 +14,7 @@ rows, ``d(u)/dX = (fx/z, 0, -fx X/z^2)``, ``d(v)/dX = (0, fy/z, -fy Y/z^2)``, an
 moved - r(x)`` (``moved`` the expression's displacement of the point, camera axes).
 
 The weight of a landmark is by measurement: ``1 / sigma_px^2`` times its prior weight (the
-landmarker's confidence times its group's weight, ``LandmarkRig.observe``) times a robust
+landmarker's confidence times the product of its groups' weights, ``LandmarkRig``) times a robust
 weight from its reprojection error e at the round's start (``robust_weights``, recomputed every
 round: iteratively reweighted least squares), and 0 when e exceeds ``outlier_px``, when its
 place on the rig faces away from the camera (``back_facing`` off) or lies behind it. Each
