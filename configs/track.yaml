@@ -41,15 +41,19 @@ filter:                     # temporal filter of the head pose: a constant-veloc
                             # fit: the paper's weighted mean had 1 deg and 2.5 mm)
 
 detect:                     # finding the face at the start and after a loss
-  method: auto              # auto (Haar cascade, then nearest head-sized depth blob) | haar | depth
+  method: auto              # auto (Haar cascade, then the head in depth) | haar | depth | blob (the
+                            # nearest head-sized depth blob: the old depth detector, for comparison)
   haar_scale_factor: 1.1    # (1, 4]
   haar_min_neighbors: 4     # [0, 100]
   min_face_px: 24           # [8, 4096]
   min_depth_m: 0.3          # (0, 20]
   max_depth_m: 2.5          # (0, 20]
   slab_m: 0.15              # (0, 5] depth extent of the nearest blob
-  head_min_m: 0.08          # (0, 2] accepted blob width
+  head_min_m: 0.08          # (0, 2] accepted head (blob) width
   head_max_m: 0.35          # (0, 2]
+  edge_m: 0.05              # (0, 1] a depth step between two surfaces (up to 1 m; grows with depth)
+  start_yaws_deg: [0.0, -25.0, 25.0, -50.0, 50.0]  # [-90, 90] 1 to 16 head yaws (degrees) to start
+                            # the ICP from after a detection; the best result is kept
 
 loss:                       # when a frame counts as lost (then the tracker re-detects)
   min_inlier_ratio: 0.3     # [0, 1]

@@ -24,23 +24,29 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchface.config import ranged
+from torchface.config import ranged, ranged_items
 from torchface.errors import MissingExtraError, TorchfaceError
 from torchface.geometry.camera import Intrinsics
 from torchface.geometry.projective import project
-from torchface.geometry.transforms import Rigid, look_at_head
+from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, look_at_head
 
-DetectMethod = Literal["auto", "haar", "depth"]
-DETECT_METHODS: tuple[str, ...] = ("auto", "haar", "depth")
+DetectMethod = Literal["auto", "haar", "depth", "blob"]
+DETECT_METHODS: tuple[str, ...] = ("auto", "haar", "depth", "blob")
 
 
 @dataclass(frozen=True)
 class DetectOptions:
-    """method: "auto" (Haar, then the depth blob), "haar" or "depth"
+    """method: "auto" (Haar, then the head in depth), "haar", "depth" (the head in depth:
+        ``depth_heads``) or "blob" (the nearest head-sized depth blob: the depth detector before
+        ``depth_heads``, kept for comparison)
     haar_scale_factor, haar_min_neighbors, min_face_px: ``detectMultiScale`` parameters
     min_depth_m, max_depth_m: depth range searched for a head
-    slab_m: depth extent of the nearest blob (a head is ~20 cm deep; its visible front less)
-    head_min_m, head_max_m: accepted blob width, metres
+    slab_m: depth extent of the nearest blob ("blob"; a head is ~20 cm deep, its visible front less)
+    head_min_m, head_max_m: accepted head (or blob) width, metres
+    edge_m: a depth step that separates two surfaces up to 1 m ("depth"; grows with depth beyond)
+    start_yaws_deg: the head's yaw at the starts of the ICP after a detection (each start is
+        registered and the best kept: a head turned 45 degrees is out of reach from one frontal
+        start)
     """
 
     method: DetectMethod = "auto"
@@ -52,6 +58,10 @@ class DetectOptions:
     slab_m: float = ranged(0.15, 0, 5, lo_open=True)
     head_min_m: float = ranged(0.08, 0, 2, lo_open=True)
     head_max_m: float = ranged(0.35, 0, 2, lo_open=True)
+    edge_m: float = ranged(0.05, 0, 1, lo_open=True)
+    start_yaws_deg: tuple[float, ...] = ranged_items(
+        lambda: (0.0, -25.0, 25.0, -50.0, 50.0), -90, 90, max_items=16
+    )
 
     def __post_init__(self) -> None:
         if self.method not in DETECT_METHODS:
@@ -73,18 +83,29 @@ class DetectOptions:
             raise TorchfaceError(
                 f"head_min_m, head_max_m: expected 0 < min < max, got {self.head_min_m}, {self.head_max_m}"
             )
+        if not self.edge_m > 0:
+            raise TorchfaceError(f"edge_m: expected > 0, got {self.edge_m!r}")
+        yaws = self.start_yaws_deg
+        if not (1 <= len(yaws) <= 16 and all(isinstance(y, float | int) and abs(y) <= 90 for y in yaws)):
+            raise TorchfaceError(f"start_yaws_deg: expected 1 to 16 angles in [-90, 90], got {list(yaws)!r}")
 
 
 @dataclass(frozen=True)
 class FaceDetection:
-    """box: (x0, y0, x1, y1) pixels; method: "haar" or "depth"; depth_m: median depth in the box."""
+    """box: (x0, y0, x1, y1) pixels; method: what found it ("auto" tries several); depth_m:
+    median depth in the box's central half; nearest: (u, v, z) the head's nearest point (its
+    nose tip when it faces the camera) when the detector knows it ("depth"), else None."""
 
     box: tuple[int, int, int, int]
-    method: Literal["haar", "depth"]  # what found it (DetectOptions.method "auto" tries both)
+    method: Literal["haar", "depth", "blob"]
     depth_m: float
+    nearest: tuple[float, float, float] | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        return {"box": list(self.box), "method": self.method, "depth_m": round(self.depth_m, 4)}
+        d: dict[str, Any] = {"box": list(self.box), "method": self.method, "depth_m": round(self.depth_m, 4)}
+        if self.nearest is not None:
+            d["nearest"] = [round(self.nearest[0], 2), round(self.nearest[1], 2), round(self.nearest[2], 4)]
+        return d
 
 
 # ----------------------------------------------------------------------------------- Haar
@@ -169,6 +190,242 @@ def depth_blob(
     return None
 
 
+# ------------------------------------------------------------------------------ depth head
+_HEAD_COLUMNS = 160  # the head detector's working width: a head at 1.5 m is ~15 columns wide
+_MIN_ROW_WIDTH_M = 0.05  # a component's top is its first row this wide (stray hair pixels aside)
+_NECK_FROM_M = 0.13  # the neck is looked for this far below the head's top ...
+_HEAD_MAX_HEIGHT_M = 0.34  # ... down to here (a head is 0.2-0.25 m tall, hair included)
+_HEAD_MIN_HEIGHT_M = 0.11  # a visible face (forehead to chin) is taller than this
+_NECK_NARROWING = 0.85  # the neck is at most this fraction of the head's widest row
+_ROUND_TOP = 0.8  # the mean width of a head's top 15 % is at most this fraction of its widest
+_HEAD_RELIEF_M = 0.04  # a head's sides lie this far behind its nearest point, or more
+_HEAD_DEPTH_M = 0.2  # surfaces of one head lie within this depth of its nearest point
+
+
+def _block_median(z: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:
+    """(H // s, W // s) median of the valid (> 0) depths of each s x s block (0 where fewer than
+    a quarter are valid), and the spread of each block's middle 70 % of depths (an edge block:
+    two surfaces, or flying pixels between them)."""
+    h, w = z.shape[0] // s, z.shape[1] // s
+    blocks = z[: h * s, : w * s].reshape(h, s, w, s).transpose(0, 2, 1, 3).reshape(h, w, s * s)
+    blocks = np.where(blocks > 0, blocks, np.inf)
+    blocks.sort(axis=-1)
+    n = np.isfinite(blocks).sum(-1)
+    at = np.maximum(n - 1, 0)[..., None]
+    med = np.take_along_axis(blocks, at // 2, -1)[..., 0]
+    lo = np.take_along_axis(blocks, (at * 15) // 100, -1)[..., 0]
+    hi = np.take_along_axis(blocks, (at * 85 + 99) // 100, -1)[..., 0]
+    ok = n >= max(1, (s * s) // 4)
+    with np.errstate(invalid="ignore"):  # inf - inf in empty blocks, masked below
+        spread = hi - lo
+    return np.where(ok, med, 0.0).astype(np.float32), np.where(ok, spread, 0.0).astype(np.float32)
+
+
+def _edge_m(z: np.ndarray, edge_m: float) -> np.ndarray:
+    """The depth step that separates surfaces at depth z: ``edge_m`` up to 1 m, then growing with
+    z (the sensor's noise grows with z squared, from 2 mm at 1 m to 1 cm at 2.5 m: still far
+    below this)."""
+    return edge_m * np.maximum(1.0, z)
+
+
+def _segments(z: np.ndarray, spread: np.ndarray, edge_m: float) -> tuple[np.ndarray, int]:
+    """Labels (4-connected) of the surfaces of a depth map, cut at depth edges.
+
+    A block that holds an edge (its depths spread by more than half the step) is dropped; a
+    link between neighbours whose depths differ by more than the step is cut by dropping the
+    farther pixel: the foreground keeps its outline, and a flying pixel between a head and the
+    wall joins one side or is dropped instead of bridging them.
+    """
+    from scipy import ndimage
+
+    valid = z > 0
+    drop = spread > 0.5 * _edge_m(z, edge_m)
+    for axis in (0, 1):
+        a = z[:-1, :] if axis == 0 else z[:, :-1]
+        b = z[1:, :] if axis == 0 else z[:, 1:]
+        both = (a > 0) & (b > 0)
+        cut = both & (np.abs(a - b) > _edge_m(np.minimum(a, b), edge_m))
+        far_a = cut & (a > b)
+        far_b = cut & (b > a)
+        if axis == 0:
+            drop[:-1, :] |= far_a
+            drop[1:, :] |= far_b
+        else:
+            drop[:, :-1] |= far_a
+            drop[:, 1:] |= far_b
+    labels, n = ndimage.label(valid & ~drop)
+    return labels, int(n)
+
+
+@dataclass(frozen=True)
+class HeadCandidate:
+    """A head found in depth: box (x0, y0, x1, y1) full-image pixels, the nearest point of the
+    head's surface (u, v) pixels and its depth, the head's width and height in metres."""
+
+    box: tuple[int, int, int, int]
+    nearest: tuple[float, float]
+    nearest_m: float
+    width_m: float
+    height_m: float
+
+
+def _head_of(
+    mask: np.ndarray, z: np.ndarray, fx: float, fy: float, o: DetectOptions, cut_below: bool
+) -> tuple[int, int, int, int, float, float] | None:
+    """The head at the top of one surface (``mask`` and depths ``z`` of its bounding box), as
+    (row0, row1, col0, col1, width_m, height_m) in the box, or None when its top is no head.
+
+    Down from the first row of the surface that is ``_MIN_ROW_WIDTH_M`` wide, the head ends
+    where the surface ends, or at the narrowest row (the neck) between ``_NECK_FROM_M`` and
+    ``_HEAD_MAX_HEIGHT_M`` below the top when the surface goes on (shoulders, a torso; or the
+    image ends below it: ``cut_below``, a close head whose shoulders are out of view). Widths
+    are each row's extent at its median depth, after a closing that bridges the holes of eyes
+    and hair. The head must have a head's size and shape: ``head_min_m`` to ``head_max_m``
+    wide, ``_HEAD_MIN_HEIGHT_M`` tall or more, a round top (``_ROUND_TOP``), an oval's fill and
+    a round surface (``_HEAD_RELIEF_M``).
+    """
+    from scipy import ndimage
+
+    zc = float(np.median(z[mask]))
+    r = max(1, int(round(0.02 * fx / zc)))
+    m = ndimage.binary_closing(np.pad(mask, r), iterations=r)[r:-r, r:-r] | mask
+    rows = np.flatnonzero(m.any(1))
+    if rows.size == 0:
+        return None
+    H, W = m.shape
+    left = np.argmax(m, axis=1)
+    right = W - 1 - np.argmax(m[:, ::-1], axis=1)
+    zr = np.where(mask, z, np.nan)
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            row_z = np.nanmedian(zr, axis=1)
+    row_z = np.where(np.isfinite(row_z), row_z, zc)
+    has = m.any(1)
+    width = np.where(has, (right - left + 1) * row_z / fx, 0.0)
+    wide = np.flatnonzero(width >= _MIN_ROW_WIDTH_M)
+    if wide.size == 0:
+        return None
+    top = int(wide[0])
+    height = np.cumsum(np.where(np.arange(H) >= top, row_z / fy, 0.0))  # metres down to each row's end
+    last = int(rows[-1])
+    within = np.flatnonzero((np.arange(H) >= top) & (height <= _HEAD_MAX_HEIGHT_M) & has)
+    if within.size == 0:
+        return None
+    end = int(within[-1])
+    if end >= last and not cut_below:  # the surface ends within a head's height: a lone head (or face)
+        bottom = last
+    else:
+        search = np.flatnonzero((np.arange(H) >= top) & (height >= _NECK_FROM_M) & (np.arange(H) <= end))
+        if search.size == 0:
+            return None
+        bottom = int(search[np.argmin(width[search])])
+        if not width[bottom] <= _NECK_NARROWING * float(width[top : bottom + 1].max()):
+            return None  # no neck: a pillar, a door frame, a torso seen from close
+    head_w = float(width[top : bottom + 1].max())
+    head_h = float(height[bottom])
+    if not (o.head_min_m <= head_w <= o.head_max_m and head_h >= _HEAD_MIN_HEIGHT_M):
+        return None
+    if not 0.7 <= head_h / head_w <= 2.6:
+        return None
+    # a head's top is round: its top 15 % is narrower than its widest row (a chair back's,
+    # a box's or a door's top is as wide as the rest)
+    cap = np.flatnonzero((np.arange(H) >= top) & (height <= 0.15 * head_h) & has)
+    if cap.size and not float(width[cap].mean()) <= _ROUND_TOP * head_w:
+        return None
+    c0 = int(left[top : bottom + 1][has[top : bottom + 1]].min())
+    c1 = int(right[top : bottom + 1][has[top : bottom + 1]].max()) + 1
+    fill = float(m[top : bottom + 1, c0:c1].mean())
+    if fill < 0.5:  # a head's outline is an oval (0.79 of its box): not a frame or an L
+        return None
+    zh = z[top : bottom + 1, c0:c1][mask[top : bottom + 1, c0:c1]]
+    if zh.size == 0 or not float(np.quantile(zh, 0.9) - zh.min()) >= _HEAD_RELIEF_M:
+        return None  # flat: a chair back, a box, a door; a head curves away from its nose
+    return top, bottom + 1, c0, c1, head_w, head_h
+
+
+def depth_heads(
+    depth: np.ndarray, intrinsics: Intrinsics, options: DetectOptions | None = None
+) -> list[HeadCandidate]:
+    """Heads in a depth map, nearest first.
+
+    The map is reduced to about ``_HEAD_COLUMNS`` columns (block medians: speckle and flying
+    pixels fall out), cut into surfaces at depth edges (``edge_m``), and the top of each surface
+    of at least a head's area is tested for a head: ``head_min_m`` to ``head_max_m`` wide, a face's
+    height or more, ending where the surface ends or at a neck above the shoulders (``_head_of``).
+    Each head's nearest point (the nose tip of a face turned less than ~60 degrees) is the
+    minimum of the reduced map inside it.
+
+    depth: (H, W) metres, 0 or NaN where missing
+    """
+    from scipy import ndimage
+
+    o = options or DetectOptions()
+    z = np.nan_to_num(np.asarray(depth, dtype=np.float32), nan=0.0)
+    if z.ndim != 2 or z.shape != (intrinsics.height, intrinsics.width):
+        raise TorchfaceError(
+            f"depth: expected ({intrinsics.height}, {intrinsics.width}) as the intrinsics say, got {z.shape}"
+        )
+    s = max(1, int(round(z.shape[1] / _HEAD_COLUMNS)))
+    zs, spread = _block_median(np.where((z > o.min_depth_m) & (z < o.max_depth_m), z, 0.0), s)
+    fx, fy = intrinsics.fx / s, intrinsics.fy / s
+    labels, n = _segments(zs, spread, o.edge_m)
+    if n == 0:
+        return []
+    sizes = np.bincount(labels.reshape(-1), minlength=n + 1)
+    sums = np.bincount(labels.reshape(-1), weights=zs.reshape(-1).astype(np.float64), minlength=n + 1)
+    found: list[HeadCandidate] = []
+    for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
+        if sl is None or sizes[lab] == 0:
+            continue
+        zmean = sums[lab] / sizes[lab]
+        area_m2 = sizes[lab] * (zmean / fx) * (zmean / fy)
+        if area_m2 < 0.4 * o.head_min_m * _HEAD_MIN_HEIGHT_M:
+            continue
+        mask = labels[sl] == lab
+        head = _head_of(mask, zs[sl], fx, fy, o, sl[0].stop == zs.shape[0])
+        if head is None:
+            continue
+        r0, r1, c0, c1, w_m, h_m = head
+        y0, x0 = sl[0].start + r0, sl[1].start + c0
+        zh = np.where(mask[r0:r1, c0:c1], zs[sl][r0:r1, c0:c1], np.inf)
+        i, j = np.unravel_index(int(np.argmin(zh)), zh.shape)
+        nearest = ((x0 + j + 0.5) * s - 0.5, (y0 + i + 0.5) * s - 0.5)  # the block's centre pixel
+        # one block of margin: the blocks on the head's outline were dropped as edge blocks
+        x0f, y0f = max(0, (x0 - 1) * s), max(0, (y0 - 1) * s)
+        x1f = min(z.shape[1], (sl[1].start + c1 + 1) * s)
+        y1f = min(z.shape[0], (sl[0].start + r1 + 1) * s)
+        box = (x0f, y0f, x1f, y1f)
+        found.append(HeadCandidate(box, nearest, float(zh[i, j]), w_m, h_m))
+    found.sort(key=lambda c: c.nearest_m)
+    return _merge(found)
+
+
+def _merge(heads: list[HeadCandidate]) -> list[HeadCandidate]:
+    """One candidate per head: a candidate whose box overlaps a nearer one's, with either's
+    nearest point inside the other's box and less than a head's depth behind it (the face cut
+    from the rest of the head at its outline), is the same head; the union of the boxes keeps
+    the nearer one's point."""
+    out: list[HeadCandidate] = []
+    for h in heads:
+        for k, g in enumerate(out):
+            a, b = g.box, h.box
+            u, v = h.nearest
+            overlap = not (b[2] <= a[0] or a[2] <= b[0] or b[3] <= a[1] or a[3] <= b[1])
+            inside = a[0] <= u < a[2] and a[1] <= v < a[3]
+            gu, gv = g.nearest
+            holds = b[0] <= gu < b[2] and b[1] <= gv < b[3]
+            if overlap and (inside or holds) and h.nearest_m - g.nearest_m < _HEAD_DEPTH_M:
+                box = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                out[k] = HeadCandidate(box, g.nearest, g.nearest_m, max(g.width_m, h.width_m), g.height_m)
+                break
+        else:
+            out.append(h)
+    return out
+
+
 def _box_depth(depth: np.ndarray, box: tuple[int, int, int, int], options: DetectOptions) -> float:
     x0, y0, x1, y1 = box
     w, h = x1 - x0, y1 - y0
@@ -180,7 +437,7 @@ def _box_depth(depth: np.ndarray, box: tuple[int, int, int, int], options: Detec
 def detect_face(
     color: np.ndarray | None, depth: np.ndarray, intrinsics: Intrinsics, options: DetectOptions | None = None
 ) -> FaceDetection | None:
-    """The face of a frame (Haar cascade, then the depth blob, per ``options.method``) or None.
+    """The face of a frame (Haar cascade, then the head in depth, per ``options.method``) or None.
 
     A Haar box without valid depth in its central half is discarded (a face on a poster or
     out of range), so the depth fallback still gets its chance.
@@ -193,11 +450,16 @@ def detect_face(
             if math.isfinite(d):
                 return FaceDetection(box, "haar", d)
     if o.method in ("auto", "depth"):
+        for head in depth_heads(z, intrinsics, o):
+            d = _box_depth(z, head.box, o)
+            if math.isfinite(d):
+                return FaceDetection(head.box, "depth", d, (*head.nearest, head.nearest_m))
+    if o.method == "blob":
         blob = depth_blob(z, intrinsics, o)
         if blob is not None:
             d = _box_depth(z, blob, o)
             if math.isfinite(d):
-                return FaceDetection(blob, "depth", d)
+                return FaceDetection(blob, "blob", d)
     return None
 
 
@@ -209,12 +471,29 @@ def coarse_pose(
     points: Tensor,
     normals: Tensor,
     rounds: int = 2,
+    yaw_deg: float = 0.0,
 ) -> Rigid:
-    """``cam_from_head`` of a frontal head whose visible surface sits in the detection's box.
+    """``cam_from_head`` of a head facing the camera, turned ``yaw_deg`` about its own vertical
+    axis, whose visible surface sits in the detection's box.
+
+    With the detection's ``nearest`` point (the depth detector's), the model's nearest point
+    (least camera depth in this rotation) is put on it: the box of a depth head holds hair and
+    ears the rig does not model, so its centroid would pull the face back. Otherwise (a face
+    box from colour) the centroid of the rig's camera-facing vertices that project into the box
+    is moved onto the centroid of the depth points inside it (``rounds`` times).
 
     points, normals: (V, 3) model frame (y up, face toward +z); returns float64 (3, 3), (3,)
     """
     K = intrinsics
+    base = look_at_head(1.0, dtype=torch.float64)
+    yaw = torch.tensor([0.0, math.radians(yaw_deg), 0.0], dtype=torch.float64)
+    Rt = base.rotation @ axis_angle_to_matrix(yaw)
+    R = Rt.numpy()
+    p = points.detach().double().cpu().numpy() @ R.T
+    if detection.nearest is not None:
+        un, vn, zn = detection.nearest
+        ray = np.array([(un - K.cx) / K.fx, (vn - K.cy) / K.fy, 1.0])
+        return Rigid(Rt, torch.from_numpy(ray * zn - p[np.argmin(p[:, 2])]))
     z = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0)
     x0, y0, x1, y1 = detection.box
     x0, y0 = max(x0, 0), max(y0, 0)
@@ -228,9 +507,6 @@ def coarse_pose(
     data = np.stack(((uu[keep] - K.cx) / K.fx * zk, (vv[keep] - K.cy) / K.fy * zk, zk), axis=1)
     c_data = data.mean(0)
 
-    base = look_at_head(1.0, dtype=torch.float64)
-    R = base.rotation.numpy()
-    p = points.detach().double().cpu().numpy() @ R.T
     n = normals.detach().double().cpu().numpy() @ R.T
     # start: the box centre's ray at the box depth, the model's front-most point on it
     cu, cv = (x0 + x1) / 2, (y0 + y1) / 2
@@ -246,4 +522,4 @@ def coarse_pose(
         if int(inbox.sum()) < 10:
             break
         t = t + (c_data - x[inbox].mean(0))
-    return Rigid(base.rotation, torch.from_numpy(t))
+    return Rigid(Rt, torch.from_numpy(t))

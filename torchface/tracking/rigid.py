@@ -14,6 +14,7 @@ float64, (3, 3) rotation and (3,) translation.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -36,6 +37,10 @@ from torchface.tracking.config import LossOptions, RigidConfig
 # by less, so most frames pay for the blend alone, while the normals never lag by more than
 # the sensor's own depth step at arm's length (about a millimetre for a Kinect v1).
 _NORMALS_REFRESH_M = 1e-3
+
+# After a detection the face must look toward the camera: beyond this angle between the face's
+# forward axis and the direction to the camera the sensor could not have seen it as a face
+_MAX_FACING_DEG = 75.0
 
 Lap = Callable[[str], None]
 """``lap(stage)``: the tracker's stopwatch; adds the time since the last lap to ``stage``."""
@@ -151,18 +156,52 @@ class RigidStage:
         lap("detect")
         if detection is None:
             return Acquisition(None)
+        m = self.model
         try:
-            start = coarse_pose(detection, depth_m, intrinsics, self.model.points, self.model.normals)
+            starts = [
+                coarse_pose(detection, depth_m, intrinsics, m.points, m.normals, yaw_deg=float(yaw))
+                for yaw in self._detect.start_yaws_deg
+            ]
         except TorchfaceError as e:  # an odd depth in the box: this frame is lost, not the run
             lap("detect")
             return Acquisition(detection, RigidStep(None, None, f"coarse pose failed: {e}"))
         lap("detect")
-        res = self._icp(depth, K, start, self._rigid.init_icp)
+        step = self._best_start(depth, K, starts)
         lap("rigid")
-        step = self._accept(res, None)
         if step.pose is not None:
             self.pose = step.pose
         return Acquisition(detection, step)
+
+    def _best_start(self, depth: Tensor, K: Tensor, starts: list[Rigid]) -> RigidStep:
+        """ICP (``rigid.init_icp``) from every start at once (a batch over one depth map); the
+        accepted result with the least residual, else the failed one with the most inliers.
+
+        A result that turns the face more than ``_MAX_FACING_DEG`` from the camera is refused:
+        the sensor saw a face, and a face mask fitted from behind or edge-on can still leave a
+        small residual on a round head (seen: 104 degrees, 3 mm RMS, from a 45 degree head)."""
+        B = len(starts)
+        init = Rigid(
+            torch.stack([s.rotation for s in starts]).to(torch.float32),
+            torch.stack([s.translation for s in starts]).to(torch.float32),
+        )
+        m = self.model
+        res = icp_projective(
+            m.points,
+            m.normals,
+            m.vertex_weights,
+            depth.expand(B, *depth.shape[-2:]),
+            K,
+            init,
+            self._rigid.init_icp,
+        )
+        steps = [self._accept(_pick(res, b), None) for b in range(B)]
+        for b, st in enumerate(steps):
+            if st.pose is not None and (away := _facing_away_deg(st.pose)) > _MAX_FACING_DEG:
+                steps[b] = RigidStep(st.icp, None, f"the face would look {away:.0f} deg away from the camera")
+        accepted = [b for b in range(B) if steps[b].pose is not None]
+        if accepted:
+            return steps[min(accepted, key=lambda b: float(res.rmse[b]))]
+        return steps[max(range(B), key=lambda b: float(res.inlier_ratio[b]))]
 
     def _icp(self, depth: Tensor, K: Tensor, start: Rigid, options: IcpOptions) -> RigidResult:
         init = Rigid(start.rotation.to(torch.float32)[None], start.translation.to(torch.float32)[None])
@@ -185,3 +224,20 @@ class RigidStage:
                 why = f"implausible jump of {jump_deg:.1f} deg, {jump_m * 1e3:.0f} mm in one frame"
                 return RigidStep(res, None, why)
         return RigidStep(res, pose)
+
+
+def _pick(res: RigidResult, b: int) -> RigidResult:
+    """Problem ``b`` of a batched ICP result, as a batch of one."""
+    sl = slice(b, b + 1)
+    pose = Rigid(res.cam_from_model.rotation[sl], res.cam_from_model.translation[sl])
+    return RigidResult(
+        pose, res.rmse[sl], res.inlier_ratio[sl], res.converged[sl], res.iterations[sl], res.inliers[sl]
+    )
+
+
+def _facing_away_deg(pose: Rigid) -> float:
+    """Angle between the face's forward axis (model +z) and the direction from it to the camera."""
+    fwd = pose.rotation.double()[:, 2]
+    to_cam = -pose.translation.double()
+    c = float(fwd @ to_cam) / max(float(to_cam.norm()), 1e-12)
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))  # clamp: acos is undefined past +-1

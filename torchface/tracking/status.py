@@ -58,8 +58,10 @@ class StatusMachine:
             log.info("frame %d: %s", index, reason)
             self.lost_reason = reason
         if acquired is None or acquired.detection is None:
-            reason = reason or f"no face detected ({self.lost_reason})"
-        elif acquired.pose is None:
+            # lost_reason stays why the track was lost: a second frame without a face would
+            # otherwise wrap the first one's reason, and so on, one level per frame
+            return StatusUpdate("lost", reason or f"no face detected ({self.lost_reason})")
+        if acquired.pose is None:
             why = acquired.step.why if acquired.step is not None else ""
             failed = f"detected ({acquired.detection.method}) but ICP failed: {why}"
             reason = f"{reason}; {failed}" if reason else failed

@@ -1,4 +1,4 @@
-"""Face detection (Haar cascade and the depth-blob fallback) and the coarse pose from a box."""
+"""Face detection (Haar cascade, the head in depth, the old depth blob) and the coarse pose."""
 
 from __future__ import annotations
 
@@ -8,7 +8,16 @@ import torch
 
 from tests._faces import head_pose, make_face_rig, render_frames, rotation_error_deg, small_intrinsics
 from torchface.errors import TorchfaceError
-from torchface.registration.detect import DetectOptions, coarse_pose, depth_blob, detect_face, haar_faces
+from torchface.geometry.camera import Intrinsics
+from torchface.geometry.transforms import Rigid
+from torchface.registration.detect import (
+    DetectOptions,
+    coarse_pose,
+    depth_blob,
+    depth_heads,
+    detect_face,
+    haar_faces,
+)
 from torchface.registration.icp import icp_projective, region_weights
 from torchface.render.offscreen import import_pyrender
 
@@ -36,12 +45,13 @@ def test_haar_cascade_fires_on_a_frontal_render(frames: list) -> None:
 
 
 @pytest.mark.parametrize("i", [0, 1])
-def test_depth_blob_finds_the_head_in_front_of_a_wall(frames: list, i: int) -> None:
+@pytest.mark.parametrize("method", ["depth", "blob"])
+def test_a_face_mask_in_front_of_a_wall_is_found_in_depth(frames: list, i: int, method: str) -> None:
     f = frames[i]
-    box = depth_blob(f.depth, f.intrinsics)
-    assert box is not None
-    det = detect_face(None, f.depth, f.intrinsics, DetectOptions(method="depth"))
-    assert det is not None and det.method == "depth" and 0.6 < det.depth_m < 0.85
+    if method == "blob":
+        assert depth_blob(f.depth, f.intrinsics) is not None
+    det = detect_face(None, f.depth, f.intrinsics, DetectOptions(method=method))  # type: ignore[arg-type]
+    assert det is not None and det.method == method and 0.6 < det.depth_m < 0.85
 
 
 def test_nothing_found_in_an_empty_scene() -> None:
@@ -50,10 +60,11 @@ def test_nothing_found_in_an_empty_scene() -> None:
     wall = np.full((K.height, K.width), 1.6, np.float32)
     assert depth_blob(wall, K) is None
     assert depth_blob(np.zeros_like(wall), K) is None
+    assert depth_heads(wall, K) == [] and depth_heads(np.zeros_like(wall), K) == []
     assert detect_face(color, wall, K) is None
 
 
-@pytest.mark.parametrize("method", ["haar", "depth"])
+@pytest.mark.parametrize("method", ["haar", "depth", "blob"])
 def test_coarse_pose_is_refined_by_icp(frames: list, method: str) -> None:
     if method == "haar":
         pytest.importorskip("cv2", reason="Haar detection needs the 'detect' extra")
@@ -81,3 +92,109 @@ def test_options_are_checked() -> None:
         DetectOptions(method="yolo")  # type: ignore[arg-type]
     with pytest.raises(TorchfaceError, match="head_min_m"):
         DetectOptions(head_min_m=0.5)
+    with pytest.raises(TorchfaceError, match="start_yaws_deg"):
+        DetectOptions(start_yaws_deg=())
+    with pytest.raises(TorchfaceError, match="start_yaws_deg"):
+        DetectOptions(start_yaws_deg=(0.0, 120.0))
+
+
+def test_a_depth_map_of_the_wrong_size_is_refused() -> None:
+    K = small_intrinsics()
+    with pytest.raises(TorchfaceError, match=r"depth: expected \(240, 320\)"):
+        depth_heads(np.ones((480, 640), np.float32), K)
+
+
+# ---------------------------------------------------------------- a person, as real depth shows one
+DISTANCES = (0.5, 1.0, 1.5)
+YAWS = (0.0, 25.0, -25.0, 45.0, -45.0)
+
+
+def _at(yaw: float, face_m: float, nose_z: float) -> Rigid:
+    """The test rig turned ``yaw`` with its nose tip ``face_m`` from the camera."""
+    p = head_pose(yaw, 0.0, 0.0, (0.0, 0.0, 0.0))
+    t = torch.tensor([0.02, 0.03, face_m], dtype=torch.float64)
+    t[2] -= float((p.rotation @ torch.tensor([0.0, 0.0, nose_z], dtype=torch.float64))[2])
+    return Rigid(p.rotation, t)
+
+
+@pytest.fixture(scope="module")
+def people() -> dict:
+    """Depth-only frames of the test rig dressed as a seated person (skull with hair holes, neck,
+    torso, chair, wall, Kinect noise, eye holes, flying pixels, correlated noise)."""
+    from torchface.render.offscreen import Renderer
+    from torchface.synth.person import dress
+
+    rig = make_face_rig()
+    K = small_intrinsics()
+    nose_z = float(rig.neutral[:, 2].max())
+    rng = np.random.default_rng(3)
+    out = {}
+    with Renderer(K) as r:
+        for face_m in DISTANCES:
+            for yaw in YAWS:
+                pose = _at(yaw, face_m, nose_z)
+                img = r.render_rig(
+                    rig, None, Rigid(pose.rotation.float(), pose.translation.float()), depth_only=True
+                )
+                out[face_m, yaw] = (dress(rig, pose, img.depth, None, K, rng), pose)
+    return out
+
+
+def _nose_px(pose: Rigid, K: Intrinsics) -> tuple[float, float, np.ndarray]:
+    rig = make_face_rig()
+    p = pose.apply(rig.neutral[int(torch.argmax(rig.neutral[:, 2]))].double()[None])[0].numpy()
+    return K.fx * p[0] / p[2] + K.cx, K.fy * p[1] / p[2] + K.cy, p
+
+
+@pytest.mark.parametrize("yaw", YAWS)
+@pytest.mark.parametrize("face_m", DISTANCES)
+def test_the_head_of_a_person_is_found_in_depth_alone(people: dict, face_m: float, yaw: float) -> None:
+    scene, pose = people[face_m, yaw]
+    K = small_intrinsics()
+    det = detect_face(np.zeros((K.height, K.width, 3), np.uint8), scene.depth, K)  # a dark room: auto
+    assert det is not None and det.method == "depth"
+    u, v, _ = _nose_px(pose, K)
+    x0, y0, x1, y1 = det.box
+    assert x0 <= u < x1 and y0 <= v < y1, f"the nose tip ({u:.0f}, {v:.0f}) is outside {det.box}"
+    # the box is one head, not the head and the shoulders
+    assert (x1 - x0) * face_m / K.fx < 0.3 and (y1 - y0) * face_m / K.fy < 0.4
+    # the head's nearest point: the face's (the nose tip unless the head is turned far)
+    assert det.nearest is not None
+    un, vn, zn = det.nearest
+    near = np.array([(un - K.cx) / K.fx * zn, (vn - K.cy) / K.fy * zn, zn])
+    face = pose.apply(make_face_rig().neutral.double()).numpy()
+    truth = face[np.argmin(face[:, 2])]
+    # on a turned dome the nearest point is ill-defined along the surface, well-defined in depth
+    assert abs(zn - truth[2]) < 0.01 and np.linalg.norm(near - truth) < 0.05
+
+
+def test_the_old_depth_blob_misses_the_dressed_person(people: dict) -> None:
+    # why "depth" replaced "blob": the blob takes the head with the shoulders or a stray pixel
+    misses = 0
+    K = small_intrinsics()
+    for (face_m, _), (scene, pose) in people.items():
+        box = depth_blob(scene.depth, K)
+        u, v, _ = _nose_px(pose, K)
+        if (
+            box is None
+            or not (box[0] <= u < box[2] and box[1] <= v < box[3])
+            or (box[2] - box[0]) * face_m / K.fx > 0.3
+        ):
+            misses += 1
+    assert misses >= len(people) // 3
+
+
+def test_a_pillar_and_a_chair_without_a_person_are_no_head() -> None:
+    K = small_intrinsics()
+    rng = np.random.default_rng(0)
+    from torchface.synth.noise import KinectNoise
+
+    z = np.full((K.height, K.width), 2.0, np.float32)
+    zp = 1.0
+    w = int(0.15 * K.fx / zp)  # a 15 cm pillar, floor to ceiling
+    z[:, K.width // 2 - w // 2 : K.width // 2 + w // 2] = zp
+    wc = int(0.5 * K.fx / 1.2)  # a chair back, 50 cm wide, from mid-height down
+    z[K.height // 2 :, 20 : 20 + wc] = 1.2
+    noisy = KinectNoise(lateral_px=0.4).apply(z, K.K().numpy(), rng)
+    assert depth_heads(noisy, K) == []
+    assert detect_face(None, noisy, K, DetectOptions(method="depth")) is None

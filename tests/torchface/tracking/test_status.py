@@ -38,6 +38,8 @@ def test_a_loss_names_the_failed_test_and_later_frames_repeat_it() -> None:
     assert (u.status, u.reason) == ("lost", "tracking lost: inlier ratio 0.10 < 0.3")
     u = sm.update(2, None, Acquisition(None))
     assert u.reason == "no face detected (tracking lost: inlier ratio 0.10 < 0.3)"
+    # frames without a face keep saying why the track was lost (the reason does not nest)
+    assert sm.update(2, None, Acquisition(None)).reason == u.reason
     u = sm.update(3, None, Acquisition(FACE, lost("residual RMS 5.00 mm > 4.00 mm")))
     assert (u.status, u.reason) == ("lost", "detected (haar) but ICP failed: residual RMS 5.00 mm > 4.00 mm")
     u = sm.update(4, None, Acquisition(FACE, OK))
