@@ -1,13 +1,23 @@
 """Finding the face in a frame and a coarse head pose for ICP to refine.
 
-Two detectors: OpenCV's frontal-face Haar cascade on the colour image (``opencv-python-headless<5``
-ships the cascades in ``cv2.data.haarcascades``; install ``torchface[detect]``), and a depth
-fallback: the nearest head-sized blob of the depth map. ``detect_face`` tries them in the order
-``DetectOptions.method`` says and returns a ``FaceDetection`` (a pixel box) or None.
+Detectors, tried in the order ``DetectOptions.method`` says by ``detect_face`` (a ``FaceDetection``,
+a pixel box, or None):
 
-``coarse_pose`` turns a box into a ``cam_from_head`` pose: the head facing the camera
-(``look_at_head``'s rotation), placed so that the centroid of the rig's camera-facing vertices
-that project into the box meets the centroid of the depth points inside it (two rounds).
+- "haar": OpenCV's frontal-face Haar cascade on the colour image (``opencv-python-headless<5``
+  ships the cascades in ``cv2.data.haarcascades``; install ``torchface[detect]``);
+- "depth": the head in the depth map alone (``depth_heads``), for frames without usable colour (a
+  dark room, an IR-only sensor): the map cut into surfaces at depth edges, the head at the top of a
+  surface (a head's width, a round top, narrowing to a neck above the shoulders or ending), its
+  nearest point (the nose tip of a face turned up to ~60 degrees) kept for the coarse pose;
+- "blob": the nearest head-sized blob of the depth map (``depth_blob``), the depth detector before
+  "depth", kept for comparison (it takes a head on shoulders, or a stray near pixel, for no face);
+- "auto": "haar", then "depth".
+
+``coarse_pose`` turns a detection into a ``cam_from_head`` pose: the head facing the camera
+(``look_at_head``'s rotation) turned by a given yaw, placed with the model's nearest point on the
+detection's nearest point when it has one (depth), else so that the centroid of the rig's
+camera-facing vertices that project into the box meets the centroid of the depth points inside it
+(two rounds). The tracker starts ICP from several yaws (``start_yaws_deg``) and keeps the best.
 
 Conventions: images (H, W, 3) uint8 RGB and depth (H, W) float metres (0/NaN invalid), as in
 ``torchface.sensors.frame``; boxes are (x0, y0, x1, y1) pixel columns/rows, x1 and y1 exclusive.
