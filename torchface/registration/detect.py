@@ -26,8 +26,9 @@ Conventions: images (H, W, 3) uint8 RGB and depth (H, W) float metres (0/NaN inv
 from __future__ import annotations
 
 import functools
+import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -39,14 +40,19 @@ from torchface.errors import MissingExtraError, TorchfaceError
 from torchface.geometry.camera import Intrinsics
 from torchface.geometry.projective import project
 from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, look_at_head
+from torchface.landmarks.types import Landmarks
 
-DetectMethod = Literal["auto", "haar", "depth", "blob"]
-DETECT_METHODS: tuple[str, ...] = ("auto", "haar", "depth", "blob")
+log = logging.getLogger(__name__)
+
+DetectMethod = Literal["auto", "landmarks", "haar", "depth", "blob"]
+DETECT_METHODS: tuple[str, ...] = ("auto", "landmarks", "haar", "depth", "blob")
 
 
 @dataclass(frozen=True)
 class DetectOptions:
-    """method: "auto" (Haar, then the head in depth), "haar", "depth" (the head in depth:
+    """method: "auto" (the landmark model when installed, then Haar, then the head in depth),
+        "landmarks" (MediaPipe's face detector and landmarks: ``torchface[landmarks]``), "haar",
+        "depth" (the head in depth:
         ``depth_heads``) or "blob" (the nearest head-sized depth blob: the depth detector before
         ``depth_heads``, kept for comparison)
     haar_scale_factor, haar_min_neighbors, min_face_px: ``detectMultiScale`` parameters
@@ -104,12 +110,14 @@ class DetectOptions:
 class FaceDetection:
     """box: (x0, y0, x1, y1) pixels; method: what found it ("auto" tries several); depth_m:
     median depth in the box's central half; nearest: (u, v, z) the head's nearest point (its
-    nose tip when it faces the camera) when the detector knows it ("depth"), else None."""
+    nose tip when it faces the camera) when the detector knows it ("depth"), else None;
+    landmarks: the face's landmarks ("landmarks")."""
 
     box: tuple[int, int, int, int]
-    method: Literal["haar", "depth", "blob"]
+    method: Literal["landmarks", "haar", "depth", "blob"]
     depth_m: float
     nearest: tuple[float, float, float] | None = None
+    landmarks: Landmarks | None = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"box": list(self.box), "method": self.method, "depth_m": round(self.depth_m, 4)}
@@ -150,6 +158,59 @@ def haar_faces(color: np.ndarray, options: DetectOptions | None = None) -> list[
     )
     boxes = [(int(x), int(y), int(x + w), int(y + h)) for x, y, w, h in np.reshape(found, (-1, 4))]
     return sorted(boxes, key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))
+
+
+# ------------------------------------------------------------------------------ landmarks
+@functools.lru_cache(maxsize=1)
+def _landmarker() -> Any:
+    """The landmark model for detection (its own instance: a ``Landmarker`` serves one thread,
+    and a ``LandmarkSource`` ahead of the tracker has its own). Raises ``LandmarkRuntimeMissing``
+    (an ImportError naming the extra) or ``BundleError`` (a TorchfaceError) when it cannot open."""
+    from torchface.landmarks import open_landmarker
+
+    return open_landmarker()
+
+
+@functools.lru_cache(maxsize=1)
+def landmarks_available() -> bool:
+    """Whether the landmark runtime and its bundle open here (asked once per process; "auto"
+    uses the landmark model only then, and says once why not)."""
+    try:
+        _landmarker()
+    except (ImportError, TorchfaceError) as e:
+        log.info("face detection without the landmark model: %s", e)
+        return False
+    return True
+
+
+def landmark_box(landmarks: Landmarks, width: int, height: int) -> tuple[int, int, int, int] | None:
+    """The box (x0, y0, x1, y1) of a face's landmarks inside the image (brow to chin, cheek to
+    cheek, as a Haar box), or None when fewer than half of them are in it."""
+    inside = landmarks.confidence > 0
+    if int(inside.sum()) < len(inside) // 2:
+        return None
+    p = landmarks.points[inside]
+    x0, y0 = np.floor(p.min(0)).astype(int)
+    x1, y1 = np.ceil(p.max(0)).astype(int) + 1
+    box = (max(0, int(x0)), max(0, int(y0)), min(width, int(x1)), min(height, int(y1)))
+    return box if box[2] > box[0] and box[3] > box[1] else None
+
+
+def _landmark_face(
+    color: np.ndarray, z: np.ndarray, landmarks: Landmarks | None, o: DetectOptions
+) -> FaceDetection | None:
+    """The face from landmarks (given, or found now by the landmark model), if its box has depth."""
+    if landmarks is None:
+        if o.method == "auto" and not landmarks_available():
+            return None
+        landmarks = _landmarker().detect(np.ascontiguousarray(color))
+        if landmarks is None:
+            return None
+    box = landmark_box(landmarks, z.shape[1], z.shape[0])
+    if box is None:
+        return None
+    d = _box_depth(z, box, o)
+    return FaceDetection(box, "landmarks", d, landmarks=landmarks) if math.isfinite(d) else None
 
 
 # ------------------------------------------------------------------------------ depth blob
@@ -445,15 +506,29 @@ def _box_depth(depth: np.ndarray, box: tuple[int, int, int, int], options: Detec
 
 
 def detect_face(
-    color: np.ndarray | None, depth: np.ndarray, intrinsics: Intrinsics, options: DetectOptions | None = None
+    color: np.ndarray | None,
+    depth: np.ndarray,
+    intrinsics: Intrinsics,
+    options: DetectOptions | None = None,
+    landmarks: Landmarks | None = None,
 ) -> FaceDetection | None:
-    """The face of a frame (Haar cascade, then the head in depth, per ``options.method``) or None.
+    """The face of a frame (the landmark model, the Haar cascade, then the head in depth, per
+    ``options.method``) or None.
 
-    A Haar box without valid depth in its central half is discarded (a face on a poster or
-    out of range), so the depth fallback still gets its chance.
+    landmarks: the frame's landmarks when a landmarker already ran on it (``Frame.landmarks``):
+        used as they are instead of running the landmark model again
+
+    A face box from colour without valid depth in its central half is discarded (a face on a
+    poster or out of range), so the next detector still gets its chance. "landmarks" raises the
+    landmark runtime's error (naming ``torchface[landmarks]``) when it cannot open; "auto" then
+    goes on without it.
     """
     o = options or DetectOptions()
     z = np.nan_to_num(np.asarray(depth, dtype=np.float32), nan=0.0)
+    if o.method in ("auto", "landmarks") and (color is not None or landmarks is not None):
+        found = _landmark_face(color, z, landmarks, o)  # type: ignore[arg-type]
+        if found is not None or o.method == "landmarks":
+            return found
     if o.method in ("auto", "haar") and color is not None:
         for box in haar_faces(color, o):
             d = _box_depth(z, box, o)
@@ -533,3 +608,60 @@ def coarse_pose(
             break
         t = t + (c_data - x[inbox].mean(0))
     return Rigid(Rt, torch.from_numpy(t))
+
+
+# MediaPipe face-mesh indices of points a rig may name (``Rig.landmarks``): the subject's right
+# eye is the image-left one of a frontal face (``torchface.landmarks.landmarker``)
+LANDMARK_POINTS: dict[str, int] = {
+    "nose_tip": 1,
+    "eye_outer_right": 33,
+    "eye_inner_right": 133,
+    "eye_outer_left": 263,
+    "eye_inner_left": 362,
+    "mouth_corner_right": 61,
+    "mouth_corner_left": 291,
+    "chin": 152,
+}
+
+
+def landmark_pose(
+    landmarks: Landmarks, depth: np.ndarray, intrinsics: Intrinsics, named: dict[str, np.ndarray]
+) -> Rigid | None:
+    """``cam_from_head`` that puts the rig's named points (``named``: name -> (3,) model frame,
+    names of ``LANDMARK_POINTS``) on the landmarks' points in depth, by least squares (Kabsch);
+    None with fewer than 4 such points that have depth, or when they are (nearly) on a line.
+
+    Each landmark's depth is the median of the valid depths within 3 pixels of it (eyes and the
+    nose tip often sit on holes or edges); a point whose depth lies more than 5 cm from the
+    points' median is left out (a landmark over the background).
+    """
+    K = intrinsics
+    z = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0)
+    model, data = [], []
+    for name, idx in LANDMARK_POINTS.items():
+        if name not in named or not landmarks.confidence[idx] > 0:
+            continue
+        u, v = landmarks.points[idx]
+        ui, vi = int(round(u)), int(round(v))
+        win = z[max(0, vi - 3) : vi + 4, max(0, ui - 3) : ui + 4]
+        win = win[win > 0]
+        if win.size == 0:
+            continue
+        zz = float(np.median(win))
+        data.append(((u - K.cx) / K.fx * zz, (v - K.cy) / K.fy * zz, zz))
+        model.append(np.asarray(named[name], dtype=np.float64))
+    if len(data) < 4:
+        return None
+    X, Y = np.asarray(model), np.asarray(data)
+    keep = np.abs(Y[:, 2] - np.median(Y[:, 2])) < 0.05
+    if int(keep.sum()) < 4:
+        return None
+    X, Y = X[keep], Y[keep]
+    cx, cy = X.mean(0), Y.mean(0)
+    H = (X - cx).T @ (Y - cy)
+    U, S, Vt = np.linalg.svd(H)
+    if S[1] < 1e-3 * max(S[0], 1e-12):
+        return None  # collinear: no rotation about their line
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])  # no reflection
+    R = Vt.T @ D @ U.T
+    return Rigid(torch.from_numpy(R), torch.from_numpy(cy - R @ cx))

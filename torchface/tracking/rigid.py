@@ -25,8 +25,16 @@ from torch import Tensor
 from torchface.errors import TorchfaceError
 from torchface.geometry.camera import Intrinsics
 from torchface.geometry.transforms import Rigid
+from torchface.landmarks.types import Landmarks
 from torchface.models.rig import Rig
-from torchface.registration.detect import DetectOptions, FaceDetection, coarse_pose, detect_face
+from torchface.registration.detect import (
+    LANDMARK_POINTS,
+    DetectOptions,
+    FaceDetection,
+    coarse_pose,
+    detect_face,
+    landmark_pose,
+)
 from torchface.registration.filter import rotation_angle_deg
 from torchface.registration.icp import IcpOptions, RigidResult, icp_projective, region_weights, subsample
 from torchface.tracking.config import LossOptions, RigidConfig
@@ -96,6 +104,15 @@ class IcpModel:
         verts = self._rig.evaluate(weights)
         return verts[self._idx].contiguous(), self._rig.normals(verts)[self._idx].contiguous()
 
+    def named_points(self) -> dict[str, np.ndarray]:
+        """The rig's named points (``Rig.landmarks`` that ``LANDMARK_POINTS`` knows), (3,)
+        float64 model frame, in the expression held (``set_expression``)."""
+        lm = {k: v for k, v in self._rig.landmarks.items() if k in LANDMARK_POINTS}
+        if not lm:
+            return {}
+        verts = self._rig.evaluate(self.weights).detach().double().cpu().numpy()
+        return {k: verts[int(v)] for k, v in lm.items()}
+
     def set_expression(self, weights: Tensor) -> None:
         """Pose the points in ``weights`` (m,) (the normals lag by up to ``_NORMALS_REFRESH_M``)."""
         w = torch.as_tensor(weights, dtype=torch.float32).reshape(self._rig.num_shapes)
@@ -146,13 +163,19 @@ class RigidStage:
         depth: Tensor,
         K: Tensor,
         lap: Lap,
+        landmarks: Landmarks | None = None,
     ) -> Acquisition:
-        """Detect the face, start ICP at its coarse pose; the pose is set when accepted.
+        """Detect the face, start ICP at its coarse poses; the pose is set when accepted.
 
         color: (H, W, 3) uint8; depth_m: (H, W) metres as the frame holds it (NaN or 0 missing);
-        depth, K: as ``follow``. Times ``detect`` and ``rigid`` by ``lap``.
+        depth, K: as ``follow``; landmarks: the frame's, when a landmarker ran ahead. Times
+        ``detect`` and ``rigid`` by ``lap``.
+
+        Starts: the coarse pose at each of ``detect.start_yaws_deg``, and with landmarks the pose
+        that puts the rig's named points (``Rig.landmarks``: nose tip, eye and mouth corners,
+        chin) on theirs in depth (``landmark_pose``).
         """
-        detection = detect_face(color, depth_m, intrinsics, self._detect)
+        detection = detect_face(color, depth_m, intrinsics, self._detect, landmarks)
         lap("detect")
         if detection is None:
             return Acquisition(None)
@@ -165,6 +188,12 @@ class RigidStage:
         except TorchfaceError as e:  # an odd depth in the box: this frame is lost, not the run
             lap("detect")
             return Acquisition(detection, RigidStep(None, None, f"coarse pose failed: {e}"))
+        if detection.landmarks is not None:
+            named = m.named_points()
+            if named:
+                pose = landmark_pose(detection.landmarks, depth_m, intrinsics, named)
+                if pose is not None:
+                    starts.append(pose)
         lap("detect")
         step = self._best_start(depth, K, starts)
         lap("rigid")

@@ -206,7 +206,9 @@ class Tracker:
             if followed.pose is None:
                 self.reset()
         if self.rigid_stage.pose is None:
-            acquired = self.rigid_stage.acquire(frame.color, frame.depth, frame.intrinsics, depth, K, lap)
+            acquired = self.rigid_stage.acquire(
+                frame.color, frame.depth, frame.intrinsics, depth, K, lap, frame.landmarks
+            )
         update = self.status_machine.update(frame.index, followed, acquired)
         pose = self.rigid_stage.pose
         filtered: Rigid | None = None

@@ -7,9 +7,12 @@ import pytest
 import torch
 
 from tests._faces import head_pose, make_face_rig, render_frames, rotation_error_deg, small_intrinsics
+from tests._shared import shared_data
 from torchface.errors import TorchfaceError
 from torchface.geometry.camera import Intrinsics
 from torchface.geometry.transforms import Rigid
+from torchface.landmarks.types import LANDMARK_COUNT, Landmarks
+from torchface.registration import detect
 from torchface.registration.detect import (
     DetectOptions,
     coarse_pose,
@@ -17,6 +20,7 @@ from torchface.registration.detect import (
     depth_heads,
     detect_face,
     haar_faces,
+    landmark_pose,
 )
 from torchface.registration.icp import icp_projective, region_weights
 from torchface.render.offscreen import import_pyrender
@@ -198,3 +202,106 @@ def test_a_pillar_and_a_chair_without_a_person_are_no_head() -> None:
     noisy = KinectNoise(lateral_px=0.4).apply(z, K.K().numpy(), rng)
     assert depth_heads(noisy, K) == []
     assert detect_face(None, noisy, K, DetectOptions(method="depth")) is None
+
+
+# ------------------------------------------------------------------------- from the landmark model
+def _frame_landmarks(points: np.ndarray) -> Landmarks:
+    """Landmarks whose every point is ``points`` (478, 2), all in the image."""
+    return Landmarks(points=points, confidence=np.ones(LANDMARK_COUNT), presence=0.9)
+
+
+def test_given_landmarks_are_used_without_running_the_model(monkeypatch: pytest.MonkeyPatch) -> None:
+    K = small_intrinsics()
+    rng = np.random.default_rng(0)
+    pts = np.column_stack((rng.uniform(120, 180, LANDMARK_COUNT), rng.uniform(90, 170, LANDMARK_COUNT)))
+
+    def no_model() -> None:
+        raise AssertionError("the landmark model ran although the frame had landmarks")
+
+    monkeypatch.setattr(detect, "_landmarker", no_model)
+    z = np.full((K.height, K.width), 0.8, np.float32)
+    det = detect_face(None, z, K, DetectOptions(method="auto"), landmarks=_frame_landmarks(pts))
+    assert det is not None and det.method == "landmarks" and det.landmarks is not None
+    x0, y0, x1, y1 = det.box
+    assert (x0, y0) == (int(np.floor(pts[:, 0].min())), int(np.floor(pts[:, 1].min())))
+    assert (x1, y1) == (int(np.ceil(pts[:, 0].max())) + 1, int(np.ceil(pts[:, 1].max())) + 1)
+    # no depth under the landmarks (a face on a screen out of range): the next detector's turn
+    assert (
+        detect_face(None, np.zeros_like(z), K, DetectOptions(method="landmarks"), _frame_landmarks(pts))
+        is None
+    )
+
+
+def test_auto_goes_on_without_the_landmark_model_and_landmarks_names_the_extra(
+    monkeypatch: pytest.MonkeyPatch, frames: list
+) -> None:
+    from torchface.landmarks.runtime import LandmarkRuntimeMissing
+
+    def missing() -> None:
+        raise LandmarkRuntimeMissing()
+
+    monkeypatch.setattr(detect, "_landmarker", missing)
+    monkeypatch.setattr(detect, "landmarks_available", lambda: False)
+    f = frames[0]
+    det = detect_face(f.color, f.depth, f.intrinsics)  # auto: Haar or depth, never an error
+    assert det is not None and det.method in ("haar", "depth")
+    with pytest.raises(LandmarkRuntimeMissing, match=r"torchface\[landmarks\]"):
+        detect_face(f.color, f.depth, f.intrinsics, DetectOptions(method="landmarks"))
+
+
+def test_the_landmark_model_finds_the_face_and_auto_prefers_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("ai_edge_litert", reason="the landmarks extra (ai-edge-litert) is not installed")
+    bundle = shared_data("mediapipe", "face_landmarker.task")
+    from torchface.landmarks import open_landmarker
+    from torchface.models import open_rig
+    from torchface.render.offscreen import Renderer
+
+    lm = open_landmarker(bundle)
+    monkeypatch.setattr(detect, "_landmarker", lambda: lm)  # the shared bundle, wherever it is
+    monkeypatch.setattr(detect, "landmarks_available", lambda: True)
+    rig = open_rig("default").to(dtype=torch.float32)
+    K = small_intrinsics()
+    pose = head_pose(30.0, 0.0, 0.0, (0.0, 0.0, 0.6))  # turned: Haar's frontal cascade would not do
+    with Renderer(K) as r:
+        out = r.render_rig(rig, None, Rigid(pose.rotation.float(), pose.translation.float()))
+    color, depth = np.array(out.color), np.array(out.depth)
+    depth[depth == 0] = 1.6
+    det = detect_face(color, depth, K)
+    assert det is not None and det.method == "landmarks" and det.landmarks is not None
+    nose = pose.apply(rig.neutral[rig.landmarks["nose_tip"]].double()[None])[0].numpy()
+    u, v = K.fx * nose[0] / nose[2] + K.cx, K.fy * nose[1] / nose[2] + K.cy
+    x0, y0, x1, y1 = det.box
+    assert x0 < u < x1 and y0 < v < y1
+    assert np.hypot(*(det.landmarks.points[detect.LANDMARK_POINTS["nose_tip"]] - (u, v))) < 6.0
+
+
+def test_landmark_pose_recovers_a_known_pose() -> None:
+    # the named points of a pose projected, on a depth map that holds their depths exactly
+    K = small_intrinsics()
+    named = {
+        "nose_tip": np.array([0.0, -0.01, 0.11]),
+        "eye_outer_right": np.array([-0.045, 0.03, 0.07]),
+        "eye_outer_left": np.array([0.045, 0.03, 0.07]),
+        "mouth_corner_right": np.array([-0.025, -0.05, 0.08]),
+        "mouth_corner_left": np.array([0.025, -0.05, 0.08]),
+        "chin": np.array([0.0, -0.1, 0.08]),
+    }
+    truth = head_pose(25.0, -8.0, 4.0, (0.03, -0.02, 0.9))
+    pts = np.zeros((LANDMARK_COUNT, 2))
+    conf = np.zeros(LANDMARK_COUNT)
+    z = np.zeros((K.height, K.width), np.float32)
+    for name, p in named.items():
+        c = truth.apply(torch.from_numpy(p)[None])[0].numpy()
+        u, v = round(K.fx * c[0] / c[2] + K.cx), round(K.fy * c[1] / c[2] + K.cy)
+        idx = detect.LANDMARK_POINTS[name]
+        pts[idx] = (u, v)
+        conf[idx] = 1.0
+        z[v - 3 : v + 4, u - 3 : u + 4] = c[2]
+    # the landmark's pixel is rounded: the point is the ray through it at its depth
+    got = landmark_pose(Landmarks(pts, conf, 0.9), z, K, named)
+    assert got is not None
+    assert float(rotation_error_deg(got.rotation, truth.rotation)) < 1.5
+    assert float((got.translation - truth.translation).norm()) < 0.004
+    # fewer than 4 named points: no pose
+    few = {k: named[k] for k in ("nose_tip", "chin", "eye_outer_left")}
+    assert landmark_pose(Landmarks(pts, conf, 0.9), z, K, few) is None
