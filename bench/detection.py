@@ -12,9 +12,10 @@ colour and the nearest depth blob "blob", one frontal ICP start; ``after``: "aut
 "depth" (``depth_heads``) on depth, ICP from the starts of ``detect.start_yaws_deg``):
 - ``det_rate``: frames whose detection (``detect_face`` on each frame alone) holds the true
   nose tip in its box, and whose box is at most 2.5 face widths wide;
-- ``lock_frames``, ``lock_ms``: frames (1 = the first) and the tracker's summed ``total`` time
+- ``lock_frames``, ``lock_ms``, ``lock_cpu_ms``: frames (1 = the first) and the tracker's summed
+  ``total`` wall time (``cpu``: the tracking thread's CPU time, which other load inflates less)
   until its status is init/tracking/recovered with a pose within 10 mm and 5 degrees of the
-  truth (empty: never); ``false_lock``: frames with a pose outside that tolerance;
+  truth (empty: never); ``off_pose``: frames with a pose outside that tolerance;
 - occlusion takes (yaw 0 and 25 at each distance): a hand-sized box 25 cm in front of the face
   for 0.5 s (15 frames); ``recover_frames``: frames after the box has gone until the pose is
   back within the tolerance.
@@ -43,7 +44,7 @@ from bench._common import report  # noqa: E402
 from torchface.geometry.camera import Intrinsics  # noqa: E402
 from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, look_at_head  # noqa: E402
 from torchface.models.rig import Rig  # noqa: E402
-from torchface.registration.detect import DetectOptions, detect_face  # noqa: E402
+from torchface.registration.detect import DetectOptions, detect_face, landmarks_available, warm_up  # noqa: E402
 from torchface.sensors.frame import Frame  # noqa: E402
 from torchface.tracking.config import load_config  # noqa: E402
 from torchface.tracking.tracker import Tracker  # noqa: E402
@@ -56,7 +57,7 @@ METHODS: dict[str, dict[str, list[str]]] = {
     # modality -> variant -> tracker config overrides
     "colour": {
         "before": ["detect.method=haar", "detect.start_yaws_deg=[0]"],
-        "after": ["detect.method=auto"],
+        "after": ["detect.method=auto"],  # the landmark model when installed, then Haar, then depth
     },
     "depth": {
         "before": ["detect.method=blob", "detect.start_yaws_deg=[0]"],
@@ -146,15 +147,16 @@ def run_track(
 
 
 def lock_stats(results: list[tuple[Any, bool]]) -> dict[str, Any]:
-    ms = 0.0
-    lock_frames = lock_ms = None
+    ms = cpu = 0.0
+    lock_frames = lock_ms = lock_cpu_ms = None
     for i, (r, ok) in enumerate(results):
         ms += r.timings_ms.get("total", 0.0)
+        cpu += r.timings_ms.get("cpu", 0.0)
         if ok:
-            lock_frames, lock_ms = i + 1, ms
+            lock_frames, lock_ms, lock_cpu_ms = i + 1, ms, cpu
             break
-    false_lock = sum(1 for r, ok in results if r.cam_from_head is not None and not ok)
-    return {"lock_frames": lock_frames, "lock_ms": lock_ms, "false_lock": false_lock}
+    off_pose = sum(1 for r, ok in results if r.cam_from_head is not None and not ok)
+    return {"lock_frames": lock_frames, "lock_ms": lock_ms, "lock_cpu_ms": lock_cpu_ms, "off_pose": off_pose}
 
 
 def recovery(results: list[tuple[Any, bool]], end: int) -> int | None:
@@ -178,6 +180,9 @@ def main() -> None:
     K = Intrinsics.kinect_v1()
     face_w = float(rig.neutral[:, 0].max() - rig.neutral[:, 0].min())
     rows: list[dict[str, Any]] = []
+    warm_up()  # OpenCV's cascade, the landmark model, scipy: loaded once, not in a first lock
+    print(f"landmark model: {'yes' if landmarks_available() else 'no (auto: Haar, then depth)'}")
+    detect_face(None, np.ones((K.height, K.width), np.float32), K, DetectOptions(method="depth"))
     t_start = time.perf_counter()
     distances = [float(x) for x in args.distances.split(",")]
     yaws = [float(x) for x in args.yaws.split(",")]
@@ -239,19 +244,30 @@ def main() -> None:
                     "locked_takes": f"{len(locks)}/{len(sel)}",
                     "lock_frames": float(np.median([r["lock_frames"] for r in locks])) if locks else None,
                     "lock_ms": float(np.median([r["lock_ms"] for r in locks])) if locks else None,
-                    "false_lock": sum(r["false_lock"] for r in sel),
+                    "lock_cpu_ms": float(np.median([r["lock_cpu_ms"] for r in locks])) if locks else None,
+                    "off_pose": sum(r["off_pose"] for r in sel),
                     "recovered": f"{len(rec)}/{len(occ)}",
                     "recover_frames": float(np.median(rec)) if rec else None,
                 }
             )
-    cols = ["take", "from", "variant", "det_rate", "lock_frames", "lock_ms", "false_lock"]
-    report("detection", cols, rows, {"occlusion": occ_rows, "summary": summary})
+    cols = ["take", "from", "variant", "det_rate", "lock_frames", "lock_ms", "lock_cpu_ms", "off_pose"]
+    extra = {"occlusion": occ_rows, "summary": summary, "landmark_model": landmarks_available()}
+    report("detection", cols, rows, extra)
     if occ_rows:
         print()
         cols = ["take", "from", "variant", "lock_frames", "lost_while_covered", "recover_frames"]
         report("detection_occlusion", cols, occ_rows)
     print()
-    cols = ["from", "variant", "det_rate", "locked_takes", "lock_frames", "lock_ms", "false_lock"]
+    cols = [
+        "from",
+        "variant",
+        "det_rate",
+        "locked_takes",
+        "lock_frames",
+        "lock_ms",
+        "lock_cpu_ms",
+        "off_pose",
+    ]
     report("detection_summary", [*cols, "recovered", "recover_frames"], summary)
 
 

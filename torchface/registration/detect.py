@@ -141,8 +141,10 @@ def _cascade() -> Any:
 
 
 def warm_up() -> None:
-    """Import OpenCV and load the Haar cascade now, not at the first detection (0.3-1 s; the
-    tracking commands do it beside their set-up). Raises ``MissingExtraError`` without OpenCV."""
+    """Import OpenCV and load the Haar cascade now, and open the landmark model when it is
+    installed, not at the first detection (0.3-1 s; the tracking commands do it beside their
+    set-up). Raises ``MissingExtraError`` without OpenCV."""
+    landmarks_available()
     _cascade()
 
 

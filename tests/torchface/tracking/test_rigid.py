@@ -75,3 +75,47 @@ def test_the_jump_test_refuses_a_pose_and_keeps_the_previous_one(rig) -> None:
             assert step.pose is not None and step.why == "" and stage.pose is step.pose
         else:
             assert step.pose is None and "implausible jump" in step.why and stage.pose is start
+
+
+@pytest.mark.parametrize(("face_m", "yaw"), [(0.6, 25.0), (1.2, 45.0), (1.2, -45.0)])
+def test_acquisition_from_depth_alone_locks_a_turned_head(rig, face_m: float, yaw: float) -> None:
+    """A dressed person (torso, chair, hair and eye holes, flying pixels) in the dark: the head
+    found in depth, ICP from several yaws, the best start kept."""
+    try:
+        import_pyrender()
+    except ImportError as e:
+        pytest.skip(f"rendering needs the 'render' extra: {e}")
+    from tests._faces import rotation_error_deg, small_intrinsics
+    from torchface.geometry.transforms import Rigid
+    from torchface.render.offscreen import Renderer
+    from torchface.synth.person import dress
+
+    K = small_intrinsics()
+    truth = head_pose(yaw, 0.0, 0.0, (0.01, 0.02, 0.0))
+    nose = rig.neutral[int(torch.argmax(rig.neutral[:, 2]))].double()
+    truth = Rigid(
+        truth.rotation,
+        truth.translation
+        + torch.tensor([0.0, 0.0, face_m - float((truth.rotation @ nose)[2])], dtype=torch.float64),
+    )
+    with Renderer(K) as r:
+        img = r.render_rig(
+            rig, None, Rigid(truth.rotation.float(), truth.translation.float()), depth_only=True
+        )
+    depth = dress(rig, truth, img.depth, None, K, np.random.default_rng(7)).depth
+    c = TrackConfig()
+    stage = RigidStage(rig, c.rigid, c.loss, dataclasses.replace(c.detect, method="depth"), rig.zeros())
+    dark = np.zeros((K.height, K.width, 3), np.uint8)
+    got = stage.acquire(dark, depth, K, torch.from_numpy(depth), K.K(), lambda _: None)
+    assert got.detection is not None and got.detection.method == "depth"
+    assert got.pose is not None, got.step
+    assert float(rotation_error_deg(got.pose.rotation, truth.rotation)) < 5.0
+    assert float((got.pose.translation - truth.translation).norm()) < 0.012
+
+
+def test_a_pose_that_turns_the_face_away_is_refused() -> None:
+    from torchface.tracking.rigid import _MAX_FACING_DEG, _facing_away_deg
+
+    assert _facing_away_deg(head_pose(0.0, 0.0, 0.0, (0.0, 0.0, 0.8))) < 1.0
+    assert _facing_away_deg(head_pose(45.0, 0.0, 0.0, (0.0, 0.0, 0.8))) == pytest.approx(45.0, abs=0.1)
+    assert _facing_away_deg(head_pose(104.0, 0.0, 0.0, (0.0, 0.0, 0.8))) > _MAX_FACING_DEG
