@@ -41,8 +41,9 @@ filter:                     # temporal filter of the head pose: a constant-veloc
                             # fit: the paper's weighted mean had 1 deg and 2.5 mm)
 
 detect:                     # finding the face at the start and after a loss
-  method: auto              # auto (Haar cascade, then the head in depth) | haar | depth | blob (the
-                            # nearest head-sized depth blob: the old depth detector, for comparison)
+  method: auto              # auto (the landmark model when installed, then the Haar cascade, then
+                            # the head in depth) | landmarks | haar | depth | blob (the nearest
+                            # head-sized depth blob: the old depth detector, for comparison)
   haar_scale_factor: 1.1    # (1, 4]
   haar_min_neighbors: 4     # [0, 100]
   min_face_px: 24           # [8, 4096]

@@ -695,7 +695,7 @@ def test_all_shipped_configs_load() -> None:
          "rigid.max_points: expected an integer in [50, 200000], got 1500.0"),
         ("track", "filter.strength=strong", "filter.strength: expected a number in (0, 1000], got 'strong'"),
         ("track", "detect.method=yolo",
-         "detect.method: expected one of ['auto', 'haar', 'depth', 'blob'], got 'yolo'"),
+         "detect.method: expected one of ['auto', 'landmarks', 'haar', 'depth', 'blob'], got 'yolo'"),
         ("track", "expression.weights={jawOpen: 1.5}",
          "expression.weights.jawOpen: expected a number in [0, 1], got 1.5"),
         ("rig", "nonrigid.stiffness=[1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17]",
