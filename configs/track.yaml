@@ -110,3 +110,6 @@ expression:                 # the non-rigid stage: blendshape weights by a MAP f
                             # is the product over the listed groups it is in); measured on renders: contour
                             # 3.4-4.2 px off (silhouette points slide), unstable 2.2-2.9 px, lids and lips ~1 px
     irises: auto            # auto (when the rig's eyes turn: some shape moves the iris points) | on | off
+    offset_px: 10.0         # [0, 1000] the landmarks' shared 2D offset (colour registered to depth only
+                            # approximately): std of its Gaussian prior, eliminated per frame (0 = none);
+                            # measured: a 3 px misregistration raised the weight MAE 0.072 -> 0.093 without it

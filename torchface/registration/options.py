@@ -58,6 +58,10 @@ class LandmarkOptions:
         embedding lacks are skipped
     irises: the iris landmarks (ids from 468 on): ``auto`` uses them when some shape of the rig
         moves them (the rig's eyes turn), ``on``, ``off``
+    offset_px: the colour image's registration to the depth is approximate (a Kinect v1's by
+        1-3 px): every frame's landmarks share an unknown 2D offset, a Gaussian of this std in
+        pixels, eliminated from the term's normal equations (0: no offset); wide, so that it
+        only keeps the offset determined when few landmarks are kept
     """
 
     enabled: bool = True
@@ -70,11 +74,14 @@ class LandmarkOptions:
     back_facing: bool = False
     groups: dict[str, float] = ranged_items(_default_groups, 0, 1)
     irises: IrisUse = "auto"
+    offset_px: float = ranged(10.0, 0, 1000)
 
     def __post_init__(self) -> None:
         for name in ("sigma_px", "robust_scale_px", "outlier_px"):
             if not getattr(self, name) > 0:
                 raise ExpressionError(f"landmarks.{name}: expected > 0, got {getattr(self, name)}")
+        if not self.offset_px >= 0:
+            raise ExpressionError(f"landmarks.offset_px: expected >= 0, got {self.offset_px}")
         for name in ("min_presence", "min_confidence"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ExpressionError(f"landmarks.{name}: expected in [0, 1], got {getattr(self, name)}")

@@ -190,10 +190,13 @@ def test_rows_are_the_jacobian_of_the_projected_rig_points(rig, embedding, seed:
     torch.testing.assert_close(A[:, :m] @ x[0] - rows.b[0], residual(z0), rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("offset_px", [0.0, 3.0], ids=["no-offset", "offset"])
 @pytest.mark.parametrize("joint", [False, True])
-def test_normal_equations_equal_the_dense_rows(rig, embedding, joint: bool) -> None:
-    """Over the kept rows only (an outlier and a back-facing landmark among them at weight 0),
-    the term's normal equations equal those of the dense rows with the pose columns."""
+def test_normal_equations_equal_the_dense_rows(rig, embedding, joint: bool, offset_px: float) -> None:
+    """Over the kept rows only (an outlier and a zero-weight landmark among them at weight 0),
+    the term's normal equations equal those of the dense rows with the pose columns; with the
+    shared offset, those of the dense rows with two more columns (the offset's u and v) and its
+    prior, the offset eliminated by the Schur complement."""
     from torchface.solvers.terms import gauss_newton_system
 
     rig64 = rig.to(torch.float64)
@@ -205,7 +208,7 @@ def test_normal_equations_equal_the_dense_rows(rig, embedding, joint: bool) -> N
     obs[0, 3] += 40.0
     weight = torch.rand(obs.shape[:2], generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     weight[0, 5] = 0.0
-    target = LandmarkTarget(points, obs, weight)
+    target = LandmarkTarget(points, obs, weight, LandmarkOptions(offset_px=offset_px))
     images = blank_images()
     view = View.of(model, pose, x, images.K)
     unknowns = Unknowns(rig.num_shapes, joint)
@@ -218,7 +221,22 @@ def test_normal_equations_equal_the_dense_rows(rig, embedding, joint: bool) -> N
     J = jacobian(model, pose, rows)
     if joint:
         J = torch.cat((J, pose_columns(rows.points, center, rows.directions)), -1)
-    ref = gauss_newton_system((J @ state.z[0]) - rows.b, J, rows.weight)
+    P = J.shape[-1]
+    if offset_px > 0:
+        E = torch.zeros(1, J.shape[1], 2, dtype=J.dtype)
+        E[0, 0::2, 0] = E[0, 1::2, 1] = 1.0  # r_n + delta_u (u rows), r_n + delta_v (v rows)
+        J = torch.cat((J, E), -1)
+    z = torch.cat((state.z, state.z.new_zeros(1, J.shape[-1] - P)), -1)  # the offset's start: 0
+    ref = gauss_newton_system((J @ z[0]) - rows.b, J, rows.weight)
+    if offset_px > 0:
+        H, g = ref.hessian[0], ref.gradient[0]
+        Hdd = H[P:, P:] + torch.eye(2, dtype=H.dtype) / offset_px**2
+        Hzd = H[:P, P:]
+        ref = type(ref)(
+            (H[:P, :P] - Hzd @ torch.linalg.solve(Hdd, Hzd.T))[None],
+            (g[:P] - Hzd @ torch.linalg.solve(Hdd, g[P:]))[None],
+            ref.cost - 0.5 * g[P:] @ torch.linalg.solve(Hdd, g[P:]),
+        )
     kept = rows.weight > 0
     assert not bool(kept[0, 6:8].any()) and not bool(kept[0, 10:12].any())  # the outlier, the zero weight
     assert int(kept.sum()) > 60
@@ -428,6 +446,21 @@ def test_an_outlier_landmark_is_rejected(rig, embedding, wink) -> None:
     assert float((naive.weights - naive_clean.weights).abs().max()) > 0.05
 
 
+def test_a_shared_offset_of_the_landmarks_is_absorbed(rig, embedding, wink) -> None:
+    """Every landmark 3 px to the right and 2 px down (colour misregistered to depth): with the
+    shared offset eliminated the weights stay within 0.01 of the fit without it; without the
+    offset the eye shapes take it up."""
+    uv = noisy_landmarks(rig, embedding, wink)
+    shifted = uv + np.array([3.0, 2.0])
+    ref = wink_fit(rig, embedding, wink, landmarks_of(embedding, uv))
+    moved = wink_fit(rig, embedding, wink, landmarks_of(embedding, shifted))
+    assert float((moved.weights - ref.weights).abs().max()) < 0.01
+    plain = LandmarkOptions(offset_px=0.0)
+    ref0 = wink_fit(rig, embedding, wink, landmarks_of(embedding, uv), plain)
+    moved0 = wink_fit(rig, embedding, wink, landmarks_of(embedding, shifted), plain)
+    assert float((moved0.weights - ref0.weights).abs().max()) > 0.2
+
+
 def test_without_landmarks_the_fit_is_the_fit_without_the_term(rig, embedding, wink) -> None:
     lm = landmarks_of(embedding, noisy_landmarks(rig, embedding, wink))
     ref = wink_fit(rig, embedding, wink, None)
@@ -490,15 +523,16 @@ def wink_take(rig, embedding):
 
 def test_the_tracker_uses_the_frames_landmarks(rig, embedding, wink_take) -> None:
     """With the rig's embedding the frames' landmarks join the fit (their statistics per frame);
-    without an embedding, without landmarks in the frames, or with the term off, the tracker
-    gives the same weights bit for bit."""
+    without an embedding or without landmarks in the frames the tracker gives the same weights
+    bit for bit."""
     from torchface.tracking.config import load_config
     from torchface.tracking.tracker import Tracker
 
     frames, truths = wink_take
     bare = [replace(f, landmarks=None) for f in frames]
-    cfg = load_config(None, ["expression.solver.use_texture=false"])
-    off = load_config(None, ["expression.solver.use_texture=false", "expression.landmarks.enabled=false"])
+    # a first frame's fit with one start and fewer rounds: the wiring is what is tested here
+    quick = ["expression.solver.use_texture=false", "expression.solver.init_starts=0"]
+    cfg = load_config(None, [*quick, "expression.solver.init_outer_iterations=4"])
 
     def run(config, take, emb):
         tracker = Tracker(rig, config, embedding=emb)
@@ -515,9 +549,8 @@ def test_the_tracker_uses_the_frames_landmarks(rig, embedding, wink_take) -> Non
             math.isnan(r.expression["landmark_rms_px"])
             and r.as_dict()["expression"]["landmark_inliers"] is None
         )
-    for other in (run(cfg, bare, embedding), run(off, frames, embedding)):
-        for a, b in zip(plain, other, strict=True):
-            assert a.weights is not None and b.weights is not None and torch.equal(a.weights, b.weights)
+    for a, b in zip(plain, run(cfg, bare, embedding), strict=True):  # (the term off: the stage's test)
+        assert a.weights is not None and b.weights is not None and torch.equal(a.weights, b.weights)
     left = rig.index("eyeBlinkLeft")
     assert max(abs(float(r.weights[left] - t[left])) for r, t in zip(used, truths)) < 0.15
 

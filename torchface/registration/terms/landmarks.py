@@ -20,6 +20,16 @@ round: iteratively reweighted least squares), and 0 when e exceeds ``outlier_px`
 place on the rig faces away from the camera (``back_facing`` off) or lies behind it. Each
 landmark is weighed by its own error only: nothing couples the left and the right (a wink is a
 wink).
+
+The colour image is registered to the depth only approximately (a Kinect v1's by 1-3 px), so
+with ``offset_px`` > 0 every frame's landmarks share an unknown 2D offset delta (one per image
+axis, a Gaussian prior of std ``offset_px``) that is eliminated exactly: per axis, the rows
+``r_n + delta`` with ``1/2 sum_n w_n (r_n + delta)^2 + lambda delta^2 / 2`` minimised over delta
+leave ``1/2 sum w r^2 - (sum w r)^2 / (2 (W + lambda))``, ``W = sum w``, ``lambda =
+1 / offset_px^2``: the normal equations lose the rank-one part ``s s^T / (W + lambda)``, ``s =
+sum_n w_n a_n`` (``offset_normal_equations``). The robust weights and the gate measure each
+error from the offset's robust estimate (the median error per axis over the offered landmarks)
+at the round's start. The offset is the same for all landmarks, so it couples no two of them.
 """
 
 from __future__ import annotations
@@ -37,8 +47,9 @@ from torchface.landmarks.types import LANDMARK_COUNT, LandmarkEmbedding, Landmar
 from torchface.models.rig import Rig
 from torchface.registration.face_model import ExpressionModel
 from torchface.registration.options import ExpressionError, LandmarkOptions
-from torchface.registration.terms.base import FitState, Rows, RowTerm
+from torchface.registration.terms.base import FitState, KeptRows, Rows, RowTerm, kept_rows
 from torchface.registration.view import View
+from torchface.solvers.terms import NormalEquations
 
 IRIS_FIRST = 468
 """MediaPipe's iris landmarks are ids 468..477 (after the 468 face-mesh points)."""
@@ -191,11 +202,13 @@ class LandmarkResiduals:
     """The landmarks at one (pose, x): error (B, K, 2) the reprojection residuals ``pi(p) - u``
     (pixels; 0 where not offered); offered: (B, K) bool, a landmark with a prior weight, observed,
     in front of the camera and (unless ``back_facing``) facing it; kept: (B, K) bool, offered
-    and within ``outlier_px``."""
+    and within ``outlier_px`` of the offset; offset: (B, 2) the shared offset's robust estimate
+    (the median error per axis over the offered landmarks; 0 with ``offset_px`` 0)."""
 
     error: Tensor
     offered: Tensor
     kept: Tensor
+    offset: Tensor
 
 
 def landmark_residuals(target: LandmarkTarget, view: View) -> LandmarkResiduals:
@@ -209,8 +222,13 @@ def landmark_residuals(target: LandmarkTarget, view: View) -> LandmarkResiduals:
         offered &= (X * view.n_cam).sum(-1) < 0  # the surface at the point faces the camera
     error = torch.stack((view.u, view.v), -1) - torch.where(offered[..., None], obs, 0.0)
     error = torch.where(offered[..., None], error, 0.0)
-    kept = offered & ((error * error).sum(-1) <= options.outlier_px**2)
-    return LandmarkResiduals(error, offered, kept)
+    offset = torch.zeros_like(error[:, 0])
+    if options.offset_px > 0:
+        median = torch.where(offered[..., None], error, math.nan).nanmedian(dim=1).values
+        offset = torch.nan_to_num(median, nan=0.0)  # nothing offered: no offset
+    centred = error - offset[:, None]
+    kept = offered & ((centred * centred).sum(-1) <= options.outlier_px**2)
+    return LandmarkResiduals(error, offered, kept, offset)
 
 
 def landmark_rows(target: LandmarkTarget, view: View, K: Tensor) -> tuple[Rows, LandmarkResiduals]:
@@ -231,7 +249,7 @@ def landmark_rows(target: LandmarkTarget, view: View, K: Tensor) -> tuple[Rows, 
     moved = view.moved.repeat_interleave(2, dim=1)
     # r(x') ~= r + d . (moved(x') - moved) = A x' - b
     b = (directions * moved).sum(-1) - r
-    e = res.error.norm(dim=-1)
+    e = (res.error - res.offset[:, None]).norm(dim=-1)
     w = torch.where(res.kept, target.weight * robust_weights(e, options), 0.0) / options.sigma_px**2
     rows = Rows(
         b,
@@ -244,9 +262,35 @@ def landmark_rows(target: LandmarkTarget, view: View, K: Tensor) -> tuple[Rows, 
     return rows, res
 
 
+def offset_normal_equations(
+    kept: list[KeptRows], axes: list[Tensor], z: Tensor, precision: float
+) -> NormalEquations:
+    """Normal equations of ``1/2 sum_n w_n (A_n z - b_n + delta_axis(n))^2 + precision / 2
+    |delta|^2`` minimised over the offset delta (module docstring) at z (B, P), per sample;
+    axes: each sample's (K,) axis (0: u, 1: v) of its kept rows."""
+    Hs, gs, cs = [], [], []
+    for k, axis, zi in zip(kept, axes, z):
+        r = k.A @ zi - k.b
+        Aw = k.A * k.weight.unsqueeze(-1)
+        wr = k.weight * r
+        # H[p, q] = sum_n A[n, p] w[n] A[n, q]; g[p] = sum_n A[n, p] w[n] r[n]
+        H, g, c = Aw.mT @ k.A, wr @ k.A, 0.5 * (wr * r).sum()
+        for a in (0, 1):
+            on = axis == a
+            s = Aw[on].sum(0)  # sum_n w_n A_n over the axis' rows
+            t, shrink = wr[on].sum(), 1.0 / (float(k.weight[on].sum()) + precision)
+            H = H - shrink * torch.outer(s, s)
+            g, c = g - (shrink * t) * s, c - 0.5 * shrink * t * t
+        Hs.append(0.5 * (H + H.mT))  # symmetric to the last bit (the solver checks)
+        gs.append(g)
+        cs.append(c)
+    return NormalEquations(torch.stack(Hs), torch.stack(gs), torch.stack(cs))
+
+
 class LandmarkTerm(RowTerm):
     """``E_lmk`` (module docstring) aiming at ``target``: rows and robust weights anew every
-    round. ``residuals`` holds the last round's gates (``stats``)."""
+    round, the shared offset eliminated (``offset_px`` > 0). ``residuals`` holds the last
+    round's gates (``stats``)."""
 
     name = "landmarks"
 
@@ -259,6 +303,22 @@ class LandmarkTerm(RowTerm):
         view = View.of(self.target.model, state.pose, state.x, state.images.K)
         rows, self.residuals = landmark_rows(self.target, view, state.images.K)
         return rows
+
+    def normal_equations(self, state: FitState) -> NormalEquations:
+        sigma = self.target.options.offset_px
+        if sigma <= 0:
+            return super().normal_equations(state)
+        rows = self.rows(state)
+        B = rows.b.shape[0]
+        kept = [
+            kept_rows(state.model, state.pose.rotation[i], rows, i, state.center[i], state.unknowns.pose)
+            for i in range(B)
+        ]
+        # rows alternate u, v: a kept row's axis is its index's parity (kept_rows keeps the order)
+        axes = [(rows.weight[i] > 0).nonzero().squeeze(-1) % 2 for i in range(B)]
+        self.last = kept
+        self.accepted = (rows.weight > 0).float().mean(-1)
+        return offset_normal_equations(kept, axes, state.z, 1.0 / sigma**2)
 
     def stats(self, pose: Rigid, x: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
         """At the solution (pose, x (B, m)), with the last round's gates: the RMS reprojection
