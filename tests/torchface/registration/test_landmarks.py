@@ -135,8 +135,9 @@ def projected(
 
 
 def landmarks_of(embedding: LandmarkEmbedding, uv: np.ndarray, confidence: float = 1.0) -> Landmarks:
-    """A landmarker's output holding ``uv`` at the embedding's ids (NaN elsewhere)."""
-    points = np.full((LANDMARK_COUNT, 2), np.nan)
+    """A landmarker's output holding ``uv`` at the embedding's ids (their centroid elsewhere: a
+    landmarker gives every point)."""
+    points = np.tile(uv.mean(0), (LANDMARK_COUNT, 1))
     points[embedding.ids] = uv
     return Landmarks(points, np.full(LANDMARK_COUNT, confidence), presence=0.95)
 
@@ -523,13 +524,12 @@ def wink_take(rig, embedding):
 
 def test_the_tracker_uses_the_frames_landmarks(rig, embedding, wink_take) -> None:
     """With the rig's embedding the frames' landmarks join the fit (their statistics per frame);
-    without an embedding or without landmarks in the frames the tracker gives the same weights
-    bit for bit."""
+    without an embedding, or with the term off, the tracker gives the same weights bit for bit
+    (a frame without landmarks: ``test_the_embedding_is_got_once...``, the fit's own test)."""
     from torchface.tracking.config import load_config
     from torchface.tracking.tracker import Tracker
 
     frames, truths = wink_take
-    bare = [replace(f, landmarks=None) for f in frames]
     # a first frame's fit with one start and fewer rounds: the wiring is what is tested here
     quick = ["expression.solver.use_texture=false", "expression.solver.init_starts=0"]
     cfg = load_config(None, [*quick, "expression.solver.init_outer_iterations=4"])
@@ -549,7 +549,12 @@ def test_the_tracker_uses_the_frames_landmarks(rig, embedding, wink_take) -> Non
             math.isnan(r.expression["landmark_rms_px"])
             and r.as_dict()["expression"]["landmark_inliers"] is None
         )
-    for a, b in zip(plain, run(cfg, bare, embedding), strict=True):  # (the term off: the stage's test)
+    # the term off: the same as without an embedding (the frames' landmarks still reach the
+    # rigid stage's detection, so both runs get them)
+    off = load_config(
+        None, [*quick, "expression.solver.init_outer_iterations=4", "expression.landmarks.enabled=false"]
+    )
+    for a, b in zip(plain, run(off, frames, embedding), strict=True):
         assert a.weights is not None and b.weights is not None and torch.equal(a.weights, b.weights)
     left = rig.index("eyeBlinkLeft")
     assert max(abs(float(r.weights[left] - t[left])) for r, t in zip(used, truths)) < 0.15

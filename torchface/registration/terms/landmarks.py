@@ -262,23 +262,21 @@ def landmark_rows(target: LandmarkTarget, view: View, K: Tensor) -> tuple[Rows, 
     return rows, res
 
 
-def offset_normal_equations(
-    kept: list[KeptRows], axes: list[Tensor], z: Tensor, precision: float
-) -> NormalEquations:
+def offset_normal_equations(kept: list[KeptRows], z: Tensor, precision: float) -> NormalEquations:
     """Normal equations of ``1/2 sum_n w_n (A_n z - b_n + delta_axis(n))^2 + precision / 2
-    |delta|^2`` minimised over the offset delta (module docstring) at z (B, P), per sample;
-    axes: each sample's (K,) axis (0: u, 1: v) of its kept rows."""
+    |delta|^2`` minimised over the offset delta (module docstring) at z (B, P), per sample.
+    A landmark's two rows share its weight, so they are kept or rejected together: each
+    sample's kept rows still alternate u, v."""
     Hs, gs, cs = [], [], []
-    for k, axis, zi in zip(kept, axes, z):
+    for k, zi in zip(kept, z):
         r = k.A @ zi - k.b
         Aw = k.A * k.weight.unsqueeze(-1)
         wr = k.weight * r
         # H[p, q] = sum_n A[n, p] w[n] A[n, q]; g[p] = sum_n A[n, p] w[n] r[n]
         H, g, c = Aw.mT @ k.A, wr @ k.A, 0.5 * (wr * r).sum()
-        for a in (0, 1):
-            on = axis == a
-            s = Aw[on].sum(0)  # sum_n w_n A_n over the axis' rows
-            t, shrink = wr[on].sum(), 1.0 / (float(k.weight[on].sum()) + precision)
+        for a in (0, 1):  # u rows, then v rows
+            s = Aw[a::2].sum(0)  # sum_n w_n A_n over the axis' rows
+            t, shrink = wr[a::2].sum(), 1.0 / (float(k.weight[a::2].sum()) + precision)
             H = H - shrink * torch.outer(s, s)
             g, c = g - (shrink * t) * s, c - 0.5 * shrink * t * t
         Hs.append(0.5 * (H + H.mT))  # symmetric to the last bit (the solver checks)
@@ -314,11 +312,9 @@ class LandmarkTerm(RowTerm):
             kept_rows(state.model, state.pose.rotation[i], rows, i, state.center[i], state.unknowns.pose)
             for i in range(B)
         ]
-        # rows alternate u, v: a kept row's axis is its index's parity (kept_rows keeps the order)
-        axes = [(rows.weight[i] > 0).nonzero().squeeze(-1) % 2 for i in range(B)]
         self.last = kept
         self.accepted = (rows.weight > 0).float().mean(-1)
-        return offset_normal_equations(kept, axes, state.z, 1.0 / sigma**2)
+        return offset_normal_equations(kept, state.z, 1.0 / sigma**2)
 
     def stats(self, pose: Rigid, x: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
         """At the solution (pose, x (B, m)), with the last round's gates: the RMS reprojection
