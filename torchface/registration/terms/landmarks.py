@@ -318,8 +318,9 @@ class LandmarkTerm(RowTerm):
 
     def stats(self, pose: Rigid, x: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
         """At the solution (pose, x (B, m)), with the last round's gates: the RMS reprojection
-        error in pixels over the kept landmarks (B,) and the kept share of the offered ones (B,)
-        (NaN where none was offered)."""
+        error in pixels over the kept landmarks (B,; the shared offset left in: a colour
+        misregistration shows here) and the kept share of the offered ones (B,) (NaN where none
+        was offered)."""
         B = x.shape[0]
         if self.residuals is None:
             nan = x.new_full((B,), math.nan)
