@@ -13,7 +13,10 @@ texture on the default rig (``SynthConfig(appearance="auto")``):
 - sets: ``ict`` and ``default`` (each tracked with the exact rig that rendered it), and
   ``ict-person``: a person drawn from the ICT kit's identity modes (coefficients ~ N(0, 1), seed
   7, procedural colours of person 7) tracked with the ICT template (the rig differs from the
-  person; the truth's meshes are the person's).
+  person; the truth's meshes are the person's);
+- ``ict-solid`` (not run by default): the exact ICT rig with the eyeballs and the mouth interior
+  in depth too (``SynthConfig(solid_look=True)``), as a Kinect sees a face: there the depth of an
+  open eye is where a closed lid would be.
 
 The animation prior is fitted on the other takes (``alex_rom_4``, ``jmtechart_myslate_3``), as
 in ``bench/track.py`` (the template's prior for ``ict-person``).
@@ -64,7 +67,8 @@ WINK_SEED = 1
 PERSON_SEED = 7
 MOVES = 0.05  # a key shape's correlation counts where its truth's std reaches this
 LANDMARKS_FILE = "landmarks.npz"
-SETS = ("ict", "default", "ict-person")
+SETS = ("ict", "default", "ict-person", "ict-solid")
+DEFAULT_SETS = ("ict", "default", "ict-person")
 VARIANTS = ("without", "with")
 # detection from the depth blob in both variants: on these renders the Haar cascade finds the
 # face in colour and its box starts ICP 35 degrees off, a lock the tracker never leaves
@@ -97,15 +101,19 @@ def wink_take(work: Path) -> Path:
     return out
 
 
-def sequence(rig: Rig, name: str, work: Path, frames: int, start_s: float, drive: Path, person: int) -> Path:
-    """A take of ``rig`` rendered with the landmark-readable appearance (cached)."""
+def sequence(
+    rig: Rig, name: str, work: Path, frames: int, start_s: float, drive: Path, person: int,
+    solid: bool = False,
+) -> Path:  # fmt: skip
+    """A take of ``rig`` rendered with the landmark-readable appearance (cached); ``solid``: its
+    eyeballs and mouth interior in depth too."""
     from torchface.synth.sequence import SynthConfig, synthesize
 
     out = work / f"seq_{name}_{drive.stem}_{frames}_at{start_s:g}"
     if not (out / "synth.json").is_file():
         cfg = SynthConfig(
             frames=frames, weights=drive, start_s=start_s, seed=3, yaw_deg=25.0, pitch_deg=15.0,
-            noise="kinect", appearance="auto", person=person, overwrite=True,
+            noise="kinect", appearance="auto", person=person, solid_look=solid, overwrite=True,
         )  # fmt: skip
         t0 = time.perf_counter()
         synthesize(rig, out, cfg)
@@ -146,9 +154,10 @@ def take_sets(names: list[str], work: Path, frames: int, quick: bool) -> list[Ta
         if name == "ict-person":
             _, truth = person_rig(rig, work)
             truth_rig, person = truth, PERSON_SEED
+        solid = name == "ict-solid"
         takes = {
-            "rom": [sequence(truth, name, work, frames, t, DRIVE, person) for t in rom],
-            "winks": [sequence(truth, name, work, frames, t, winks, person) for t in winks_at],
+            "rom": [sequence(truth, name, work, frames, t, DRIVE, person, solid) for t in rom],
+            "winks": [sequence(truth, name, work, frames, t, winks, person, solid) for t in winks_at],
         }
         sets.append(TakeSet(name, spec, rig, truth_rig, prior, takes))
     return sets
@@ -360,7 +369,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="one rom and one wink segment of 90 frames per set")
     ap.add_argument("--frames", type=int, default=None, help="frames per take (default 150, quick 90)")
-    ap.add_argument("--sets", default=",".join(SETS), help=f"comma-separated subset of {','.join(SETS)}")
+    ap.add_argument("--sets", default=",".join(DEFAULT_SETS), help=f"comma-separated, of {','.join(SETS)}")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="without, with, or both")
     ap.add_argument("--work", default="/tmp/torchface-bench-landmarks", help="cache of the takes")
     args = ap.parse_args()
@@ -413,18 +422,18 @@ def main() -> None:
     gain_rows = gains(rows)
     extra["gain"] = gain_rows
     name = "landmarks_track_quick" if args.quick else "landmarks_track"
-    if args.variants != ",".join(VARIANTS) or args.sets != ",".join(SETS):
+    if args.variants != ",".join(VARIANTS) or args.sets != ",".join(DEFAULT_SETS):
         name += "_" + "_".join(sets_wanted + variants).replace("-", "")
     report(name, columns, rows, extra)
     if gain_rows:
         print("\nthe landmark term's gain (with - without):")
-        widths = {c: max(len(c), 7) for c in ("set", "takes", *GAIN_COLS)}
-        print("  ".join(c.ljust(widths[c]) for c in widths))
-        for g in gain_rows:
-            cells = [
-                g[c] if isinstance(g[c], str) else "" if g[c] is None else f"{g[c]:+.3f}" for c in widths
-            ]  # noqa: E501
-            print("  ".join(str(x).ljust(widths[c]) for x, c in zip(cells, widths)))
+        cols = ("set", "takes", *GAIN_COLS)
+        table = [[g[c] if isinstance(g[c], str) else "" if g[c] is None else f"{g[c]:+.3f}" for c in cols]
+                 for g in gain_rows]  # fmt: skip
+        widths = [max(len(c), *(len(r[k]) for r in table)) for k, c in enumerate(cols)]
+        print("  ".join(c.ljust(w) for c, w in zip(cols, widths)))
+        for r in table:
+            print("  ".join(x.ljust(w) for x, w in zip(r, widths)))
 
 
 if __name__ == "__main__":
