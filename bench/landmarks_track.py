@@ -15,8 +15,8 @@ texture on the default rig (``SynthConfig(appearance="auto")``):
   7, procedural colours of person 7) tracked with the ICT template (the rig differs from the
   person; the truth's meshes are the person's);
 - ``ict-solid`` (not run by default): the exact ICT rig with the eyeballs and the mouth interior
-  in depth too (``SynthConfig(solid_look=True)``), as a Kinect sees a face: there the depth of an
-  open eye is where a closed lid would be.
+  in depth too (``SynthConfig(solid_look=True)``), as a Kinect sees a face (measured: the
+  figures differ from ``ict``'s by a few hundredths).
 
 The animation prior is fitted on the other takes (``alex_rom_4``, ``jmtechart_myslate_3``), as
 in ``bench/track.py`` (the template's prior for ``ict-person``).

@@ -19,10 +19,10 @@ mouth to place its points. ``procedural_look(rig, appearance)`` builds, from wha
 
 The eyeballs and the mouth interior are rigid in the head frame. They are drawn in colour, and
 in depth only when asked (``render(solid=True)``, ``SynthConfig(solid_look=True)``): the tracked
-rig does not have them, and in depth they sit where a closed lid would be, so that a depth-only
-fit reads open eyes as closed (measured on 90 frames of the exact ICT rig: eyeBlinkLeft
-correlation 0.95 -> 0.36),
-which is what real Kinect frames do to the template but not what the bare rig's renders did.
+rig does not have them, so by default the depth stays the bare rig's (holes at the eyes and the
+mouth, as before) and figures stay comparable with earlier benchmarks. In depth they change
+little (bench/landmarks_track.py's ``ict-solid`` set: eyeBlink correlation 0.90 vs 0.88 on the
+exact ICT rig's three rom segments, 0.51 / 0.69 vs 0.49 / 0.61 on the wink take).
 
 ``person_appearance(seed)`` draws a synthetic person's colours: skin tone from light to dark, lip
 and brow colours that go with it, iris colour, the amount of tone variation.
