@@ -14,6 +14,7 @@ float64, (3, 3) rotation and (3,) translation.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -49,6 +50,8 @@ _NORMALS_REFRESH_M = 1e-3
 # After a detection the face must look toward the camera: beyond this angle between the face's
 # forward axis and the direction to the camera the sensor could not have seen it as a face
 _MAX_FACING_DEG = 75.0
+# ICP iterations that rank the starts after a detection (the gate has shrunk from 6 cm to 1 cm)
+_SCREEN_ITERATIONS = 8
 
 Lap = Callable[[str], None]
 """``lap(stage)``: the tracker's stopwatch; adds the time since the last lap to ``stage``."""
@@ -202,35 +205,43 @@ class RigidStage:
         return Acquisition(detection, step)
 
     def _best_start(self, depth: Tensor, K: Tensor, starts: list[Rigid]) -> RigidStep:
-        """ICP (``rigid.init_icp``) from every start at once (a batch over one depth map); the
-        accepted result with the least residual, else the failed one with the most inliers.
+        """ICP from the best of ``starts``: a short ICP (``_SCREEN_ITERATIONS`` of
+        ``rigid.init_icp``) from every start at once (a batch over one depth map) picks the
+        accepted result with the least residual, else the one with the most inliers; the whole
+        ``rigid.init_icp`` then runs from there. (The whole schedule from every start cost 20
+        times one start, measured at 5 starts: the batch runs until its slowest problem ends.)
 
         A result that turns the face more than ``_MAX_FACING_DEG`` from the camera is refused:
         the sensor saw a face, and a face mask fitted from behind or edge-on can still leave a
         small residual on a round head (seen: 104 degrees, 3 mm RMS, from a 45 degree head)."""
-        B = len(starts)
-        init = Rigid(
-            torch.stack([s.rotation for s in starts]).to(torch.float32),
-            torch.stack([s.translation for s in starts]).to(torch.float32),
-        )
-        m = self.model
-        res = icp_projective(
-            m.points,
-            m.normals,
-            m.vertex_weights,
-            depth.expand(B, *depth.shape[-2:]),
-            K,
-            init,
-            self._rigid.init_icp,
-        )
-        steps = [self._accept(_pick(res, b), None) for b in range(B)]
-        for b, st in enumerate(steps):
-            if st.pose is not None and (away := _facing_away_deg(st.pose)) > _MAX_FACING_DEG:
-                steps[b] = RigidStep(st.icp, None, f"the face would look {away:.0f} deg away from the camera")
-        accepted = [b for b in range(B) if steps[b].pose is not None]
-        if accepted:
-            return steps[min(accepted, key=lambda b: float(res.rmse[b]))]
-        return steps[max(range(B), key=lambda b: float(res.inlier_ratio[b]))]
+        full = self._rigid.init_icp
+        start = starts[0]
+        if len(starts) > 1:
+            B = len(starts)
+            init = Rigid(
+                torch.stack([s.rotation for s in starts]).to(torch.float32),
+                torch.stack([s.translation for s in starts]).to(torch.float32),
+            )
+            m = self.model
+            maps = depth.expand(B, *depth.shape[-2:])
+            short = dataclasses.replace(full, max_iterations=min(_SCREEN_ITERATIONS, full.max_iterations))
+            res = icp_projective(m.points, m.normals, m.vertex_weights, maps, K, init, short)
+            steps = [self._facing(self._accept(_pick(res, b), None)) for b in range(B)]
+            accepted = [b for b in range(B) if steps[b].pose is not None]
+            if accepted:
+                best = min(accepted, key=lambda b: float(res.rmse[b]))
+            else:
+                best = max(range(B), key=lambda b: float(res.inlier_ratio[b]))
+            start = _pick(res, best).cam_from_model
+            start = Rigid(start.rotation[0], start.translation[0])
+        return self._facing(self._accept(self._icp(depth, K, start, full), None))
+
+    @staticmethod
+    def _facing(step: RigidStep) -> RigidStep:
+        """``step`` refused when its pose turns the face away from the camera (``_best_start``)."""
+        if step.pose is not None and (away := _facing_away_deg(step.pose)) > _MAX_FACING_DEG:
+            return RigidStep(step.icp, None, f"the face would look {away:.0f} deg away from the camera")
+        return step
 
     def _icp(self, depth: Tensor, K: Tensor, start: Rigid, options: IcpOptions) -> RigidResult:
         init = Rigid(start.rotation.to(torch.float32)[None], start.translation.to(torch.float32)[None])
