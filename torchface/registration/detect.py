@@ -110,8 +110,8 @@ class DetectOptions:
 class FaceDetection:
     """box: (x0, y0, x1, y1) pixels; method: what found it ("auto" tries several); depth_m:
     median depth in the box's central half; nearest: (u, v, z) the head's nearest point (its
-    nose tip when it faces the camera) when the detector knows it ("depth"), else None;
-    landmarks: the face's landmarks ("landmarks")."""
+    nose tip when it faces the camera) when the detector knows it ("depth", "landmarks"), else
+    None; landmarks: the face's landmarks ("landmarks")."""
 
     box: tuple[int, int, int, int]
     method: Literal["landmarks", "haar", "depth", "blob"]
@@ -212,7 +212,28 @@ def _landmark_face(
     if box is None:
         return None
     d = _box_depth(z, box, o)
-    return FaceDetection(box, "landmarks", d, landmarks=landmarks) if math.isfinite(d) else None
+    if not math.isfinite(d):
+        return None
+    return FaceDetection(box, "landmarks", d, _nearest_in_box(z, box, d, o), landmarks)
+
+
+def _nearest_in_box(
+    z: np.ndarray, box: tuple[int, int, int, int], depth_m: float, o: DetectOptions
+) -> tuple[float, float, float] | None:
+    """(u, v, z) of the nearest surface in a face box (block medians, as ``depth_heads``: a
+    flying pixel or a speckle is not the nose tip), within ``_HEAD_DEPTH_M`` of its median depth."""
+    x0, y0, x1, y1 = box
+    s = max(1, int(round(z.shape[1] / _HEAD_COLUMNS)))
+    crop = z[y0:y1, x0:x1]
+    crop = np.where((crop > 0) & (np.abs(crop - depth_m) < _HEAD_DEPTH_M), crop, 0.0)
+    if crop.shape[0] < s or crop.shape[1] < s:
+        return None
+    zs, _ = _block_median(crop, s)
+    zs = np.where(zs > 0, zs, np.inf)
+    i, j = np.unravel_index(int(np.argmin(zs)), zs.shape)
+    if not np.isfinite(zs[i, j]):
+        return None
+    return (x0 + (j + 0.5) * s - 0.5, y0 + (i + 0.5) * s - 0.5, float(zs[i, j]))
 
 
 # ------------------------------------------------------------------------------ depth blob
