@@ -8,14 +8,14 @@ a pixel box, or None):
 - "depth": the head in the depth map alone (``depth_heads``), for frames without usable colour (a
   dark room, an IR-only sensor): the map cut into surfaces at depth edges, the head at the top of a
   surface (a head's width, a round top, narrowing to a neck above the shoulders or ending), its
-  nearest point (the nose tip of a face turned up to ~60 degrees) kept for the coarse pose;
+  front (the surface about its nearest point: the nose, brows, chin) kept for the coarse pose;
 - "blob": the nearest head-sized blob of the depth map (``depth_blob``), the depth detector before
   "depth", kept for comparison (it takes a head on shoulders, or a stray near pixel, for no face);
 - "auto": "haar", then "depth".
 
 ``coarse_pose`` turns a detection into a ``cam_from_head`` pose: the head facing the camera
-(``look_at_head``'s rotation) turned by a given yaw, placed with the model's nearest point on the
-detection's nearest point when it has one (depth), else so that the centroid of the rig's
+(``look_at_head``'s rotation) turned by a given yaw, placed with the model's front on the
+detection's front when it has one (depth, landmarks), else so that the centroid of the rig's
 camera-facing vertices that project into the box meets the centroid of the depth points inside it
 (two rounds). The tracker starts ICP from several yaws (``start_yaws_deg``) and keeps the best.
 
@@ -28,6 +28,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -111,7 +112,8 @@ class FaceDetection:
     """box: (x0, y0, x1, y1) pixels; method: what found it ("auto" tries several); depth_m:
     median depth in the box's central half; nearest: (u, v, z) the head's nearest point (its
     nose tip when it faces the camera) when the detector knows it ("depth", "landmarks"), else
-    None; landmarks: the face's landmarks ("landmarks")."""
+    None: the centroid of the surface within ``_FRONT_M`` of the nearest point, in fact (the
+    nearest point alone is ill-defined on a turned face); landmarks: the face's landmarks."""
 
     box: tuple[int, int, int, int]
     method: Literal["landmarks", "haar", "depth", "blob"]
@@ -199,7 +201,7 @@ def landmark_box(landmarks: Landmarks, width: int, height: int) -> tuple[int, in
 
 
 def _landmark_face(
-    color: np.ndarray, z: np.ndarray, landmarks: Landmarks | None, o: DetectOptions
+    color: np.ndarray, z: np.ndarray, intrinsics: Intrinsics, landmarks: Landmarks | None, o: DetectOptions
 ) -> FaceDetection | None:
     """The face from landmarks (given, or found now by the landmark model), if its box has depth."""
     if landmarks is None:
@@ -214,14 +216,15 @@ def _landmark_face(
     d = _box_depth(z, box, o)
     if not math.isfinite(d):
         return None
-    return FaceDetection(box, "landmarks", d, _nearest_in_box(z, box, d, o), landmarks)
+    return FaceDetection(box, "landmarks", d, _front_in_box(z, box, d, o, intrinsics), landmarks)
 
 
-def _nearest_in_box(
-    z: np.ndarray, box: tuple[int, int, int, int], depth_m: float, o: DetectOptions
+def _front_in_box(
+    z: np.ndarray, box: tuple[int, int, int, int], depth_m: float, o: DetectOptions, intrinsics: Intrinsics
 ) -> tuple[float, float, float] | None:
-    """(u, v, z) of the nearest surface in a face box (block medians, as ``depth_heads``: a
-    flying pixel or a speckle is not the nose tip), within ``_HEAD_DEPTH_M`` of its median depth."""
+    """(u, v, z) of the front of the surface in a face box within ``_HEAD_DEPTH_M`` of its median
+    depth (``_front`` of block medians, as ``depth_heads``: a flying pixel or a speckle is not
+    the nose tip)."""
     x0, y0, x1, y1 = box
     s = max(1, int(round(z.shape[1] / _HEAD_COLUMNS)))
     crop = z[y0:y1, x0:x1]
@@ -229,11 +232,28 @@ def _nearest_in_box(
     if crop.shape[0] < s or crop.shape[1] < s:
         return None
     zs, _ = _block_median(crop, s)
-    zs = np.where(zs > 0, zs, np.inf)
-    i, j = np.unravel_index(int(np.argmin(zs)), zs.shape)
-    if not np.isfinite(zs[i, j]):
+    return _front(np.where(zs > 0, zs, np.inf), x0 / s, y0 / s, s, intrinsics)
+
+
+def _front(
+    zb: np.ndarray, bx0: float, by0: float, s: int, intrinsics: Intrinsics
+) -> tuple[float, float, float] | None:
+    """(u, v, z) of the centroid of a head's front: its surface within ``_FRONT_M`` of its
+    nearest point, from block medians ``zb`` (inf: not the head) of s x s pixel blocks whose
+    first is block (bx0, by0). The nearest point alone is ill-defined on a turned face (the
+    nose tip, a brow and the chin lie at about the same depth: seen 4.5 cm apart); the front
+    band's centroid is not, and ``coarse_pose`` puts the model's own front band's centroid on it.
+    """
+    K = intrinsics
+    zmin = float(zb.min()) if zb.size else math.inf
+    if not math.isfinite(zmin):
         return None
-    return (x0 + (j + 0.5) * s - 0.5, y0 + (i + 0.5) * s - 0.5, float(zs[i, j]))
+    i, j = np.nonzero(zb < zmin + _FRONT_M)
+    zz = zb[i, j].astype(np.float64)
+    u = (bx0 + j + 0.5) * s - 0.5  # the blocks' centre pixels
+    v = (by0 + i + 0.5) * s - 0.5
+    c = np.array([((u - K.cx) / K.fx * zz).mean(), ((v - K.cy) / K.fy * zz).mean(), zz.mean()])
+    return (float(c[0] / c[2] * K.fx + K.cx), float(c[1] / c[2] * K.fy + K.cy), float(c[2]))
 
 
 # ------------------------------------------------------------------------------ depth blob
@@ -293,6 +313,7 @@ _HEAD_MIN_HEIGHT_M = 0.11  # a visible face (forehead to chin) is taller than th
 _NECK_NARROWING = 0.85  # the neck is at most this fraction of the head's widest row
 _ROUND_TOP = 0.8  # the mean width of a head's top 15 % is at most this fraction of its widest
 _HEAD_RELIEF_M = 0.04  # a head's sides lie this far behind its nearest point, or more
+_FRONT_M = 0.015  # a head's front: its surface this close to its nearest point
 _HEAD_DEPTH_M = 0.2  # surfaces of one head lie within this depth of its nearest point
 
 
@@ -353,8 +374,9 @@ def _segments(z: np.ndarray, spread: np.ndarray, edge_m: float) -> tuple[np.ndar
 
 @dataclass(frozen=True)
 class HeadCandidate:
-    """A head found in depth: box (x0, y0, x1, y1) full-image pixels, the nearest point of the
-    head's surface (u, v) pixels and its depth, the head's width and height in metres."""
+    """A head found in depth: box (x0, y0, x1, y1) full-image pixels, the head's front (u, v)
+    pixels and its depth (``_front``: the centroid of its surface within ``_FRONT_M`` of its
+    nearest point), the head's width and height in metres."""
 
     box: tuple[int, int, int, int]
     nearest: tuple[float, float]
@@ -390,12 +412,9 @@ def _head_of(
     left = np.argmax(m, axis=1)
     right = W - 1 - np.argmax(m[:, ::-1], axis=1)
     zr = np.where(mask, z, np.nan)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            row_z = np.nanmedian(zr, axis=1)
+    with warnings.catch_warnings():  # rows of the closing's fill alone have no depth: NaN, replaced
+        warnings.simplefilter("ignore", RuntimeWarning)
+        row_z = np.nanmedian(zr, axis=1)
     row_z = np.where(np.isfinite(row_z), row_z, zc)
     has = m.any(1)
     width = np.where(has, (right - left + 1) * row_z / fx, 0.0)
@@ -449,8 +468,8 @@ def depth_heads(
     pixels fall out), cut into surfaces at depth edges (``edge_m``), and the top of each surface
     of at least a head's area is tested for a head: ``head_min_m`` to ``head_max_m`` wide, a face's
     height or more, ending where the surface ends or at a neck above the shoulders (``_head_of``).
-    Each head's nearest point (the nose tip of a face turned less than ~60 degrees) is the
-    minimum of the reduced map inside it.
+    Each head's front (``_front``: the centroid of its surface within ``_FRONT_M`` of its nearest
+    point, on the reduced map) is kept for the coarse pose.
 
     depth: (H, W) metres, 0 or NaN where missing
     """
@@ -485,14 +504,15 @@ def depth_heads(
         r0, r1, c0, c1, w_m, h_m = head
         y0, x0 = sl[0].start + r0, sl[1].start + c0
         zh = np.where(mask[r0:r1, c0:c1], zs[sl][r0:r1, c0:c1], np.inf)
-        i, j = np.unravel_index(int(np.argmin(zh)), zh.shape)
-        nearest = ((x0 + j + 0.5) * s - 0.5, (y0 + i + 0.5) * s - 0.5)  # the block's centre pixel
+        front = _front(zh, x0, y0, s, intrinsics)
+        if front is None:
+            continue
         # one block of margin: the blocks on the head's outline were dropped as edge blocks
         x0f, y0f = max(0, (x0 - 1) * s), max(0, (y0 - 1) * s)
         x1f = min(z.shape[1], (sl[1].start + c1 + 1) * s)
         y1f = min(z.shape[0], (sl[0].start + r1 + 1) * s)
         box = (x0f, y0f, x1f, y1f)
-        found.append(HeadCandidate(box, nearest, float(zh[i, j]), w_m, h_m))
+        found.append(HeadCandidate(box, front[:2], front[2], w_m, h_m))
     found.sort(key=lambda c: c.nearest_m)
     return _merge(found)
 
@@ -549,7 +569,7 @@ def detect_face(
     o = options or DetectOptions()
     z = np.nan_to_num(np.asarray(depth, dtype=np.float32), nan=0.0)
     if o.method in ("auto", "landmarks") and (color is not None or landmarks is not None):
-        found = _landmark_face(color, z, landmarks, o)  # type: ignore[arg-type]
+        found = _landmark_face(color, z, intrinsics, landmarks, o)  # type: ignore[arg-type]
         if found is not None or o.method == "landmarks":
             return found
     if o.method in ("auto", "haar") and color is not None:
@@ -584,10 +604,11 @@ def coarse_pose(
     """``cam_from_head`` of a head facing the camera, turned ``yaw_deg`` about its own vertical
     axis, whose visible surface sits in the detection's box.
 
-    With the detection's ``nearest`` point (the depth detector's), the model's nearest point
-    (least camera depth in this rotation) is put on it: the box of a depth head holds hair and
-    ears the rig does not model, so its centroid would pull the face back. Otherwise (a face
-    box from colour) the centroid of the rig's camera-facing vertices that project into the box
+    With the detection's ``nearest`` point (the head's front, ``_front``: from depth and from
+    landmarks), the model's front in this rotation (the centroid of its points within
+    ``_FRONT_M`` of its least camera depth) is put on it: the box of a depth head holds hair and
+    ears the rig does not model, so its centroid would pull the face back. Otherwise (a Haar
+    box) the centroid of the rig's camera-facing vertices that project into the box
     is moved onto the centroid of the depth points inside it (``rounds`` times).
 
     points, normals: (V, 3) model frame (y up, face toward +z); returns float64 (3, 3), (3,)
@@ -601,7 +622,8 @@ def coarse_pose(
     if detection.nearest is not None:
         un, vn, zn = detection.nearest
         ray = np.array([(un - K.cx) / K.fx, (vn - K.cy) / K.fy, 1.0])
-        return Rigid(Rt, torch.from_numpy(ray * zn - p[np.argmin(p[:, 2])]))
+        front = p[p[:, 2] < p[:, 2].min() + _FRONT_M].mean(0)  # the model's front band (``_front``)
+        return Rigid(Rt, torch.from_numpy(ray * zn - front))
     z = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0)
     x0, y0, x1, y1 = detection.box
     x0, y0 = max(x0, 0), max(y0, 0)

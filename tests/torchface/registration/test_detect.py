@@ -162,14 +162,14 @@ def test_the_head_of_a_person_is_found_in_depth_alone(people: dict, face_m: floa
     assert x0 <= u < x1 and y0 <= v < y1, f"the nose tip ({u:.0f}, {v:.0f}) is outside {det.box}"
     # the box is one head, not the head and the shoulders
     assert (x1 - x0) * face_m / K.fx < 0.3 and (y1 - y0) * face_m / K.fy < 0.4
-    # the head's nearest point: the face's (the nose tip unless the head is turned far)
+    # the head's front (the surface within 1.5 cm of its nearest point, where the coarse pose
+    # anchors the model): the true face's front, computed from the posed rig
     assert det.nearest is not None
     un, vn, zn = det.nearest
     near = np.array([(un - K.cx) / K.fx * zn, (vn - K.cy) / K.fy * zn, zn])
     face = pose.apply(make_face_rig().neutral.double()).numpy()
-    truth = face[np.argmin(face[:, 2])]
-    # on a turned dome the nearest point is ill-defined along the surface, well-defined in depth
-    assert abs(zn - truth[2]) < 0.01 and np.linalg.norm(near - truth) < 0.05
+    truth = face[face[:, 2] < face[:, 2].min() + 0.015].mean(0)
+    assert np.linalg.norm(near - truth) < 0.02
 
 
 def test_the_old_depth_blob_misses_the_dressed_person(people: dict) -> None:
