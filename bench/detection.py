@@ -8,8 +8,9 @@ noise correlated over ~9 px. "Depth alone" is the same take with a black colour 
 room, an IR-only sensor).
 
 Per take and method (``before``: today's detectors before this benchmark existed, "haar" on
-colour and the nearest depth blob "blob", one frontal ICP start; ``after``: "auto" on colour and
-"depth" (``depth_heads``) on depth, ICP from the starts of ``detect.start_yaws_deg``):
+colour and the nearest depth blob "blob", one frontal ICP start; ``after``: "auto" on colour (the
+landmark model when installed, then Haar, then depth) and "depth" (``depth_heads``) on depth, ICP
+from the starts of ``detect.start_yaws_deg``; ``after-1start``: "depth" from one frontal start):
 - ``det_rate``: frames whose detection (``detect_face`` on each frame alone) holds the true
   nose tip in its box, and whose box is at most 2.5 face widths wide;
 - ``lock_frames``, ``lock_ms``, ``lock_cpu_ms``: frames (1 = the first) and the tracker's summed
@@ -21,7 +22,8 @@ colour and the nearest depth blob "blob", one frontal ICP start; ``after``: "aut
   back within the tolerance.
 
 The expression fit is off (``expression.fit=false``): detection and the rigid stage decide the
-lock. Default run: a few minutes on 2 cores.
+lock. Default run: about 5 minutes on 2 cores shared with other work (330 frames rendered and
+dressed, each tracked in every variant).
 
     .venv/bin/python bench/detection.py [--frames 6] [--distances 0.5,1.0,1.5] [--yaws 0,25,-25,45,-45]
 """
@@ -62,6 +64,7 @@ METHODS: dict[str, dict[str, list[str]]] = {
     "depth": {
         "before": ["detect.method=blob", "detect.start_yaws_deg=[0]"],
         "after": ["detect.method=depth"],
+        "after-1start": ["detect.method=depth", "detect.start_yaws_deg=[0]"],  # what the yaw starts add
     },
 }
 
@@ -229,8 +232,8 @@ def main() -> None:
                     flush=True,
                 )
     summary = []
-    for modality in METHODS:
-        for variant in ("before", "after"):
+    for modality, variants in METHODS.items():
+        for variant in variants:
             sel = [r for r in rows if r["from"] == modality and r["variant"] == variant]
             locks = [r for r in sel if r["lock_frames"] is not None]
             occ = [r for r in occ_rows if r["from"] == modality and r["variant"] == variant]
