@@ -25,8 +25,8 @@ Landmarks: our landmarker (``torchface.landmarks.landmarker.open_landmarker``, i
 in order) on the rendered colour frames, cached beside each take (``landmarks.npz``); never the
 ground truth. Variants (``--variants``): ``without`` (the default config, no landmarks in the
 frames) and ``with`` (the same takes, the frames carrying the cached landmarks,
-``expression.landmarks.enabled=true``). Both detect the face from depth (``detect.method=depth``:
-see ``BASE_OVERRIDES``). ``with`` rows are left out, with a note, while the
+``expression.landmarks.enabled=true``). Both detect the face with the landmark model
+(``detect.method=landmarks``: see ``BASE_OVERRIDES``). ``with`` rows are left out, with a note, while the
 landmark runtime or the term is not on this branch.
 
 Figures per row (pooled over the set's takes, ``track.evaluate.evaluate_many``): face vertex
@@ -70,11 +70,13 @@ LANDMARKS_FILE = "landmarks.npz"
 SETS = ("ict", "default", "ict-person", "ict-solid")
 DEFAULT_SETS = ("ict", "default", "ict-person")
 VARIANTS = ("without", "with")
-# detection from the depth blob in both variants: on these renders the Haar cascade finds the
-# face in colour and its box starts ICP 35 degrees off, a lock the tracker never leaves
-# (measured on the ICT rig: rotation error 34.8 degrees median over 90 frames; 0.15 from the
-# depth blob); detection is bench/detection.py's subject, the expression fit this one's
-BASE_OVERRIDES = ["detect.method=depth"]
+# the same detection in both variants, the landmark model's (the "without" frames carry no
+# landmarks: the detector runs the model itself): on these renders the Haar cascade's box
+# started ICP 35 degrees off on the ICT rig, a lock the tracker never left (rotation error 34.8
+# degrees median over 90 frames), and the depth-only detector (depth_heads) finds no head in a
+# face mask without a neck (the default rig's first 10 frames lost); detection is
+# bench/detection.py's subject, the expression fit this one's
+BASE_OVERRIDES = ["detect.method=landmarks"]
 WITH_OVERRIDES = [*BASE_OVERRIDES, "expression.landmarks.enabled=true"]
 WITHOUT_OVERRIDES = [*BASE_OVERRIDES, "expression.landmarks.enabled=false"]  # where the config has the term
 
