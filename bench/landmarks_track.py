@@ -21,13 +21,13 @@ texture on the default rig (``SynthConfig(appearance="auto")``):
 The animation prior is fitted on the other takes (``alex_rom_4``, ``jmtechart_myslate_3``), as
 in ``bench/track.py`` (the template's prior for ``ict-person``).
 
-Landmarks: our landmarker (``torchface.landmarks.landmarker.open_landmarker``, its ``track`` over the frames
-in order) on the rendered colour frames, cached beside each take (``landmarks.npz``); never the
-ground truth. Variants (``--variants``): ``without`` (the default config, no landmarks in the
-frames) and ``with`` (the same takes, the frames carrying the cached landmarks,
-``expression.landmarks.enabled=true``). Both detect the face with the landmark model
-(``detect.method=landmarks``: see ``BASE_OVERRIDES``). ``with`` rows are left out, with a note, while the
-landmark runtime or the term is not on this branch.
+Landmarks: our landmarker (``torchface.landmarks.landmarker.open_landmarker``, its ``track``
+over the frames in order) on the rendered colour frames, cached beside each take
+(``landmarks.npz``); never the ground truth. Variants (``--variants``): ``without`` (the default
+config, no landmarks in the frames) and ``with`` (the same takes, the frames carrying the cached
+landmarks, ``expression.landmarks.enabled=true``). Both detect the face with the landmark model
+(``detect.method=landmarks``: see ``BASE_OVERRIDES``). ``with`` rows are left out, with a note,
+while the landmark runtime or the term is not on this branch.
 
 Figures per row (pooled over the set's takes, ``track.evaluate.evaluate_many``): face vertex
 error (head frame, mm) median / p95 and median around the eyes and the mouth, ARKit weight MAE
