@@ -185,6 +185,25 @@ def add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
 
 
+def add_adapt_flag(p: argparse.ArgumentParser) -> None:
+    """``--adapt`` / ``--no-adapt``: the tracker's ``adapt.enabled`` (``track_overrides``)."""
+    p.add_argument(
+        "--adapt",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="adapt the rig to the person while tracking (default: on, configs/track.yaml's adapt); "
+        "--no-adapt for a rig that must not change",
+    )
+
+
+def track_overrides(args: argparse.Namespace) -> list[str]:
+    """The tracker config overrides of ``--set KEY=VALUE`` and ``--adapt`` / ``--no-adapt``."""
+    overrides = list(args.set or [])
+    if getattr(args, "adapt", None) is not None:
+        overrides.append(f"adapt.enabled={'true' if args.adapt else 'false'}")
+    return overrides
+
+
 def print_json(obj: Any) -> None:
     json.dump(obj, sys.stdout, indent=2, sort_keys=False, default=str)
     sys.stdout.write("\n")

@@ -9,6 +9,9 @@ Artifacts in ``cfg.out`` (names fixed):
   rules, head yaw/pitch/roll from the pose and eye yaw/pitch from the gaze shapes; timecode the
   frame's timestamp as time of day; one row per frame with a pose;
 - ``weights_rig.csv``: the same frames in the rig's own shape names (``torchface.io.table``);
+- ``rig.npz``: with ``adapt.enabled`` (the default) and a rig with an identity basis, the rig
+  adapted to the person by the end of the take (``torchface.adaptation``; the input rig's
+  format, vertex order and shape names; ``diagnostics.json``'s ``adaptation`` lists the updates);
 - ``diagnostics.json``: the run (source, rig, config, status counts, stage timings, frames the
   source skipped, ``first_result_s``: seconds from the process's start to the first tracked
   frame, ``first_result_cpu_s``: the CPU seconds it had used by then) and one entry per frame
@@ -51,7 +54,7 @@ from torchface.sensors.sources import open_source
 from torchface.tracking.config import TrackConfig
 from torchface.tracking.tracker import FrameResult, open_tracker
 from track.outputs import Outputs, ResultWriter
-from track.rig_record import rig_identity
+from track.rig_record import rig_identity, write_adapted_rig
 
 log = logging.getLogger(__name__)
 
@@ -151,6 +154,7 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
                     writer.write(r)
                     if progress is not None:
                         progress(len(results), max(total, len(results)))
+                adaptation = write_adapted_rig(tracker, out)
             skipped = [str(s) for s in getattr(src, "skipped", [])]
         finally:
             src.close()
@@ -165,7 +169,8 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
     # result (bench/startup.py); in a worker of track.many, from the worker's start
     o = writer.finish(fps=fps, wall_s=time.perf_counter() - t0, skipped=skipped,
                       extra={"max_frames": cfg.max_frames, "first_result_s": first_result_s,
-                             "first_result_cpu_s": first_result_cpu_s})  # fmt: skip
+                             "first_result_cpu_s": first_result_cpu_s,
+                             **({"adaptation": adaptation} if adaptation is not None else {})})  # fmt: skip
     log.info(
         "tracked %d frames (%s) in %.1f s -> %s", o.frames, o.status_counts, time.perf_counter() - t0, out
     )

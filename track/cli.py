@@ -13,16 +13,23 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from torchface.cli_common import Parser, add_common, add_lazy_command, load_all_commands, run_cli
+from torchface.cli_common import (
+    Parser,
+    add_adapt_flag,
+    add_common,
+    add_lazy_command,
+    load_all_commands,
+    run_cli,
+)
 
 
 def _batch(args: argparse.Namespace) -> None:
-    from torchface.cli_common import Progress
+    from torchface.cli_common import Progress, track_overrides
     from torchface.tracking.config import load_config
     from track.batch import BatchConfig, run
     from track.many import expand_sources
 
-    track_cfg = load_config(args.config, args.set or [])
+    track_cfg = load_config(args.config, track_overrides(args))
     cfg = BatchConfig(
         source=args.source[0], rig=args.rig, out=Path(args.out), prior=args.prior, track=track_cfg,
         max_frames=args.max_frames, threads=args.threads,
@@ -144,6 +151,7 @@ def build_parser(load_all: bool = True) -> argparse.ArgumentParser:
     p.add_argument(
         "--set", action="append", metavar="KEY=VALUE", help="override a config key, e.g. filter.window=7"
     )
+    add_adapt_flag(p)
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--threads", type=int, default=1, help="torch threads for set-up and tracking")
     p.add_argument(

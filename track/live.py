@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import logging
 import os
 import queue
@@ -389,7 +390,7 @@ def run(
 
     from torchface.tracking.tracker import open_tracker
     from track.outputs import ResultWriter
-    from track.rig_record import rig_identity
+    from track.rig_record import rig_identity, write_adapted_rig
 
     t_wall0 = time.perf_counter()
     stop = stop or threading.Event()
@@ -400,7 +401,10 @@ def run(
     from track.batch import preload_detector
 
     preloading = preload_detector()
-    tracker = open_tracker(cfg.rig, cfg.prior, cfg.track)
+    # live: the rig's adaptation updates run in a worker thread, so that the frame loop never
+    # waits for one (they are taken up between frames)
+    track_cfg = dataclasses.replace(cfg.track, adapt=dataclasses.replace(cfg.track.adapt, background=True))
+    tracker = open_tracker(cfg.rig, cfg.prior, track_cfg)
     rig = tracker.rig
     preloading.join()
     streams: list[Sink] = []  # UDP sends: on the tracking thread, the lowest latency
@@ -607,9 +611,11 @@ def run(
     if writer is not None:
         skipped = [str(s) for s in getattr(src, "skipped", [])]
         fps = float(getattr(src, "fps", 0.0)) or 30.0
-        written = writer.finish(
-            fps=fps, wall_s=time.perf_counter() - t_wall0, skipped=skipped, extra={"live": stats}
-        )
+        adaptation = write_adapted_rig(tracker, writer.out)
+        extra: dict[str, Any] = {"live": stats}
+        if adaptation is not None:
+            extra["adaptation"] = adaptation
+        written = writer.finish(fps=fps, wall_s=time.perf_counter() - t_wall0, skipped=skipped, extra=extra)
     log.info(
         "live: %s after %.1f s: tracked %d of %d frames, %d dropped, latency median %s ms",
         stopped_by,
@@ -635,6 +641,8 @@ def _spread(a: np.ndarray) -> dict[str, float | None]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from torchface.cli_common import add_adapt_flag
+
     p.add_argument(
         "--source",
         required=True,
@@ -654,12 +662,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subject", default="torchface", help="Live Link subject name (default torchface)")
     p.add_argument("--config", default=None, help="tracker config YAML (default values: configs/track.yaml)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key")
+    add_adapt_flag(p)
     p.add_argument("--threads", type=int, default=1, help="torch threads while tracking")
     p.add_argument("--timeout", type=float, default=2.0, help="a sensor frame must come within this (s)")
     p.add_argument("--no-fsync", action="store_true", help="do not fsync each recorded frame")
 
 
 def main(args: argparse.Namespace) -> int:
+    from torchface.cli_common import track_overrides
     from torchface.tracking.config import load_config
 
     cfg = LiveConfig(
@@ -673,7 +683,7 @@ def main(args: argparse.Namespace) -> int:
         vmc=args.vmc,
         livelink=args.livelink,
         subject=args.subject,
-        track=load_config(args.config, args.set or []),
+        track=load_config(args.config, track_overrides(args)),
         threads=args.threads,
         timeout_s=args.timeout,
         record_fsync=not args.no_fsync,

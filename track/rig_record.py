@@ -15,6 +15,10 @@ weights mean).
 
 A result written before the record existed has none: the check warns and goes on (it cannot
 tell), rather than refusing results that worked before.
+
+A run that adapted the rig to the person (``adapt``) also writes the adapted rig, ``rig.npz``
+in the result folder (``write_adapted_rig``), and records it under ``adaptation.rig_identity``:
+the check accepts either rig (the same shapes, the template's or the person's neutral).
 """
 
 from __future__ import annotations
@@ -22,9 +26,11 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from torchface.errors import TorchfaceError
 from torchface.models.rig import Rig
@@ -32,6 +38,8 @@ from torchface.models.rig import Rig
 log = logging.getLogger(__name__)
 
 RECORD_KEY = "rig_identity"
+ADAPTED_RIG = "rig.npz"
+"""The adapted rig's file in a result folder."""
 
 
 class RigMismatchError(TorchfaceError):
@@ -78,6 +86,11 @@ def check_result_rig(meta: dict[str, Any], rig: Rig, spec: str, result: object, 
     warning). Raises ``RigMismatchError`` naming both rigs and ``hint`` (what to do instead).
     """
     rec = meta.get(RECORD_KEY)
+    adapted = meta.get("adaptation")
+    if isinstance(adapted, dict) and isinstance(adapted.get(RECORD_KEY), dict):
+        mine = rig_identity(rig)
+        if all(adapted[RECORD_KEY].get(k) == mine[k] for k in ("shapes", "vertices", "sha256")):
+            return True  # the rig the run adapted to the person
     if not isinstance(rec, dict):
         log.warning(
             "%s: the result does not record its rig (written before rig records); cannot check that "
@@ -96,3 +109,24 @@ def check_result_rig(meta: dict[str, Any], rig: Rig, spec: str, result: object, 
             f"this one {_describe(mine)} ({', '.join(differ)} differ)" + (f"; {hint}" if hint else "")
         )
     return True
+
+
+def write_adapted_rig(tracker: Any, out: Path) -> dict[str, Any] | None:
+    """Write ``tracker``'s adapted rig as ``out/rig.npz`` (atomically; the input rig's file
+    format, vertex order and shape names) and return diagnostics.json's ``adaptation`` entry:
+    the file, its record, and every update. None when the tracker did not adapt."""
+    from torchface.models.rig import save_rig
+
+    stage = tracker.adaptation_stage
+    if not stage.active:
+        return None
+    stage.close()  # a running background update finishes first: its rig is the take's last
+    pending = stage.take()
+    rig = pending if pending is not None else stage.rig()
+    path = save_rig(rig.to(dtype=torch.float32), Path(out) / ADAPTED_RIG)
+    return {
+        "rig": path.name,
+        RECORD_KEY: rig_identity(rig),
+        "updates": stage.updates,
+        "errors": list(stage.errors),
+    }

@@ -1,13 +1,14 @@
 """The tracker's typed configuration, filled from YAML (``configs/track.yaml``) with overrides.
 
 ``TrackConfig`` has one section per stage: ``rigid`` (ICP), ``filter`` (the temporal pose
-filter), ``detect`` (detection on a loss), ``loss`` (when a frame counts as lost) and
-``expression`` (the non-rigid fit). ``load_config(path, overrides)`` starts from the dataclass
-defaults, applies the YAML file's sections, then ``key.sub=value`` overrides (values parsed as
-YAML scalars), by ``torchface.config.load``. An unknown key, a value of the wrong type, out of
-range or not one of a setting's choices (``detect.method``, ``rigid.icp.normals``,
-``expression.texture_reference``, ``expression.landmarks.robust``) is a ``ConfigError`` naming
-the key and what is allowed; nothing falls back to a default silently.
+filter), ``detect`` (detection on a loss), ``loss`` (when a frame counts as lost),
+``expression`` (the non-rigid fit) and ``adapt`` (online adaptation of the rig to the person).
+``load_config(path, overrides)`` starts from the dataclass defaults, applies the YAML file's
+sections, then ``key.sub=value`` overrides (values parsed as YAML scalars), by
+``torchface.config.load``. An unknown key, a value of the wrong type, out of range or not one of
+a setting's choices (``detect.method``, ``rigid.icp.normals``, ``expression.texture_reference``,
+``expression.landmarks.robust``) is a ``ConfigError`` naming the key and what is allowed;
+nothing falls back to a default silently.
 
 >>> from torchface.config import ConfigError
 >>> try:
@@ -25,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
 
+from torchface.adaptation.online import AdaptOptions
 from torchface.config import load, ranged, ranged_items
 from torchface.errors import TorchfaceError
 from torchface.registration.detect import DetectOptions
@@ -136,6 +138,7 @@ class TrackConfig:
     detect: DetectOptions = field(default_factory=DetectOptions)
     loss: LossOptions = field(default_factory=LossOptions)
     expression: ExpressionConfig = field(default_factory=ExpressionConfig)
+    adapt: AdaptOptions = field(default_factory=AdaptOptions)
 
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "track.yaml"

@@ -102,6 +102,19 @@ class ExpressionStage:
         self._history: list[Tensor] = []  # previous solutions (m,), oldest first
         self._fresh = True  # the next fit has no previous solution near it (start, recovery)
 
+    @property
+    def model(self) -> ExpressionModel | None:
+        """The rig's part the fit uses (None with ``fit: false``)."""
+        return self._model
+
+    def set_rig(self, rig: Rig) -> None:
+        """Fit ``rig`` from now on (an adapted one: same topology and shapes); the history and
+        the texture reference stay (they are per vertex and per shape)."""
+        self._rig = rig
+        if self._model is not None:
+            self._model = ExpressionModel.from_rig(rig, self._config.solver)
+        self._landmarks = None  # the landmarks' points on the new rig, made at the next use
+
     def reset(self) -> None:
         """A new track: the history goes, and a frame-to-frame texture (it belongs to the lost track)."""
         self._history.clear()
@@ -124,6 +137,7 @@ class ExpressionStage:
                     log.warning("the landmark term is off for this run: %s", e)
                     self._embedding = None
                     return None
+                self._embedding = embedding  # an adapted rig (``set_rig``) keeps the same one
             self._landmarks = LandmarkRig.of(self._rig, embedding, opt)
         return self._landmarks.observe(landmarks)
 

@@ -145,6 +145,11 @@ class RigidStage:
     def reset(self) -> None:
         self.pose = None
 
+    def set_rig(self, rig: Rig) -> None:
+        """Register ``rig`` from now on (an adapted one: same topology), posed in the current
+        expression; the pose stays."""
+        self.model = IcpModel(rig, self._rigid, self.model.weights)
+
     def follow(self, depth: Tensor, K: Tensor) -> RigidStep:
         """ICP from ``pose`` (which must be set); the pose moves on only when accepted.
 

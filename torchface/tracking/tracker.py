@@ -14,11 +14,15 @@ composes the stages, each with its own state:
   weights). With ``expression.joint: true`` (the default) the fit starts from the ICP pose and
   refines it too; the *refined* pose then goes through the filter and is the frame's
   ``cam_from_head``; the raw ICP pose starts the next frame's ICP.
+- ``adaptation_stage`` (``torchface.tracking.adaptation``): each tracked frame is offered as a
+  keyframe; updates of the rig to the person (``adapt``) are taken up at the start of a frame,
+  never mid-solve. ``rig`` is the rig in use.
 
 Stages per frame are timed, milliseconds in ``FrameResult.timings_ms``: ``preprocess`` (the
 depth map to a tensor), ``rigid``, ``detect`` (only when not tracking), ``filter``,
-``expression`` and ``total``. Poses are ``cam_from_head``: the rig's model frame to the OpenCV
-camera frame, metres.
+``expression``, ``adapt`` (keyframes, and an update when one runs in the loop) and
+``total``. Poses are ``cam_from_head``: the rig's model frame to the OpenCV camera frame,
+metres.
 """
 
 from __future__ import annotations
@@ -39,8 +43,10 @@ from torchface.landmarks.types import LandmarkEmbedding
 from torchface.models.rig import Rig
 from torchface.priors.runtime import MappedWindowPrior, PriorNamesError, WindowPrior, prior_for_rig
 from torchface.registration.detect import FaceDetection
+from torchface.registration.face_model import face_box
 from torchface.registration.filter import PoseFilter
 from torchface.sensors.frame import Frame
+from torchface.tracking.adaptation import AdaptationStage
 from torchface.tracking.config import TrackConfig
 from torchface.tracking.expression import EmbeddingSource, ExpressionStage, ExpressionStep
 from torchface.tracking.rigid import Acquisition, RigidStage, RigidStep
@@ -150,6 +156,7 @@ class Tracker:
         self.status_machine = StatusMachine()
         self.filter = PoseFilter(c.filter)
         self.expression_stage = ExpressionStage(self.rig, c.expression, self.prior, embedding)
+        self.adaptation_stage = AdaptationStage(self.rig, c.adapt, c.expression.solver)
 
     # ------------------------------------------------------------------ state
     @property
@@ -191,6 +198,9 @@ class Tracker:
             timings[name] = timings.get(name, 0.0) + (now - clock[0]) * 1e3
             clock[0] = now
 
+        adapted = self.adaptation_stage.take()  # between frames: never mid-solve
+        if adapted is not None:
+            self.use_rig(adapted)
         d = np.asarray(frame.depth, dtype=np.float32)
         # holes may stay NaN: the projective kernel cleans the pixels it gathers and the
         # expression stage's images clean their copy; nothing writes into this tensor
@@ -228,6 +238,9 @@ class Tracker:
                 lap("filter")
                 step = self._fit(frame, depth, K, filtered)
                 lap("expression")
+        if step is not None and filtered is not None and update.status == "tracking":
+            self._adapt(frame.index, depth, K, filtered, step.weights)
+            lap("adapt")
         # the last ICP run on this frame: from the detection if one ran, else from the last pose
         icp = acquired.icp if acquired is not None else None
         if icp is None and followed is not None:
@@ -252,6 +265,21 @@ class Tracker:
             timings_ms=timings,
             expression={} if step is None else step.stats,
         )
+
+    def use_rig(self, rig: Rig) -> None:
+        """Track with ``rig`` from the next frame on (an adapted rig: the same topology, shape
+        names and head frame); pose, filter and expression history stay."""
+        self.rig = rig.to(dtype=torch.float32)
+        self.rigid_stage.set_rig(self.rig)
+        self.expression_stage.set_rig(self.rig)
+
+    def _adapt(self, index: int, depth: Tensor, K: Tensor, cam_from_head: Rigid, weights: Tensor) -> None:
+        model = self.expression_stage.model
+        if not self.adaptation_stage.active or model is None:
+            return
+        pose = Rigid(cam_from_head.rotation.float()[None], cam_from_head.translation.float()[None])
+        box = face_box(model, pose, weights[None].float(), K)
+        self.adaptation_stage.observe(index, depth, K, cam_from_head, weights, box)
 
     def _fit(self, frame: Frame, depth: Tensor, K: Tensor, cam_from_head: Rigid) -> ExpressionStep:
         """The expression stage at ``cam_from_head``; its weights become what ICP registers next."""

@@ -1,0 +1,193 @@
+"""Online adaptation's parts: the head-frame basis, keyframe choice and the identity fit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchface.adaptation.basis import head_frame_basis, rigid_fields
+from torchface.adaptation.identity import IdentityOptions, fit_identity, identity_model
+from torchface.adaptation.keyframes import KeyframeOptions, KeyframeSet, crop_keyframe
+from torchface.adaptation.online import AdaptOptions, OnlineAdaptation
+from torchface.errors import RigError
+from torchface.geometry.camera import Intrinsics
+from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, look_at_head
+from torchface.models import open_rig
+from torchface.registration.face_model import ExpressionModel, face_box
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return open_rig("default").to(dtype=torch.float32)
+
+
+def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t minimising |R A + t - B| (rows are points)."""
+    ca, cb = A.mean(0), B.mean(0)
+    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cb - R @ ca
+
+
+def test_rigid_fields_are_cross_products_and_unit_translations():
+    p = torch.randn(5, 3, dtype=torch.float64)
+    G = rigid_fields(p)
+    for a in range(3):
+        e = torch.zeros(3, dtype=torch.float64)
+        e[a] = 1.0
+        assert torch.allclose(G[a], torch.linalg.cross(e.expand_as(p), p))
+        assert torch.allclose(G[3 + a], e.expand_as(p))
+
+
+def test_head_frame_basis_leaves_no_rigid_motion_on_the_rigid_region(rig):
+    basis = head_frame_basis(rig).double()
+    mask = rig.regions["rigid"].numpy()
+    N = rig.neutral.double().numpy()
+    raw = rig.identity.double()
+    # a reference by numpy's least squares: the rigid region's best infinitesimal rigid motion
+    # of every mode of the new basis is zero, and the basis differs from the raw modes by one
+    P = N[mask] - N[mask].mean(0)
+    G = np.stack(
+        [np.cross(np.eye(3)[a], P) for a in range(3)]
+        + [np.broadcast_to(np.eye(3)[a], P.shape) for a in range(3)]
+    )
+    G = G.reshape(6, -1).T
+    for j in range(basis.shape[0]):
+        a_new = np.linalg.lstsq(G, basis[j].numpy()[mask].ravel(), rcond=None)[0]
+        assert np.abs(a_new).max() < 1e-9
+        a_raw = np.linalg.lstsq(G, raw[j].numpy()[mask].ravel(), rcond=None)[0]
+        Pall = N - N[mask].mean(0)
+        field = sum(a_raw[s] * np.cross(np.eye(3)[s], Pall) for s in range(3)) + a_raw[3:]
+        assert np.allclose(raw[j].numpy() - field, basis[j].numpy(), atol=1e-9)
+    # so a large identity keeps the head frame to second order: the rigid region's Kabsch
+    # alignment to the template's moves it far less than the raw modes do
+    y = torch.tensor([2.0, -1.5, 1.0, 0.8, -0.7, 0.5, 1.2, -0.9], dtype=torch.float64)[: basis.shape[0]]
+    moved = lambda B: N + np.einsum("j,jvc->vc", y.numpy(), B.numpy())
+    R_new, t_new = _kabsch(moved(basis)[mask], N[mask])
+    R_raw, t_raw = _kabsch(moved(raw)[mask], N[mask])
+    angle = lambda R: math.degrees(math.acos(min(1.0, (np.trace(R) - 1) / 2)))
+    assert angle(R_new) < 0.05 and np.linalg.norm(t_new) < 1e-4
+    assert angle(R_raw) > 4 * angle(R_new) or np.linalg.norm(t_raw) > 4 * np.linalg.norm(t_new)
+
+
+def test_head_frame_basis_needs_an_identity_basis(rig):
+    from dataclasses import replace
+
+    with pytest.raises(RigError, match="identity basis"):
+        head_frame_basis(replace(rig, identity=None))
+
+
+def _kf(weights, yaw_deg=0.0, index=0, version=0):
+    R = axis_angle_to_matrix(torch.tensor([[0.0, math.radians(yaw_deg), 0.0]]))[0]
+    pose = Rigid(R, torch.tensor([0.0, 0.0, 0.6]))
+    depth = torch.ones(48, 64)
+    return crop_keyframe(depth, torch.eye(3), (0, 0, 64, 48), pose, torch.tensor(weights), index, version)
+
+
+def test_keyframes_keep_what_is_new_and_replace_stale_or_redundant_members():
+    ks = KeyframeSet(KeyframeOptions(capacity=3, min_novelty=0.3, view_deg=20.0))
+    assert ks.offer(_kf([0.0, 0.0]))
+    assert not ks.offer(_kf([0.1, 0.0], index=1))  # near the first, same rig version
+    assert ks.offer(_kf([0.1, 0.0], index=2, version=1))  # near it but tracked with a newer rig
+    assert [f.index for f in ks.frames] == [2]
+    assert ks.offer(_kf([1.0, 0.0], index=3))
+    assert ks.offer(_kf([0.0, 0.0], yaw_deg=30.0, index=4))  # a new view is new too
+    assert len(ks.frames) == 3
+    # full: a frame farther from the others than the weakest member replaces it
+    assert ks.offer(_kf([1.0, 1.0], index=5))
+    assert len(ks.frames) == 3 and 5 in [f.index for f in ks.frames]
+    # a naive check of the novelty: the minimum of the distances
+    d = [ks.distance(torch.tensor([0.5, 0.5]), torch.eye(3), f) for f in ks.frames]
+    assert ks.novelty(torch.tensor([0.5, 0.5]), torch.eye(3)) == pytest.approx(min(d))
+
+
+def test_crop_keyframe_shifts_the_principal_point():
+    depth = torch.arange(48 * 64, dtype=torch.float32).reshape(48, 64)
+    K = torch.tensor([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
+    kf = crop_keyframe(depth, K, (10, 5, 30, 20), look_at_head(0.6), torch.zeros(2), 7, 0)
+    assert kf.depth.shape == (15, 20) and kf.depth[0, 0] == depth[5, 10]
+    assert kf.K[0, 2] == 22 and kf.K[1, 2] == 19
+    # a pixel projects to the same depth sample in the crop and in the full image
+    p = torch.tensor([0.01, -0.02, 0.6])
+    u, v = (K @ p / p[2])[:2]
+    uc, vc = (kf.K @ p / p[2])[:2]
+    assert float(u - uc) == pytest.approx(10) and float(v - vc) == pytest.approx(5)
+
+
+def _render_depth(vertices_cam, rig, intr):
+    from torchface.render.offscreen import SurfaceRenderer
+
+    with SurfaceRenderer(intr) as r:
+        n = rig.normals(vertices_cam)
+        out = r.render(vertices_cam.double().numpy(), n.double().numpy(), rig.triangles.numpy())
+    depth = np.zeros((intr.height, intr.width), np.float32)
+    x0, y0, x1, y1 = out.box
+    depth[y0:y1, x0:x1] = out.depth
+    return torch.from_numpy(depth)
+
+
+def test_identity_fit_recovers_a_person_from_noise_free_depth(rig):
+    from torchface.render.offscreen import import_pyrender
+
+    try:
+        import_pyrender()
+    except ImportError as e:
+        pytest.skip(f"rendering needs the 'render' extra: {e}")
+    intr = Intrinsics.kinect_v1()
+    K = intr.K(torch.float32)
+    basis = head_frame_basis(rig)
+    true = torch.tensor([1.0, -0.8, 0.6, 0.5, -0.5, 0.4, -0.3, 0.3])[: basis.shape[0]]
+    person = rig.neutral + torch.einsum("j,jvc->vc", true, basis)
+    model = ExpressionModel.from_rig(rig)
+    x = rig.zeros()
+    frames, truth = [], []
+    for i, yaw in enumerate((-20.0, 0.0, 20.0)):
+        R = axis_angle_to_matrix(torch.tensor([[0.0, math.radians(yaw), 0.0]]))[0]
+        head = look_at_head(0.6)
+        pose = Rigid(head.rotation @ R, head.translation)
+        depth = _render_depth(pose.apply(person), rig, intr)
+        # tracked with a slightly wrong pose: the per-keyframe correction takes it up
+        off = Rigid(pose.rotation, pose.translation + torch.tensor([0.002, -0.001, 0.0]))
+        box = face_box(model, Rigid(off.rotation[None], off.translation[None]), x[None], K)
+        truth.append(pose)
+        frames.append(
+            crop_keyframe(depth, K, (box[0] - 16, box[1] - 16, box[2] + 16, box[3] + 16), off, x, i, 0)
+        )
+    ad = OnlineAdaptation(rig)
+    fit = fit_identity(
+        model,
+        identity_model(model, basis),
+        ad.neutral_of,
+        frames,
+        torch.zeros(basis.shape[0]),
+        IdentityOptions(iterations=6, row_correlation=1.0, sigma_m=1e-4),
+    )
+    # the surface as the camera sees it, each keyframe at its corrected pose, against the truth
+    face = rig.regions["face"]
+    est = ad.neutral_of(fit.coeffs.float())[0]
+    before, after = [], []
+    for kf, c, pose in zip(frames, fit.corrections, truth):
+        seen = pose.apply(person)[face]
+        before.append(float((kf.cam_from_head[0].apply(rig.neutral)[face] - seen).norm(dim=-1).median()))
+        after.append(float((c.compose(kf.cam_from_head)[0].apply(est)[face] - seen).norm(dim=-1).median()))
+    # a fraction of a pixel's footprint (1.1 mm at 0.6 m): the projective pairs' own bias
+    assert max(after) < 0.35e-3 and min(before) > 2e-3
+    assert fit.rms_m[-1] < 0.5 * fit.rms_m[0]
+
+
+def test_online_adaptation_updates_only_with_new_keyframes_and_keeps_the_rig_layout(rig):
+    ad = OnlineAdaptation(rig, AdaptOptions(min_keyframes=1, interval=1))
+    assert not ad.due(0)
+    depth = torch.zeros(480, 640)
+    K = Intrinsics.kinect_v1().K(torch.float32)
+    assert ad.offer(0, depth, K, look_at_head(0.6), rig.zeros(), (200, 150, 440, 330))
+    assert ad.due(0)
+    rec = ad.update(0)  # no depth: no rows, the prior keeps the template
+    assert rec["rows"] == 0 and not ad.due(1)
+    out = ad.rig()
+    assert out.names == rig.names and out.triangles.shape == rig.triangles.shape
+    assert torch.allclose(out.neutral, rig.neutral) and out.meta["adaptation"]["updates"] == 1

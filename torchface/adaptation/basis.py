@@ -1,0 +1,64 @@
+"""Identity modes that keep the head frame: each mode's rigid motion of the rigid region removed.
+
+A template's identity mode ``I_j`` (V, 3) may move the skull as a whole (a longer head shifts the
+forehead forward). A rig adapted along it would put the person's head frame somewhere else than
+the template's, and head poses from adapted and calibrated rigs would not be comparable. So
+each mode loses the infinitesimal rigid motion that best explains it on the rigid region:
+
+    (w_j, t_j) = argmin sum_{v in rigid} |I_jv - (w x N_v + t)|^2,
+    I'_jv = I_jv - (w_j x N_v + t_j)   for every vertex v.
+
+The adapted neutral ``N + sum_j y_j I'_j`` then has no first-order rigid motion of its rigid
+region for any y (a scale, which no rigid motion undoes, stays).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from torchface.errors import RigError
+from torchface.models.rig import Rig
+
+
+def rigid_fields(points: Tensor) -> Tensor:
+    """The six infinitesimal rigid motions at points (N, 3): (6, N, 3), rotations about the
+    x, y, z axes (``w x p``) then translations."""
+    zero = torch.zeros_like(points[:, 0])
+    x, y, z = points.unbind(-1)
+    one = torch.ones_like(x)
+    rot = torch.stack(
+        (
+            torch.stack((zero, -z, y), -1),  # e_x x p
+            torch.stack((z, zero, -x), -1),  # e_y x p
+            torch.stack((-y, x, zero), -1),  # e_z x p
+        )
+    )
+    trans = torch.stack(
+        (
+            torch.stack((one, zero, zero), -1),
+            torch.stack((zero, one, zero), -1),
+            torch.stack((zero, zero, one), -1),
+        )
+    )
+    return torch.cat((rot, trans))
+
+
+def head_frame_basis(rig: Rig) -> Tensor:
+    """The rig's identity modes with their rigid-region rigid motion removed (module docstring):
+    (k, V, 3) in the rig's dtype. A rig without a ``rigid`` region uses all its vertices."""
+    if rig.identity is None:
+        raise RigError("the rig has no identity basis: nothing to adapt the neutral along")
+    rigid = rig.regions.get("rigid")
+    mask = (
+        rigid if rigid is not None and bool(rigid.any()) else torch.ones(rig.num_vertices, dtype=torch.bool)
+    )
+    N = rig.neutral.double()
+    c = N[mask].mean(0)  # about the rigid region's centroid: a well-conditioned system
+    G = rigid_fields(N - c)  # (6, V, 3)
+    Gr = G[:, mask].reshape(6, -1)  # (6, 3R)
+    modes = rig.identity.double()
+    # coefficients a[j] = argmin |I_j - a . G| on the rigid region (normal equations, 6 x 6)
+    a = torch.linalg.solve(Gr @ Gr.T, Gr @ modes[:, mask].reshape(modes.shape[0], -1).T).T  # (k, 6)
+    # I'[j, v, c] = I[j, v, c] - sum_s a[j, s] G[s, v, c]
+    return (modes - torch.einsum("js,svc->jvc", a, G)).to(rig.neutral.dtype)

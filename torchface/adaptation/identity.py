@@ -1,0 +1,195 @@
+"""The person's identity in the template's identity basis, from keyframes.
+
+Unknowns: identity coefficients y (k,) of the head-frame-keeping modes ``I'`` (``basis``),
+unit-variance so N(0, 1) a priori, and a rigid correction per keyframe f (its pose was tracked
+with an earlier identity), the increment (w_f, tau_f) about the face's centroid c_f as in the
+expression fit. Model vertex v of keyframe f, at its tracked weights x_f:
+
+    X_fv = exp([w_f]) (R_f (N_v + sum_k x_fk D_kv + sum_j y_j I'_jv) + t_f - c_f) + c_f + tau_f
+
+Each Gauss-Newton iteration pairs vertices with the keyframe's depth (the geometry term's
+projective association and rejections, ``terms.geometry.associate``) and minimises
+
+    sum_f sum_v (n . (X_fv - q_fv))^2 / (rho sigma^2) + |y|^2 + sum_f |(w_f, tau_f)|^2_P
+
+``rho`` (``row_correlation``) counts how many rows make one independent measurement: Kinect
+depth noise is correlated over several pixels and the subsample has several vertices per such
+patch, so without it thousands of rows would drown the prior and fit the noise. The poses are
+eliminated per keyframe (Schur complement on the 6 x 6 blocks), so a keyframe costs one
+association and one (K x (k + 6)) Jacobian per iteration.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+
+import torch
+from torch import Tensor
+
+from torchface.adaptation.keyframes import Keyframe
+from torchface.config import ranged
+from torchface.geometry.transforms import Rigid, axis_angle_to_matrix
+from torchface.registration.face_model import ExpressionModel
+from torchface.registration.images import FrameImages
+from torchface.registration.options import ExpressionOptions
+from torchface.registration.terms.base import pose_columns
+from torchface.registration.terms.geometry import associate
+from torchface.registration.view import View
+
+
+@dataclass(frozen=True)
+class IdentityOptions:
+    """iterations: Gauss-Newton iterations per update; sigma_m: depth noise of one row;
+    row_correlation: rows per independent measurement (module docstring); pose_sigma_deg /
+    pose_sigma_m: the per-keyframe correction's prior std; max_distance_m: the association's
+    gate; skip_regions: rig regions whose vertices give no rows (where expressions move the
+    face most and depth sees least: a mouth or a lid the tracked weights got slightly wrong
+    would otherwise be learnt as the person's shape)."""
+
+    iterations: int = ranged(3, 1, 100)
+    sigma_m: float = ranged(0.002, 0.0, 1.0, lo_open=True)
+    row_correlation: float = ranged(30.0, 1.0, 1e6)
+    pose_sigma_deg: float = ranged(2.0, 0.0, 90.0, lo_open=True)
+    pose_sigma_m: float = ranged(0.005, 0.0, 1.0, lo_open=True)
+    max_distance_m: float = ranged(0.01, 0.0, 1.0, lo_open=True)
+    skip_regions: list[str] = field(
+        default_factory=lambda: ["mouth", "eye_left", "eye_right", "brow_left", "brow_right"]
+    )
+
+
+@dataclass(frozen=True)
+class IdentityFit:
+    """coeffs (k,) float64; corrections: per keyframe, the rigid correction (1,) to compose
+    before its pose (``corrected = correction.compose(pose)``); rms_m: the geometry RMS
+    residual over accepted rows before each iteration and at the end (iterations + 1,);
+    rows: accepted rows of the last iteration."""
+
+    coeffs: Tensor
+    corrections: list[Rigid]
+    rms_m: list[float]
+    rows: int
+
+
+def identity_model(model: ExpressionModel, basis: Tensor) -> ExpressionModel:
+    """``model`` with the identity modes (k, V, 3) of its vertices as its shapes: its ``rows``
+    then give the identity's Jacobian rows."""
+    modes = basis[:, model.index].to(model.neutral.dtype)
+    return replace(model, deltas=modes, deltas_cnk=modes.permute(2, 1, 0).contiguous())
+
+
+def with_neutral(model: ExpressionModel, neutral: Tensor, normals: Tensor) -> ExpressionModel:
+    """``model`` with the rig's neutral (V, 3) and its normals (V, 3) replaced (full rig arrays)."""
+    i = model.index
+    return replace(
+        model, neutral=neutral[i].to(model.neutral.dtype), neutral_normals=normals[i].to(model.neutral.dtype)
+    )
+
+
+def fit_identity(
+    model: ExpressionModel,
+    modes: ExpressionModel,
+    neutral_of: Callable[[Tensor], tuple[Tensor, Tensor]],
+    keyframes: Sequence[Keyframe],
+    coeffs: Tensor,
+    options: IdentityOptions | None = None,
+    association: ExpressionOptions | None = None,
+    rows: Tensor | None = None,
+) -> IdentityFit:
+    """Gauss-Newton over the keyframes (module docstring) from ``coeffs`` (k,).
+
+    model: the expression model of the template; modes: ``identity_model(model, basis)``;
+    neutral_of: y (k,) -> (neutral (V, 3), normals (V, 3)) of the full rig at those coefficients
+    (the neutral's normals, which the association's rejections use); rows: (N,) bool over the
+    model's subsample, the vertices that may give rows (None: all; ``data_rows``).
+    """
+    opt = options or IdentityOptions()
+    assoc = replace(association or ExpressionOptions(), max_distance_m=opt.max_distance_m)
+    y = coeffs.double().clone()
+    k = y.shape[0]
+    data_w = 1.0 / (opt.row_correlation * opt.sigma_m**2)
+    P = torch.tensor(
+        [1 / math.radians(opt.pose_sigma_deg) ** 2] * 3 + [1 / opt.pose_sigma_m**2] * 3, dtype=torch.float64
+    )
+    corr_vec = [torch.zeros(6, dtype=torch.float64) for _ in keyframes]  # accumulated (w, tau)
+    corrections = [Rigid.identity(1, dtype=torch.float32) for _ in keyframes]
+    rms: list[float] = []
+    rows_used = 0
+    for it in range(opt.iterations + 1):
+        neutral, normals = neutral_of(y.to(model.neutral.dtype))
+        m_y = with_neutral(model, neutral, normals)
+        H = torch.eye(k, dtype=torch.float64)  # the prior |y|^2
+        g = y.clone()
+        sq, n_rows = 0.0, 0
+        blocks: list[tuple[Tensor, Tensor, Tensor, Tensor] | None] = []
+        for f, kf in enumerate(keyframes):
+            pose = corrections[f].compose(kf.cam_from_head)
+            K = kf.K[None]
+            x = kf.weights[None].to(model.neutral.dtype)
+            view = View.of(m_y, pose, x, K)
+            images = FrameImages(kf.depth[None], kf.depth.new_zeros(1, 3, 1, 1), (0, 0), K)
+            c = associate(m_y, pose, x, images, assoc, view)
+            ok = c.valid[0] if rows is None else c.valid[0] & rows
+            keep = ok.nonzero().squeeze(-1)
+            if keep.numel() == 0:
+                blocks.append(None)
+                continue
+            n = c.normals[0, keep]
+            X = view.X[0, keep]
+            r = ((X - c.points[0, keep]) * n).sum(-1).double()
+            sq += float((r * r).sum())
+            n_rows += int(keep.numel())
+            A_y = modes.rows(n @ pose.rotation[0], keep).double()  # (R^T n) . I'_jv
+            center = view.X[0].mean(0)
+            A_p = pose_columns(X, center, n).double()
+            H_yy = A_y.T @ A_y * data_w
+            H_yp = A_y.T @ A_p * data_w
+            H_pp = A_p.T @ A_p * data_w + torch.diag(P)
+            g_y = A_y.T @ r * data_w
+            g_p = A_p.T @ r * data_w + P * corr_vec[f]
+            H += H_yy
+            g += g_y
+            blocks.append((H_yp, H_pp, g_p, center))
+        rms.append(math.sqrt(sq / max(n_rows, 1)))
+        rows_used = n_rows
+        if it == opt.iterations:
+            break
+        # eliminate each keyframe's pose: (H_yy - H_yp H_pp^-1 H_py) dy = -(g_y - H_yp H_pp^-1 g_p)
+        S, s = H.clone(), g.clone()
+        for b in blocks:
+            if b is None:
+                continue
+            H_yp, H_pp, g_p, _ = b
+            L = torch.linalg.solve(H_pp, torch.cat((H_yp.T, g_p[:, None]), 1))
+            S -= H_yp @ L[:, :k]
+            s -= H_yp @ L[:, k]
+        dy = -torch.linalg.solve(0.5 * (S + S.T), s)
+        y = y + dy
+        for f, b in enumerate(blocks):
+            if b is None:
+                continue
+            H_yp, H_pp, g_p, center = b
+            dp = -torch.linalg.solve(H_pp, g_p + H_yp.T @ dy)
+            corr_vec[f] = corr_vec[f] + dp
+            corrections[f] = _increment(dp, center).compose(corrections[f])
+    return IdentityFit(y, corrections, rms, rows_used)
+
+
+def _increment(dp: Tensor, center: Tensor) -> Rigid:
+    """The pose increment (w, tau) about ``center`` as a camera-frame rigid motion (1,):
+    ``X' = exp([w]) (X - c) + c + tau``."""
+    R = axis_angle_to_matrix(dp[:3].float()[None])
+    c = center.float()
+    t = c - (R[0] @ c) + dp[3:].float()
+    return Rigid(R, t[None])
+
+
+def data_rows(model: ExpressionModel, regions: dict[str, Tensor], skip: Sequence[str]) -> Tensor:
+    """(N,) bool over the model's subsample: vertices in none of the ``skip`` regions (those the
+    rig has)."""
+    out = torch.ones(model.index.shape[0], dtype=torch.bool)
+    for name in skip:
+        if name in regions:
+            out &= ~regions[name][model.index]
+    return out

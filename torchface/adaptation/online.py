@@ -1,0 +1,147 @@
+"""Online adaptation as the tracker sees it: offer tracked frames, update between frames, use the
+adapted rig.
+
+``OnlineAdaptation(template, options)``: ``offer(...)`` keeps a tracked frame as a keyframe
+when it covers new expression or view space (``keyframes``); ``due()`` says an update would use
+new keyframes; ``update()`` refits the identity over the keyframes from the current estimate
+(``identity``) and returns the update's record; ``rig()`` is the adapted rig: the template's
+topology, shape names, regions and head frame (``basis``) with the person's neutral. The
+template's expression deltas are kept (the identity models of the ICT kit and the default rig
+are linear: an identity moves the neutral, its expressions move alike).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchface.adaptation.basis import head_frame_basis
+from torchface.adaptation.identity import IdentityOptions, data_rows, fit_identity, identity_model
+from torchface.adaptation.keyframes import KeyframeOptions, KeyframeSet, crop_keyframe
+from torchface.config import ranged
+from torchface.geometry.mesh import vertex_normals
+from torchface.geometry.transforms import Rigid
+from torchface.models.rig import Rig
+from torchface.registration.face_model import ExpressionModel
+from torchface.registration.options import ExpressionOptions
+
+
+@dataclass(frozen=True)
+class AdaptOptions:
+    """enabled: adapt while tracking; background: run updates in a worker thread (live mode: the
+    frame loop does not wait), else at once between frames (reproducible); min_keyframes:
+    keyframes before the first update; min_new: new keyframes since the last update that make
+    one due; interval: frames at least between updates (an update costs tens of milliseconds:
+    a background step, not every frame's); keyframes, identity: the parts' settings."""
+
+    enabled: bool = True
+    background: bool = False
+    min_keyframes: int = ranged(3, 1, 1000)
+    min_new: int = ranged(1, 1, 1000)
+    interval: int = ranged(10, 1, 100000)
+    keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)
+    identity: IdentityOptions = field(default_factory=IdentityOptions)
+
+
+class OnlineAdaptation:
+    """The person's rig, learnt while tracking (module docstring). ``template``: a rig with an
+    identity basis; ``association``: the expression fit's options (its subsample and the
+    correspondences' rejections)."""
+
+    def __init__(
+        self, template: Rig, options: AdaptOptions | None = None, association: ExpressionOptions | None = None
+    ) -> None:
+        self.options = options or AdaptOptions()
+        self.template = template
+        self.association = association or ExpressionOptions()
+        self.basis = head_frame_basis(template)
+        self.model = ExpressionModel.from_rig(template, self.association)
+        self.modes = identity_model(self.model, self.basis)
+        self.rows = data_rows(self.model, template.regions, self.options.identity.skip_regions)
+        self.coeffs = template.neutral.new_zeros(self.basis.shape[0], dtype=torch.float64)
+        self.version = 0  # updates applied so far
+        self.keyframes = KeyframeSet(self.options.keyframes)
+        self.updates: list[dict[str, Any]] = []
+        self._new = 0  # keyframes kept since the last update
+        self._last = -(1 << 30)  # the frame index of the last update
+
+    def neutral_of(self, y: Tensor) -> tuple[Tensor, Tensor]:
+        """The adapted neutral (V, 3) at coefficients y (k,) and its normals (V, 3)."""
+        # N[v, c] = template[v, c] + sum_j y[j] basis[j, v, c]
+        N = self.template.neutral + torch.einsum("j,jvc->vc", y.to(self.basis.dtype), self.basis)
+        return N, vertex_normals(N, self.template.triangles)
+
+    def offer(
+        self,
+        index: int,
+        depth: Tensor,
+        K: Tensor,
+        cam_from_head: Rigid,
+        weights: Tensor,
+        box: tuple[int, int, int, int],
+    ) -> bool:
+        """A tracked frame: depth (H, W) metres, K (3, 3), its pose (3, 3)/(3,) and weights (m,),
+        box: the face's projected box (u0, v0, u1, v1). True if kept as a keyframe."""
+        R = cam_from_head.rotation.reshape(3, 3)
+        if not self.keyframes.wants(weights, R, self.version):
+            return False
+        m = self.options.keyframes.margin_px
+        grown = (box[0] - m, box[1] - m, box[2] + m, box[3] + m)
+        kf = crop_keyframe(depth, K, grown, cam_from_head, weights, index, self.version)
+        kept = self.keyframes.offer(kf)
+        self._new += int(kept)
+        return kept
+
+    def due(self, index: int) -> bool:
+        """Whether ``update`` at frame ``index`` would learn from keyframes it has not seen."""
+        opt = self.options
+        return (
+            opt.enabled
+            and len(self.keyframes.frames) >= opt.min_keyframes
+            and self._new >= opt.min_new
+            and index - self._last >= opt.interval
+        )
+
+    def update(self, index: int) -> dict[str, Any]:
+        """Refit the identity over the keyframes at frame ``index``; the update's record (also
+        in ``updates``)."""
+        t0 = time.perf_counter()
+        self._last = index
+        fit = fit_identity(
+            self.model,
+            self.modes,
+            self.neutral_of,
+            self.keyframes.frames,
+            self.coeffs,
+            self.options.identity,
+            self.association,
+            self.rows,
+        )
+        step = float((fit.coeffs - self.coeffs).norm())
+        self.coeffs = fit.coeffs
+        self.version += 1
+        self._new = 0
+        record = {
+            "frame": index,
+            "version": self.version,
+            "keyframes": [f.index for f in self.keyframes.frames],
+            "coeffs": [round(float(c), 5) for c in fit.coeffs],
+            "step": round(step, 5),
+            "rms_mm": [round(r * 1e3, 4) for r in fit.rms_m],
+            "rows": fit.rows,
+            "ms": round((time.perf_counter() - t0) * 1e3, 2),
+        }
+        self.updates.append(record)
+        return record
+
+    def rig(self) -> Rig:
+        """The adapted rig: the template with the person's neutral (same topology, names,
+        regions, head frame); ``meta['adaptation']`` says how it was made."""
+        N, _ = self.neutral_of(self.coeffs)
+        meta = dict(self.template.meta)
+        meta["adaptation"] = {"identity_coeffs": [float(c) for c in self.coeffs], "updates": self.version}
+        return replace(self.template, neutral=N.to(self.template.neutral.dtype), meta=meta)
