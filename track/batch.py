@@ -49,6 +49,8 @@ from pathlib import Path
 
 import torch
 
+from torchface.landmarks.source import LandmarkSource, with_landmarks
+from torchface.sensors.frame import FrameSource
 from torchface.sensors.prefetch import PrefetchSource
 from torchface.sensors.sources import open_source
 from torchface.tracking.config import TrackConfig
@@ -129,7 +131,10 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
         out.mkdir(parents=True, exist_ok=True)
         # frames are read and decoded in a thread, a few ahead, while the tracker works
         # (torchface.sensors.prefetch): the decoders release the GIL, so they overlap
-        src = PrefetchSource(open_source(cfg.source), max_frames=cfg.max_frames)
+        src: FrameSource = PrefetchSource(open_source(cfg.source), max_frames=cfg.max_frames)
+        # the colour image's landmarks, found in their own thread a few frames ahead (the model
+        # releases the GIL) when the landmark term is on and its runtime installed
+        src = with_landmarks(src, enabled=cfg.track.expression.landmarks.enabled)
         results: list[FrameResult] = []
         first_result_s: float | None = None
         first_result_cpu_s: float | None = None
@@ -170,6 +175,7 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
     o = writer.finish(fps=fps, wall_s=time.perf_counter() - t0, skipped=skipped,
                       extra={"max_frames": cfg.max_frames, "first_result_s": first_result_s,
                              "first_result_cpu_s": first_result_cpu_s,
+                             **({"landmarks": src.stats()} if isinstance(src, LandmarkSource) else {}),
                              **({"adaptation": adaptation} if adaptation is not None else {})})  # fmt: skip
     log.info(
         "tracked %d frames (%s) in %.1f s -> %s", o.frames, o.status_counts, time.perf_counter() - t0, out

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import logging
 import os
 import queue
@@ -401,10 +400,7 @@ def run(
     from track.batch import preload_detector
 
     preloading = preload_detector()
-    # live: the rig's adaptation updates run in a worker thread, so that the frame loop never
-    # waits for one (they are taken up between frames)
-    track_cfg = dataclasses.replace(cfg.track, adapt=dataclasses.replace(cfg.track.adapt, background=True))
-    tracker = open_tracker(cfg.rig, cfg.prior, track_cfg)
+    tracker = open_tracker(cfg.rig, cfg.prior, cfg.track)
     rig = tracker.rig
     preloading.join()
     streams: list[Sink] = []  # UDP sends: on the tracking thread, the lowest latency
@@ -414,6 +410,16 @@ def run(
     from torchface.sensors.sources import open_live_source
 
     src, is_live = open_live_source(cfg.source, cfg.timeout_s)
+    if is_live or cfg.realtime:
+        # frames that do not wait: the rig's adaptation updates run in a worker thread, taken up
+        # between frames, so that the frame loop never waits for one (a lockstep replay runs them
+        # in the loop, as batch does, and gives batch's results)
+        tracker.adaptation_stage.background = True
+    # landmarks in their own thread beside the tracker, one frame ahead (latency): if it falls
+    # behind, the sensor side drops frames and counts them, nothing queues up
+    from torchface.landmarks.source import LandmarkSource, with_landmarks
+
+    src = with_landmarks(src, enabled=cfg.track.expression.landmarks.enabled, ahead=1)
     try:  # outputs only once the source is open; a refused recording folder closes it again
         if cfg.vmc:
             streams.append(StreamSink.vmc(cfg.vmc, list(rig.names)))
@@ -571,7 +577,10 @@ def run(
 
     duration = time.monotonic() - t_start
     lat = np.asarray(latencies)
-    source_info = src.info() if hasattr(src, "info") else {}
+    try:  # a wrapper passes its source's info() on, and raises AttributeError without one
+        source_info = src.info() if hasattr(src, "info") else {}
+    except AttributeError:
+        source_info = {}
     sensor_dropped = int(source_info.get("counter_gaps") or 0) + int(
         source_info.get("dropped_in_reader") or 0
     )
@@ -613,6 +622,8 @@ def run(
         fps = float(getattr(src, "fps", 0.0)) or 30.0
         adaptation = write_adapted_rig(tracker, writer.out)
         extra: dict[str, Any] = {"live": stats}
+        if isinstance(src, LandmarkSource):
+            extra["landmarks"] = src.stats()
         if adaptation is not None:
             extra["adaptation"] = adaptation
         written = writer.finish(fps=fps, wall_s=time.perf_counter() - t_wall0, skipped=skipped, extra=extra)

@@ -203,6 +203,7 @@ def test_frames_are_decoded_in_the_reader_thread_with_the_same_results(
     import track.batch as batch
     from torchface.sensors.sources import open_source
     from torchface.sensors.tum import TumSource
+    from torchface.tracking.config import load_config
     from torchface.tracking.tracker import open_tracker
 
     rec, rig_path = recording
@@ -214,11 +215,15 @@ def test_frames_are_decoded_in_the_reader_thread_with_the_same_results(
         return real(self, *args)  # type: ignore[arg-type]
 
     monkeypatch.setattr(TumSource, "_decode", spy)
-    cfg = batch.BatchConfig(source=f"tum:{rec}", rig=str(rig_path), out=tmp_path / "o", max_frames=6)
+    # without landmarks: the reference below is fed the frames as they are read
+    track_cfg = load_config(None, ["expression.landmarks.enabled=false"])
+    cfg = batch.BatchConfig(
+        source=f"tum:{rec}", rig=str(rig_path), out=tmp_path / "o", max_frames=6, track=track_cfg
+    )
     res = batch.run(cfg)
     assert decoded_in == ["frame-reader"] * 6  # nothing past --max-frames was decoded
     assert _frame_reader_threads() == []
-    tracker = open_tracker(str(rig_path), None, batch.BatchConfig("", "", tmp_path).track)
+    tracker = open_tracker(str(rig_path), None, track_cfg)
     src = open_source(f"tum:{rec}")
     want = [tracker.process(src[i]) for i in range(6)]
     assert [r.status for r in res.results] == [r.status for r in want]

@@ -45,6 +45,11 @@ SETTINGS = [
     "expression.solver.max_vertices=800",
     "rigid.max_points=600",
 ]
+# live and batch compared on the frames a paced replay tracked: batch sees them under other
+# indices and without the dropped ones between them, and live runs the rig's updates in a worker
+# thread; so the rig's updates would land elsewhere, and the landmarks (tracked from frame to
+# frame, the dropped frames included in live) differ by a fraction of a pixel
+NO_ADAPT = load_config(None, [*SETTINGS, "adapt.enabled=false", "expression.landmarks.enabled=false"])
 CFG = load_config(None, SETTINGS)
 N = 16  # frames of the take
 
@@ -101,7 +106,7 @@ def _check_recording(rec: Path, take: Path, expect_frames: int | None = None) ->
 
 def test_fakenect_live_with_recording_equals_batch_of_the_tracked_frames(take: Path, tmp_path: Path) -> None:
     out, rec = tmp_path / "out", tmp_path / "rec"
-    res = run(LiveConfig(source=f"fakenect:{take}", rig="default", out=out, record=rec, track=CFG))
+    res = run(LiveConfig(source=f"fakenect:{take}", rig="default", out=out, record=rec, track=NO_ADAPT))
     s = res.stats
     assert res.stopped_by == "end" and res.error is None, s
     assert s["tracked"] + s["dropped"] == s["frames_in"]  # every delivered frame tracked or dropped
@@ -128,7 +133,9 @@ def test_fakenect_live_with_recording_equals_batch_of_the_tracked_frames(take: P
     with FakenectWriter(sub, src.intrinsics) as w:
         for i in tracked:
             w.write_raw(src[i].color, src.raw_depth(i), timestamp=src.entries[i].timestamp)
-    b = batch_run(BatchConfig(source=f"fakenect:{sub}", rig="default", out=tmp_path / "batch", track=CFG))
+    b = batch_run(
+        BatchConfig(source=f"fakenect:{sub}", rig="default", out=tmp_path / "batch", track=NO_ADAPT)
+    )
     assert b.frames == len(tracked)
     for name in ("poses.txt", "weights_rig.csv", "weights.csv"):
         assert (out / name).read_text() == (b.out / name).read_text(), name
@@ -562,3 +569,14 @@ def test_a_failing_output_fails_the_run_and_keeps_the_partial_result(take: Path,
 
     assert load_result(out).frames >= 3  # what was written before the failure stays readable
     assert not [t for t in threading.enumerate() if t.name in ("outputs", "sensor")]
+
+
+def test_live_adapts_the_rig_and_writes_it(take: Path, tmp_path: Path) -> None:
+    cfg = load_config(None, [*SETTINGS, "adapt.interval=3", "adapt.min_keyframes=2"])
+    res = run(LiveConfig(source=str(take), rig="default", out=tmp_path / "live", track=cfg))
+    assert res.stats["tracked"] == len(FakenectSource(take))
+    diag = json.loads((tmp_path / "live" / "diagnostics.json").read_text())
+    assert diag["adaptation"]["rig"] == "rig.npz" and diag["adaptation"]["updates"]
+    from torchface.models import open_rig
+
+    assert open_rig(tmp_path / "live" / "rig.npz").names == open_rig("default").names

@@ -10,9 +10,14 @@ each mode loses the infinitesimal rigid motion that best explains it on the rigi
 
 The adapted neutral ``N + sum_j y_j I'_j`` then has no first-order rigid motion of its rigid
 region for any y (a scale, which no rigid motion undoes, stays).
+
+``align_head_frame`` does the same for a rig made another way (a calibrated user rig): it moves
+the rig so that its rigid region lies on the template's.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import torch
 from torch import Tensor
@@ -62,3 +67,32 @@ def head_frame_basis(rig: Rig) -> Tensor:
     a = torch.linalg.solve(Gr @ Gr.T, Gr @ modes[:, mask].reshape(modes.shape[0], -1).T).T  # (k, 6)
     # I'[j, v, c] = I[j, v, c] - sum_s a[j, s] G[s, v, c]
     return (modes - torch.einsum("js,svc->jvc", a, G)).to(rig.neutral.dtype)
+
+
+def align_head_frame(rig: Rig, template: Rig) -> tuple[Rig, Tensor, Tensor]:
+    """``rig`` (the template's topology: a calibrated user rig) moved rigidly so that its rigid
+    region lies on the template's in the least-squares sense (Kabsch), and the rotation (3, 3)
+    and translation (3,) applied (``x' = R x + t``): a head pose of the moved rig and of the
+    template then mean the same head frame. Deltas and identity modes are rotated with it."""
+    if rig.num_vertices != template.num_vertices:
+        n, nt = rig.num_vertices, template.num_vertices
+        raise RigError(f"align_head_frame: {n} vertices, the template {nt}: not one mesh")
+    rigid = template.regions.get("rigid")
+    mask = (
+        rigid if rigid is not None and bool(rigid.any()) else torch.ones(rig.num_vertices, dtype=torch.bool)
+    )
+    A, B = rig.neutral.double()[mask], template.neutral.double()[mask]
+    ca, cb = A.mean(0), B.mean(0)
+    U, _, Vt = torch.linalg.svd((A - ca).T @ (B - cb))
+    d = torch.sign(torch.det(Vt.T @ U.T))  # a proper rotation, never a reflection
+    R = Vt.T @ torch.diag(torch.stack((d.new_ones(()), d.new_ones(()), d))) @ U.T
+    t = cb - R @ ca
+    dt = rig.neutral.dtype
+    Rf = R.to(dt)
+    moved = replace(
+        rig,
+        neutral=(rig.neutral.double() @ R.T + t).to(dt),
+        deltas=rig.deltas @ Rf.T,
+        identity=None if rig.identity is None else rig.identity @ Rf.T,
+    )
+    return moved, R, t

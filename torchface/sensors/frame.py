@@ -59,11 +59,18 @@ class Skipped:
 
 @runtime_checkable
 class FrameSource(Protocol):
-    """What trackers read from. Recordings add ``__len__`` and ``__getitem__``."""
+    """What trackers read from. Recordings add ``__len__`` and ``__getitem__``. The facts are
+    read-only here, so that a wrapper (``PrefetchSource``, ``LandmarkSource``) may pass its
+    source's on as properties."""
 
-    intrinsics: Intrinsics
-    fps: float
-    skipped: list[Skipped]
+    @property
+    def intrinsics(self) -> Intrinsics: ...
+
+    @property
+    def fps(self) -> float: ...
+
+    @property
+    def skipped(self) -> list[Skipped]: ...
 
     def __iter__(self) -> Iterator[Frame]: ...
 

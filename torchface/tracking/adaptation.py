@@ -33,7 +33,7 @@ class AdaptationStage:
         if options.enabled and rig.identity is None:
             log.info("the rig has no identity basis: it is tracked as it is (no adaptation)")
         self._online = OnlineAdaptation(rig, options, association) if self.active else None
-        self._background = options.background
+        self.background = options.background
         self._lock = threading.Lock()
         self._worker: threading.Thread | None = None
         self._ready: Rig | None = None
@@ -66,7 +66,7 @@ class AdaptationStage:
         online.offer(index, depth, K, cam_from_head, weights, box)
         if not online.due(index):
             return
-        if self._background:
+        if self.background:
             self._worker = threading.Thread(
                 target=self._update, args=(index,), name="torchface-adapt", daemon=True
             )

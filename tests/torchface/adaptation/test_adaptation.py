@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import make_tiny_rig
 from torchface.adaptation.basis import head_frame_basis, rigid_fields
 from torchface.adaptation.identity import IdentityOptions, fit_identity, identity_model
 from torchface.adaptation.keyframes import KeyframeOptions, KeyframeSet, crop_keyframe
@@ -191,3 +192,28 @@ def test_online_adaptation_updates_only_with_new_keyframes_and_keeps_the_rig_lay
     out = ad.rig()
     assert out.names == rig.names and out.triangles.shape == rig.triangles.shape
     assert torch.allclose(out.neutral, rig.neutral) and out.meta["adaptation"]["updates"] == 1
+
+
+def test_align_head_frame_undoes_a_rigid_offset_and_moves_the_shapes_with_it(rig):
+    from dataclasses import replace
+
+    from torchface.adaptation.basis import align_head_frame
+
+    R = axis_angle_to_matrix(torch.tensor([[0.05, -0.12, 0.03]], dtype=torch.float64))[0]
+    t = torch.tensor([0.004, -0.008, 0.006], dtype=torch.float64)
+    moved = replace(
+        rig,
+        neutral=(rig.neutral.double() @ R.T + t).float(),
+        deltas=(rig.deltas.double() @ R.T).float(),
+        identity=(rig.identity.double() @ R.T).float(),
+    )
+    back, R_h, t_h = align_head_frame(moved, rig)
+    assert torch.allclose(R_h, R.T, atol=1e-5) and torch.allclose(back.neutral, rig.neutral, atol=2e-6)
+    assert torch.allclose(back.deltas, rig.deltas, atol=2e-6)
+    assert torch.allclose(back.identity, rig.identity, atol=2e-6)
+    # a person's other shape is aligned on the rigid region only, and a proper rotation
+    other = rig.with_identity(torch.full((rig.identity.shape[0],), 0.8))
+    _, R_o, _ = align_head_frame(other, rig)
+    assert float(torch.det(R_o)) == pytest.approx(1.0)
+    with pytest.raises(RigError, match="not one mesh"):
+        align_head_frame(rig, make_tiny_rig())

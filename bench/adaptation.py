@@ -1,0 +1,202 @@
+"""Online adaptation (issue 17): synthetic people the template was not built for, tracked with the
+template as it is, with the template adapting while it tracks, and with their own exact rig.
+
+People: ``synthetic_user`` of the ICT face kit (identities from its 10 modes) and of the default
+rig (its 8 modes), each with its own expressions (every delta scaled, given a smooth gain field,
+some smoothed, some mixed with a neighbour shape); seeds 1000 + i, none of which chose a setting
+(the settings were chosen on seed 101 driven by ``alex_rom_4`` at 20 s). Each person performs a
+held-out real ARKit take (``alex_rom_3``, from ``--start`` s; the prior is fitted on the other two
+takes, as ``bench/track.py``) with head motion, at 0.6-0.9 m, with Kinect v1 noise.
+
+Figures per person and variant:
+- ``surf_2s``: the tracked face surface against the truth, in the camera frame (the rig in use,
+  posed, vertex by vertex), median over the frames after the first 2 s (mm); ``surf_p95``: the
+  95th percentile of the per-frame medians there; ``s1``..``s5``: the median of each second
+  (how fast it converges);
+- ``mae``: ARKit weight MAE over the whole take (the rig's weights mapped as the batch writes
+  them); correlations of jawOpen, blinks, smiles and browInnerUp where the truth moves (std >=
+  0.05);
+- ``adapt_ms``: the adaptation's share of the tracking loop per frame (mean of the ``adapt``
+  stage, updates included: the batch mode runs them in the loop), and ``cpu_med``: the tracking
+  thread's CPU time per frame.
+The exact rig is the person's own true rig: a calibrated rig (``torchface-train rig``) can only
+be farther from the truth, so ``ratio`` (adapted / exact, after 2 s) is the stricter test of the
+issue's "within 1.3x of the calibrated rig".
+
+    .venv/bin/python bench/adaptation.py [--people 8] [--rigs ict,default] [--frames 150] [--work DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._common import report  # noqa: E402
+from bench.track import DRIVE, KEYS, prior_for, rig_spec  # noqa: E402
+from torchface.models.rig import Rig  # noqa: E402
+
+VARIANTS = ("template", "adapted", "exact")
+
+
+def take(rig: Rig, out: Path, frames: int, seed: int, start_s: float, distance_m: float) -> Path:
+    from torchface.synth.sequence import SynthConfig, synthesize
+
+    if not (out / "synth.json").is_file():
+        cfg = SynthConfig(
+            frames=frames, weights=DRIVE, start_s=start_s, seed=seed, yaw_deg=25.0, pitch_deg=15.0,
+            distance_m=distance_m, overwrite=True,
+        )  # fmt: skip
+        synthesize(rig, out, cfg)
+    return out
+
+
+def track(seq: Path, rig: Rig, truth: Rig, prior: Any, adapt: bool) -> dict[str, Any]:
+    from torchface.io.livelink import read_livelink_csv
+    from torchface.io.table import read_weights_table
+    from torchface.models.names import mapping_for
+    from torchface.sensors.sources import open_source
+    from torchface.sensors.tum import read_tum_trajectory
+    from torchface.tracking.config import load_config
+    from torchface.tracking.tracker import Tracker
+
+    tracker = Tracker(rig, load_config(None, [f"adapt.enabled={'true' if adapt else 'false'}"]), prior=prior)
+    _, P = read_tum_trajectory(seq / "groundtruth.txt")
+    _, W, _ = read_weights_table(seq / "weights_gt_rig.csv")
+    A_gt = read_livelink_csv(seq / "weights_gt.csv").weights
+    to_arkit = mapping_for(rig.names).to_arkit.double()
+    face = rig.regions.get("face", torch.ones(rig.num_vertices, dtype=torch.bool))
+    surf, arkit, times, adapt_ms, cpu = [], [], [], [], []
+    fps = 30.0
+    src = open_source(str(seq))
+    try:
+        fps = float(getattr(src, "fps", fps)) or fps
+        for f in src:
+            r = tracker.process(f)
+            cpu.append(r.timings_ms.get("cpu", float("nan")))
+            adapt_ms.append(r.timings_ms.get("adapt", 0.0))
+            if r.cam_from_head is None or r.weights is None:
+                surf.append(np.nan)
+                arkit.append(np.full(A_gt.shape[1], np.nan))
+                continue
+            with torch.no_grad():
+                est = tracker.rig.evaluate(r.weights.float())[face].double()
+                est = est @ r.cam_from_head.rotation.T.double() + r.cam_from_head.translation.double()
+                gt = truth.evaluate(torch.from_numpy(W[f.index]).to(truth.neutral.dtype))[face].double()
+                gt = gt @ torch.from_numpy(P[f.index, :3, :3]).T + torch.from_numpy(P[f.index, :3, 3])
+            surf.append(float((est - gt).norm(dim=-1).median()) * 1e3)
+            arkit.append((r.weights.double() @ to_arkit.T).clamp(0, 1).numpy())
+            times.append(f.index)
+    finally:
+        src.close()
+    e = np.asarray(surf)
+    A = np.asarray(arkit)
+    first = int(2 * fps)
+    row: dict[str, Any] = {
+        "surf_2s": float(np.nanmedian(e[first:])),
+        "surf_p95": float(np.nanpercentile(e[first:], 95)),
+        **{f"s{k + 1}": float(np.nanmedian(e[int(k * fps) : int((k + 1) * fps)])) for k in range(5)},
+        "mae": float(np.nanmean(np.abs(A - A_gt[: len(A)]))),
+        "adapt_ms": float(np.mean(adapt_ms)),
+        "cpu_med": float(np.nanmedian(cpu)),
+        "updates": len(tracker.adaptation_stage.updates),
+    }
+    from torchface.models.names import ARKIT52
+
+    for name, short in KEYS.items():
+        j = list(ARKIT52).index(name)
+        g, a = A_gt[: len(A), j], A[:, j]
+        ok = np.isfinite(a)
+        row[short] = float(np.corrcoef(g[ok], a[ok])[0, 1]) if g[ok].std() >= 0.05 else None
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--people", type=int, default=8, help="synthetic people per template")
+    ap.add_argument("--rigs", default="ict,default")
+    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--start", type=float, default=60.0, help="where in the driving take (s)")
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--work", type=Path, default=Path("/tmp/torchface-bench-adapt"))
+    args = ap.parse_args()
+    from torchface.priors.prior_file import load_prior
+    from torchface.synth.user import synthetic_user
+
+    args.work.mkdir(parents=True, exist_ok=True)
+    track_work = Path("/tmp/torchface-bench-track")
+    track_work.mkdir(parents=True, exist_ok=True)
+    variants = args.variants.split(",")
+    rows: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    for rig_name in args.rigs.split(","):
+        got = rig_spec(rig_name, track_work)
+        if got is None:
+            print(f"{rig_name}: skipped (no ../shared data)")
+            continue
+        spec, template = got
+        template = template.to(dtype=torch.float32)
+        prior = load_prior(prior_for(spec, rig_name, track_work)).window_prior(torch.float64)
+        for i in range(args.people):
+            seed = 1000 + i
+            person, info = synthetic_user(template, seed=seed)
+            distance = 0.6 + 0.3 * (i % 4) / 3  # 0.6, 0.7, 0.8, 0.9 m
+            seq = take(
+                person,
+                args.work / f"{rig_name}_{seed}_{args.frames}",
+                args.frames,
+                seed,
+                args.start,
+                distance,
+            )
+            for variant in variants:
+                rig = person if variant == "exact" else template
+                row = {"rig": rig_name, "person": seed, "dist_m": round(distance, 2), "variant": variant}
+                row.update(track(seq, rig, person, prior, adapt=variant == "adapted"))
+                rows.append(row)
+                print(
+                    f"{rig_name} {seed} {variant:9s} surf {row['surf_2s']:.2f} mm (s1..s5 "
+                    + " ".join(f"{row[f's{k}']:.2f}" for k in range(1, 6))
+                    + f") mae {row['mae']:.3f} adapt {row['adapt_ms']:.1f} ms",
+                    flush=True,
+                )
+    # the spread over people, per rig and variant, and the adapted/exact ratio per person
+    summary: list[dict[str, Any]] = []
+    for rig_name in sorted({r["rig"] for r in rows}):
+        for variant in variants:
+            sel = [r for r in rows if r["rig"] == rig_name and r["variant"] == variant]
+            if not sel:
+                continue
+            s = np.array([r["surf_2s"] for r in sel])
+            m = np.array([r["mae"] for r in sel])
+            summary.append({
+                "rig": rig_name, "person": "all", "dist_m": None, "variant": variant,
+                "surf_2s": float(np.median(s)), "surf_p95": float(s.max()),
+                **{f"s{k}": float(np.median([r[f"s{k}"] for r in sel])) for k in range(1, 6)},
+                "mae": float(np.median(m)), "adapt_ms": float(np.mean([r["adapt_ms"] for r in sel])),
+                "cpu_med": float(np.median([r["cpu_med"] for r in sel])), "updates": None,
+                "mae_max": float(m.max()),
+            })  # fmt: skip
+    for r in rows:
+        if r["variant"] == "adapted":
+            ex = [
+                x
+                for x in rows
+                if x["rig"] == r["rig"] and x["person"] == r["person"] and x["variant"] == "exact"
+            ]
+            r["ratio"] = r["surf_2s"] / ex[0]["surf_2s"] if ex else None
+    cols = ["rig", "person", "dist_m", "variant", "surf_2s", "surf_p95", "s1", "s2", "s3", "s4", "s5", "mae",
+            *KEYS.values(), "ratio", "adapt_ms", "cpu_med", "updates"]  # fmt: skip
+    report("adaptation", cols, rows + summary, {"frames": args.frames, "start_s": args.start,
+                                                 "wall_s": round(time.perf_counter() - t0, 1)})  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,71 @@
+"""A tracking run that adapts the rig leaves the adapted rig in its result, which the other
+commands accept as the rig the take was tracked with."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchface.models import open_rig
+from torchface.models.rig import save_rig
+from torchface.synth.user import synthetic_user
+from track.cli import main
+from track.rig_record import RigMismatchError, check_result_rig, rig_identity
+
+
+@pytest.fixture(scope="module")
+def take(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    from torchface.render.offscreen import import_pyrender
+    from torchface.synth.sequence import SynthConfig, synthesize
+
+    try:
+        import_pyrender()
+    except ImportError as e:
+        pytest.skip(f"rendering needs the 'render' extra: {e}")
+    root = tmp_path_factory.mktemp("adapt")
+    template = open_rig("default")
+    person, _ = synthetic_user(template, seed=3, identity_scale=1.5)
+    synthesize(person, root / "take", SynthConfig(frames=24, seed=3, yaw_deg=15.0, distance_m=0.7))
+    return root / "take", save_rig(template, root / "template.npz")
+
+
+def _batch(take: Path, rig: Path, out: Path, *flags: str) -> dict:
+    # landmarks off: this is about the rig the run writes, not the landmark term
+    args = ["batch", "--source", str(take), "--rig", str(rig), "--out", str(out)]
+    assert (
+        main([*args, "--set", "expression.landmarks.enabled=false", "--set", "adapt.interval=4", *flags]) == 0
+    )
+    return json.loads((out / "diagnostics.json").read_text())
+
+
+def test_batch_writes_the_adapted_rig_and_export_accepts_it(take, tmp_path):
+    rec, template_path = take
+    out = tmp_path / "out"
+    diag = _batch(rec, template_path, out)
+    adapted = open_rig(out / "rig.npz")
+    template = open_rig(template_path)
+    assert adapted.names == template.names and adapted.num_vertices == template.num_vertices
+    assert torch.equal(adapted.triangles, template.triangles)
+    assert not torch.allclose(adapted.neutral, template.neutral)  # the person's own neutral
+    ad = diag["adaptation"]
+    assert ad["rig"] == "rig.npz" and ad["rig_identity"] == rig_identity(adapted)
+    assert ad["updates"] and all(u["rows"] > 0 for u in ad["updates"])
+    # the adapted rig and the input rig are both the result's; another rig is not
+    check_result_rig(diag, adapted, "rig.npz", out)
+    check_result_rig(diag, template, str(template_path), out)
+    other = template.with_identity(torch.ones(template.identity.shape[0]))
+    with pytest.raises(RigMismatchError):
+        check_result_rig(diag, other, "other.npz", out)
+    code = main(["export", "--result", str(out), "--rig", str(out / "rig.npz"), "--format", "csv",
+                 "--out", str(tmp_path / "take.csv")])  # fmt: skip
+    assert code == 0 and (tmp_path / "take.csv").is_file()
+
+
+def test_no_adapt_writes_no_rig(take, tmp_path):
+    rec, template_path = take
+    diag = _batch(rec, template_path, tmp_path / "out", "--no-adapt")
+    assert "adaptation" not in diag and not (tmp_path / "out" / "rig.npz").exists()
+    assert diag["config"]["adapt"]["enabled"] is False
