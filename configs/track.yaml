@@ -113,3 +113,30 @@ expression:                 # the non-rigid stage: blendshape weights by a MAP f
     offset_px: 10.0         # [0, 1000] the landmarks' shared 2D offset (colour registered to depth only
                             # approximately): std of its Gaussian prior, eliminated per frame (0 = none);
                             # measured: a 3 px misregistration raised the weight MAE 0.072 -> 0.093 without it
+adapt:                      # online adaptation of the rig to the person (torchface/adaptation): the identity
+                            # in the rig's identity basis, learnt from keyframes while tracking (a rig without
+                            # an identity basis is tracked as it is); the result folder gets rig.npz
+  enabled: true             # --adapt / --no-adapt
+  background: false         # updates in a worker thread (live sets it when frames do not wait)
+  min_keyframes: 3          # [1, 1000] keyframes before the first update
+  min_new: 1                # [1, 1000] new keyframes since the last update that make one due
+  interval: 10              # [1, 100000] frames at least between updates
+  keyframes:
+    capacity: 12            # [1, 1000] frames kept
+    min_novelty: 0.3        # [0, 100] distance to the kept frames a frame needs: |x - x_f| (weights) with
+                            # the head rotation between them over view_deg
+    view_deg: 20.0          # (0, 180]
+    margin_px: 16           # [0, 1000] depth kept around the face's projected box
+    refresh: true           # a frame near a kept one tracked with an older rig replaces it
+  identity:
+    iterations: 3           # [1, 100] Gauss-Newton iterations per update
+    sigma_m: 0.002          # (0, 1] depth noise of one row
+    row_correlation: 30.0   # [1, 1e6] rows per independent measurement (Kinect noise is correlated over
+                            # several pixels): against the identity modes' N(0, 1) prior
+    pose_sigma_deg: 2.0     # (0, 90] prior std of each keyframe's rigid correction
+    pose_sigma_m: 0.005     # (0, 1]
+    max_distance_m: 0.01    # (0, 1] correspondence gate
+    skip_regions: [mouth, eye_left, eye_right, brow_left, brow_right]  # no rows there: where expressions
+                            # move the face most, a tracked weight's error would be learnt as the shape
+                            # (measured on the exact default rig: surface error after 2 s 1.03 mm with all
+                            # regions, 0.54 with these left out; 0.50 not adapting)
