@@ -19,11 +19,12 @@ Figures per person and variant:
 - ``adapt_ms``: the adaptation's share of the tracking loop per frame (mean of the ``adapt``
   stage, updates included: the batch mode runs them in the loop), and ``cpu_med``: the tracking
   thread's CPU time per frame.
-The exact rig is the person's own true rig: a calibrated rig (``torchface-train rig``) can only
-be farther from the truth, so ``ratio`` (adapted / exact, after 2 s) is the stricter test of the
-issue's "within 1.3x of the calibrated rig".
+``exact-adapted``: the person's own rig adapting too (an exact rig must track at least as well
+adapting as not). The exact rig is the person's own true rig: a calibrated rig
+(``torchface-train rig``) can only be farther from the truth, so ``ratio`` (adapted / exact, after
+2 s) is the stricter test of the issue's "within 1.3x of the calibrated rig".
 
-    .venv/bin/python bench/adaptation.py [--people 8] [--rigs ict,default] [--frames 150] [--work DIR]
+    .venv/bin/python bench/adaptation.py [--people 4] [--rigs ict,default] [--frames 150] [--work DIR]
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from bench._common import report  # noqa: E402
 from bench.track import DRIVE, KEYS, prior_for, rig_spec  # noqa: E402
 from torchface.models.rig import Rig  # noqa: E402
 
-VARIANTS = ("template", "adapted", "exact")
+VARIANTS = ("template", "adapted", "exact", "exact-adapted")
 
 
 def take(rig: Rig, out: Path, frames: int, seed: int, start_s: float, distance_m: float) -> Path:
@@ -120,7 +121,7 @@ def track(seq: Path, rig: Rig, truth: Rig, prior: Any, adapt: bool) -> dict[str,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--people", type=int, default=8, help="synthetic people per template")
+    ap.add_argument("--people", type=int, default=4, help="synthetic people per template")
     ap.add_argument("--rigs", default="ict,default")
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--start", type=float, default=60.0, help="where in the driving take (s)")
@@ -157,9 +158,9 @@ def main() -> None:
                 distance,
             )
             for variant in variants:
-                rig = person if variant == "exact" else template
+                rig = person if variant.startswith("exact") else template
                 row = {"rig": rig_name, "person": seed, "dist_m": round(distance, 2), "variant": variant}
-                row.update(track(seq, rig, person, prior, adapt=variant == "adapted"))
+                row.update(track(seq, rig, person, prior, adapt=variant.endswith("adapted")))
                 rows.append(row)
                 print(
                     f"{rig_name} {seed} {variant:9s} surf {row['surf_2s']:.2f} mm (s1..s5 "

@@ -129,13 +129,15 @@ adapt:                      # online adaptation of the rig to the person (torchf
     margin_px: 16           # [0, 1000] depth kept around the face's projected box
     refresh: true           # a frame near a kept one tracked with an older rig replaces it
   identity:
-    iterations: 3           # [1, 100] Gauss-Newton iterations per update
+    iterations: 2           # [1, 100] Gauss-Newton iterations per update
     sigma_m: 0.002          # (0, 1] depth noise of one row
     row_correlation: 30.0   # [1, 1e6] rows per independent measurement (Kinect noise is correlated over
                             # several pixels): against the identity modes' N(0, 1) prior
     pose_sigma_deg: 2.0     # (0, 90] prior std of each keyframe's rigid correction
     pose_sigma_m: 0.005     # (0, 1]
     max_distance_m: 0.01    # (0, 1] correspondence gate
+    max_vertices: 1500      # [10, 1e6] template vertices used (evenly strided)
+    final_rms: false        # re-associate after the last iteration for its RMS (diagnostics)
     skip_regions: [mouth, eye_left, eye_right, brow_left, brow_right]  # no rows there: where expressions
                             # move the face most, a tracked weight's error would be learnt as the shape
                             # (measured on the exact default rig: surface error after 2 s 1.03 mm with all

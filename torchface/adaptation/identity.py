@@ -41,19 +41,23 @@ from torchface.registration.view import View
 
 @dataclass(frozen=True)
 class IdentityOptions:
-    """iterations: Gauss-Newton iterations per update; sigma_m: depth noise of one row;
-    row_correlation: rows per independent measurement (module docstring); pose_sigma_deg /
-    pose_sigma_m: the per-keyframe correction's prior std; max_distance_m: the association's
-    gate; skip_regions: rig regions whose vertices give no rows (where expressions move the
-    face most and depth sees least: a mouth or a lid the tracked weights got slightly wrong
-    would otherwise be learnt as the person's shape)."""
+    """iterations: Gauss-Newton iterations per update; sigma_m: depth noise of one row; row_correlation:
+    rows per independent measurement (module docstring); pose_sigma_deg / pose_sigma_m: the per-keyframe
+    correction's prior std; max_distance_m: the association's gate; max_vertices: the template's
+    vertices used (evenly strided; a few hundred rows per keyframe determine ten coefficients well);
+    final_rms: re-associate once more after the last iteration, for its RMS (diagnostics; one more pass
+    over the keyframes); skip_regions: rig regions whose vertices give no rows (where expressions move
+    the face most and depth sees least: a mouth or a lid the tracked weights got slightly wrong would
+    otherwise be learnt as the person's shape)."""
 
-    iterations: int = ranged(3, 1, 100)
+    iterations: int = ranged(2, 1, 100)
     sigma_m: float = ranged(0.002, 0.0, 1.0, lo_open=True)
     row_correlation: float = ranged(30.0, 1.0, 1e6)
     pose_sigma_deg: float = ranged(2.0, 0.0, 90.0, lo_open=True)
     pose_sigma_m: float = ranged(0.005, 0.0, 1.0, lo_open=True)
     max_distance_m: float = ranged(0.01, 0.0, 1.0, lo_open=True)
+    max_vertices: int = ranged(1500, 10, 1_000_000)
+    final_rms: bool = False
     skip_regions: list[str] = field(
         default_factory=lambda: ["mouth", "eye_left", "eye_right", "brow_left", "brow_right"]
     )
@@ -63,7 +67,7 @@ class IdentityOptions:
 class IdentityFit:
     """coeffs (k,) float64; corrections: per keyframe, the rigid correction (1,) to compose
     before its pose (``corrected = correction.compose(pose)``); rms_m: the geometry RMS
-    residual over accepted rows before each iteration and at the end (iterations + 1,);
+    residual over accepted rows before each iteration, and at the end with ``final_rms``;
     rows: accepted rows of the last iteration."""
 
     coeffs: Tensor
@@ -116,7 +120,7 @@ def fit_identity(
     corrections = [Rigid.identity(1, dtype=torch.float32) for _ in keyframes]
     rms: list[float] = []
     rows_used = 0
-    for it in range(opt.iterations + 1):
+    for it in range(opt.iterations + int(opt.final_rms)):
         neutral, normals = neutral_of(y.to(model.neutral.dtype))
         m_y = with_neutral(model, neutral, normals)
         H = torch.eye(k, dtype=torch.float64)  # the prior |y|^2

@@ -59,7 +59,9 @@ class OnlineAdaptation:
         self.template = template
         self.association = association or ExpressionOptions()
         self.basis = head_frame_basis(template)
-        self.model = ExpressionModel.from_rig(template, self.association)
+        # the identity's own subsample: far fewer rows than the expression fit needs
+        sub = replace(self.association, max_vertices=self.options.identity.max_vertices)
+        self.model = ExpressionModel.from_rig(template, sub)
         self.modes = identity_model(self.model, self.basis)
         self.rows = data_rows(self.model, template.regions, self.options.identity.skip_regions)
         self.coeffs = template.neutral.new_zeros(self.basis.shape[0], dtype=torch.float64)

@@ -7,7 +7,7 @@ Built once per rig (``ExpressionModel.from_rig``); every term of the fit reads i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import kornia.filters as kf
@@ -78,6 +78,21 @@ class ExpressionModel:
             texture_gain=gain,
             texture_rows=rows,
             **_albedo_fields(rig, idx),
+        )
+
+    def reshaped(self, rig: Rig) -> ExpressionModel:
+        """This model for ``rig``, a rig of the same topology, regions and texture with other
+        geometry (one adapted to a person): the subsample, texture weights and albedo are kept
+        (they depend on the regions and the texture, and rebuilding the albedo costs ~0.1 s),
+        the neutral, its normals and the deltas are ``rig``'s."""
+        i = self.index
+        deltas = rig.deltas[:, i].to(self.deltas.dtype)
+        return replace(
+            self,
+            neutral=rig.neutral[i].to(self.neutral.dtype),
+            deltas=deltas,
+            deltas_cnk=deltas.permute(2, 1, 0).contiguous(),
+            neutral_normals=rig.normals(rig.neutral)[i].to(self.neutral.dtype),
         )
 
     def to(self, dtype: torch.dtype) -> ExpressionModel:

@@ -112,7 +112,7 @@ class ExpressionStage:
         the texture reference stay (they are per vertex and per shape)."""
         self._rig = rig
         if self._model is not None:
-            self._model = ExpressionModel.from_rig(rig, self._config.solver)
+            self._model = self._model.reshaped(rig)
         self._landmarks = None  # the landmarks' points on the new rig, made at the next use
 
     def reset(self) -> None:

@@ -103,6 +103,20 @@ class IcpModel:
         self.points, self.normals = self._model_points(weights)
         self._normals_at = self.points  # the points the normals were computed at
 
+    def reshaped(self, rig: Rig) -> IcpModel:
+        """This model for ``rig``, of the same topology and regions with other geometry (an
+        adapted rig): the same points of it, posed in the same expression."""
+        new = object.__new__(IcpModel)
+        new._rig = rig
+        new._idx = self._idx
+        new.vertex_weights = self.vertex_weights
+        new._sub_neutral = rig.neutral[self._idx]
+        new._sub_deltas = rig.deltas[:, self._idx]
+        new.weights = self.weights
+        new.points, new.normals = new._model_points(self.weights)
+        new._normals_at = new.points
+        return new
+
     def _model_points(self, weights: Tensor) -> tuple[Tensor, Tensor]:
         verts = self._rig.evaluate(weights)
         return verts[self._idx].contiguous(), self._rig.normals(verts)[self._idx].contiguous()
@@ -148,7 +162,7 @@ class RigidStage:
     def set_rig(self, rig: Rig) -> None:
         """Register ``rig`` from now on (an adapted one: same topology), posed in the current
         expression; the pose stays."""
-        self.model = IcpModel(rig, self._rigid, self.model.weights)
+        self.model = self.model.reshaped(rig)
 
     def follow(self, depth: Tensor, K: Tensor) -> RigidStep:
         """ICP from ``pose`` (which must be set); the pose moves on only when accepted.

@@ -165,7 +165,7 @@ def test_identity_fit_recovers_a_person_from_noise_free_depth(rig):
         ad.neutral_of,
         frames,
         torch.zeros(basis.shape[0]),
-        IdentityOptions(iterations=6, row_correlation=1.0, sigma_m=1e-4),
+        IdentityOptions(iterations=6, row_correlation=1.0, sigma_m=1e-4, final_rms=True),
     )
     # the surface as the camera sees it, each keyframe at its corrected pose, against the truth
     face = rig.regions["face"]

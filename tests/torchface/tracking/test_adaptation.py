@@ -82,3 +82,23 @@ def test_no_adapt_keeps_the_rig(person, template):
     _, take = person
     _, tracker = _surface_errors_mm(take, person[0], ["adapt.enabled=false"], template)
     assert torch.equal(tracker.rig.neutral, template.neutral) and tracker.adaptation_stage.updates == []
+
+
+def test_a_reshaped_model_equals_one_built_from_the_adapted_rig(template):
+    """What the tracker swaps in between frames is what building the models afresh gives."""
+    from torchface.registration.face_model import ExpressionModel
+    from torchface.tracking.config import TrackConfig
+    from torchface.tracking.rigid import IcpModel
+
+    person, _ = synthetic_user(template, seed=2)
+    w = torch.zeros(template.num_shapes)
+    w[3] = 0.4
+    built, reshaped = ExpressionModel.from_rig(person), ExpressionModel.from_rig(template).reshaped(person)
+    for name in ("index", "neutral", "deltas", "deltas_cnk", "neutral_normals", "texture_gain", "albedo"):
+        a, b = getattr(built, name), getattr(reshaped, name)
+        assert (a is None and b is None) or torch.allclose(a, b, atol=1e-6), name
+    cfg = TrackConfig().rigid
+    icp_built, icp_reshaped = IcpModel(person, cfg, w), IcpModel(template, cfg, w).reshaped(person)
+    assert torch.allclose(icp_built.points, icp_reshaped.points, atol=1e-7)
+    assert torch.allclose(icp_built.normals, icp_reshaped.normals, atol=1e-6)
+    assert torch.equal(icp_built.vertex_weights, icp_reshaped.vertex_weights)
