@@ -6,7 +6,8 @@ the ground truth written beside a synthetic sequence:
 - pose: rotation error (degrees) and translation error (mm) of ``poses.txt`` vs ``groundtruth.txt``;
 - face geometry: per-vertex distance (mm) between the tracked and the true expression *in the head
   frame* (``weights_rig.csv`` vs ``weights_gt_rig.csv``), so pose and expression errors stay
-  apart; over the rig's ``face`` region when it has one;
+  apart; over the rig's ``face`` region when it has one; with the result's adapted rig
+  (``rig.npz``) when the run adapted one, since its weights are that rig's;
 - ARKit weights: mean absolute error over all 52 and the correlation with the truth per shape
   (``weights.csv`` vs ``weights_gt.csv``); shapes that never move in the truth get no correlation;
 - jitter: the mean vertex acceleration (second difference, mm per frame^2) of the tracked face
@@ -45,6 +46,7 @@ from torchface.models.rig import Rig
 from torchface.sensors.tum import read_tum_trajectory, write_tum_trajectory
 from track.outputs import DIAGNOSTICS, DIAGNOSTICS_FORMAT, DIAGNOSTICS_VERSION, POSES, WEIGHTS, WEIGHTS_RIG
 from track.result import match_times
+from track.rig_record import ADAPTED_RIG
 
 TRUTH_FILES = ("groundtruth.txt", "weights_gt_rig.csv", "weights_gt.csv")
 RESULT_FILES = (POSES, WEIGHTS_RIG, WEIGHTS)
@@ -105,8 +107,15 @@ def _compare(result_dir: Path, truth_dir: Path, rig: Rig, truth_rig: Rig | None 
         )
     je, jg = _match(tw_est, tw_gt)
     face = rig.regions.get("face", torch.ones(rig.num_vertices, dtype=torch.bool))
+    # a run that adapted the rig to the person: its weights are the adapted rig's (rig.npz)
+    adapted = result_dir / ADAPTED_RIG
+    from torchface.models import open_rig
+
+    est_rig = open_rig(adapted).to(dtype=rig.neutral.dtype) if adapted.is_file() else rig
+    if est_rig.names != rig.names or est_rig.num_vertices != rig.num_vertices:
+        raise TorchfaceError(f"{adapted}: not an adaptation of the rig (other names or vertices)")
     with torch.no_grad():
-        v_est = rig.evaluate(torch.from_numpy(w_est[je]).to(rig.neutral.dtype))[:, face]
+        v_est = est_rig.evaluate(torch.from_numpy(w_est[je]).to(rig.neutral.dtype))[:, face]
         v_gt = true_rig.evaluate(torch.from_numpy(w_gt[jg]).to(true_rig.neutral.dtype))[:, face]
     vert_mm = ((v_est - v_gt).norm(dim=-1) * 1e3).numpy()
     masks: dict[str, np.ndarray] = {}

@@ -69,3 +69,17 @@ def test_no_adapt_writes_no_rig(take, tmp_path):
     diag = _batch(rec, template_path, tmp_path / "out", "--no-adapt")
     assert "adaptation" not in diag and not (tmp_path / "out" / "rig.npz").exists()
     assert diag["config"]["adapt"]["enabled"] is False
+
+
+def test_evaluate_uses_the_adapted_rig(take, tmp_path):
+    from track.evaluate import evaluate
+
+    rec, template_path = take
+    out = tmp_path / "out"
+    _batch(rec, template_path, out)
+    template = open_rig(template_path)
+    truth = synthetic_user(template, seed=3, identity_scale=1.5)[0]
+    with_adapted = evaluate(out, rec, template, truth_rig=truth)
+    (out / "rig.npz").rename(tmp_path / "moved.npz")  # the same weights on the template's neutral
+    without = evaluate(out, rec, template, truth_rig=truth)
+    assert with_adapted["vertex_mm"]["median"] < without["vertex_mm"]["median"]
