@@ -137,12 +137,12 @@ def bench_one(name: str, template: Rig, scans_kind: str, seed: int) -> dict[str,
         "user_expr_aligned_median_mm": expr_a["median_mm"],
         "user_expr_aligned_p95_mm": expr_a["p95_mm"],
         "user_heldout_aligned_median_mm": held_a["median_mm"],
-        # the user rig's head frame against the truth's (the template's): after the fix in
-        # train/rig.py (align_head_frame) this is the identity's own share only
+        # the user rig's head frame against the truth's (the template's), and its rigid region
+        # against the template's (train/rig.py's report)
         "frame_offset_mm": float(np.linalg.norm(ta) * 1e3),
         "frame_offset_deg": float(np.degrees(np.arccos(np.clip((np.trace(Ra) - 1) / 2, -1, 1)))),
-        "head_frame_fix_deg": rep.get("head_frame", {}).get("rotation_deg"),
-        "head_frame_fix_mm": rep.get("head_frame", {}).get("rigid_region_moved_mm"),
+        "rigid_vs_template_deg": rep.get("head_frame", {}).get("rotation_deg"),
+        "rigid_vs_template_mm": rep.get("head_frame", {}).get("rigid_region_mm"),
         "template_expr_median_mm": expr_t["median_mm"],
         "template_expr_p95_mm": expr_t["p95_mm"],
         "user_heldout_median_mm": held_u["median_mm"],
@@ -194,8 +194,8 @@ def main() -> None:
         details[name] = out
     cols = [
         "template", "scans", "user_expr_median_mm", "user_expr_p95_mm", "user_expr_aligned_median_mm",
-        "user_expr_aligned_p95_mm", "frame_offset_deg", "frame_offset_mm", "head_frame_fix_deg",
-        "head_frame_fix_mm", "template_expr_median_mm",
+        "user_expr_aligned_p95_mm", "frame_offset_deg", "frame_offset_mm", "rigid_vs_template_deg",
+        "rigid_vs_template_mm", "template_expr_median_mm",
         "template_expr_p95_mm", "user_heldout_median_mm", "template_heldout_median_mm", "identity_rms_mm",
         "nonrigid_rms_median_mm", "ebfr_residual_mm", "weights_err_generic", "weights_err_ebfr",
     ]  # fmt: skip
