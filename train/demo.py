@@ -17,7 +17,8 @@ Stages (each logged and reported with its wall time), all under ``cfg.out``:
 6. a held-out performance of the user (generated animation the prior never saw, head motion,
    Kinect noise) with ground truth;
 7. tracking it with the user's rig as the live path does (``track/live.py`` on the recording,
-   every frame taken in order), and once more with the untouched template for comparison;
+   every frame taken in order), and once more with the template for comparison (both runs adapt
+   their rig to the person while they track: ``adapt``);
 8. the animation written for the tools (Live Link Face CSV beside the tracking result, a glTF
    with the user's rig and the animation), the QA overlay video and the summary picture;
 9. the figures against the ground truth: pose, face vertices (user rig and template), ARKit
@@ -223,7 +224,7 @@ def _report_figures(result: DemoResult, report: Callable[[str], None]) -> None:
     t = result.summary.get("tracking_template")
     if t:
         report(
-            f"the same take tracked with the untouched template: face vertices median "
+            f"the same take tracked with the template (adapting to the person): face vertices median "
             f"{t['vertex_mm']['median']:.2f} mm (p95 {t['vertex_mm']['p95']:.2f} mm), ARKit weights MAE "
             f"{t['arkit_mae']:.3f}"
         )
