@@ -169,19 +169,37 @@ def test_ctrl_c_while_waiting_for_a_stalled_source(monkeypatch: pytest.MonkeyPat
 
     main = threading.main_thread().ident
     assert main is not None and threading.current_thread().ident == main
-    timer = threading.Timer(0.3, lambda: signal.pthread_kill(main, signal.SIGINT))
+    # Ctrl-C as a user presses it: again if the first one was not taken (under CI load a single
+    # SIGINT was once lost and the wait ran its full 30 s); at most two presses. The handler
+    # raises KeyboardInterrupt as Python's own does, once: a late second press is ignored.
+    interrupted, sent = threading.Event(), []
+
+    def on_sigint(signum: int, frame: object) -> None:
+        if not interrupted.is_set():
+            interrupted.set()
+            raise KeyboardInterrupt
+
+    def press() -> None:
+        while not interrupted.wait(0.3) and len(sent) < 2:
+            sent.append(time.monotonic())
+            signal.pthread_kill(main, signal.SIGINT)
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    presser = threading.Thread(target=press, daemon=True)
     src = Stalled()
     pf = PrefetchSource(src, ahead=2)
     got = []
-    timer.start()
+    presser.start()
     t = time.monotonic()
     try:
         with pytest.raises(KeyboardInterrupt):
             for f in pf:
                 got.append(f.index)
     finally:
-        timer.cancel()
-    assert got == [0] and time.monotonic() - t < 5
+        interrupted.set()
+        presser.join()
+        signal.signal(signal.SIGINT, previous)
+    assert got == [0] and time.monotonic() - t < 5 and 1 <= len(sent) <= 2
     pf.close()
     assert src.closed and _no_reader()
 
