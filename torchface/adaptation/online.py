@@ -26,7 +26,7 @@ from torchface.config import ranged
 from torchface.geometry.mesh import vertex_normals
 from torchface.geometry.transforms import Rigid
 from torchface.models.rig import Rig
-from torchface.registration.face_model import ExpressionModel
+from torchface.registration.face_model import ExpressionModel, face_box
 from torchface.registration.options import ExpressionOptions
 
 
@@ -84,16 +84,15 @@ class OnlineAdaptation:
         K: Tensor,
         cam_from_head: Rigid,
         weights: Tensor,
-        box: tuple[int, int, int, int],
     ) -> bool:
-        """A tracked frame: depth (H, W) metres, K (3, 3), its pose (3, 3)/(3,) and weights (m,),
-        box: the face's projected box (u0, v0, u1, v1). True if kept as a keyframe."""
+        """A tracked frame: depth (H, W) metres, K (3, 3), its pose (3, 3)/(3,) and weights (m,).
+        True if kept as a keyframe (only then is the face's box projected: most frames are not)."""
         R = cam_from_head.rotation.reshape(3, 3)
         if not self.keyframes.wants(weights, R, self.version):
             return False
-        m = self.options.keyframes.margin_px
-        grown = (box[0] - m, box[1] - m, box[2] + m, box[3] + m)
-        kf = crop_keyframe(depth, K, grown, cam_from_head, weights, index, self.version)
+        pose = Rigid(R.float()[None], cam_from_head.translation.float().reshape(1, 3))
+        box = face_box(self.model, pose, weights.float()[None], K, margin_px=self.options.keyframes.margin_px)
+        kf = crop_keyframe(depth, K, box, cam_from_head, weights, index, self.version)
         kept = self.keyframes.offer(kf)
         self._new += int(kept)
         return kept

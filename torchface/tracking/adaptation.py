@@ -55,7 +55,6 @@ class AdaptationStage:
         K: Tensor,
         cam_from_head: Rigid,
         weights: Tensor,
-        box: tuple[int, int, int, int],
     ) -> None:
         """A tracked frame (``OnlineAdaptation.offer``); runs an update when one is due."""
         online = self._online
@@ -63,7 +62,7 @@ class AdaptationStage:
             return
         if self._worker is not None and self._worker.is_alive():
             return  # the keyframes stay as the running update sees them
-        online.offer(index, depth, K, cam_from_head, weights, box)
+        online.offer(index, depth, K, cam_from_head, weights)
         if not online.due(index):
             return
         if self.background:

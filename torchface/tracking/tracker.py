@@ -43,7 +43,6 @@ from torchface.landmarks.types import LandmarkEmbedding
 from torchface.models.rig import Rig
 from torchface.priors.runtime import MappedWindowPrior, PriorNamesError, WindowPrior, prior_for_rig
 from torchface.registration.detect import FaceDetection
-from torchface.registration.face_model import face_box
 from torchface.registration.filter import PoseFilter
 from torchface.sensors.frame import Frame
 from torchface.tracking.adaptation import AdaptationStage
@@ -238,8 +237,10 @@ class Tracker:
                 lap("filter")
                 step = self._fit(frame, depth, K, filtered)
                 lap("expression")
-        if step is not None and filtered is not None and update.status == "tracking":
-            self._adapt(frame.index, depth, K, filtered, step.weights)
+        # a fitted expression (not a fixed one) of a frame tracked on from the last
+        fitted = self.expression_stage.model is not None and update.status == "tracking"
+        if fitted and step is not None and filtered is not None:
+            self.adaptation_stage.observe(frame.index, depth, K, filtered, step.weights)
             lap("adapt")
         # the last ICP run on this frame: from the detection if one ran, else from the last pose
         icp = acquired.icp if acquired is not None else None
@@ -272,14 +273,6 @@ class Tracker:
         self.rig = rig.to(dtype=torch.float32)
         self.rigid_stage.set_rig(self.rig)
         self.expression_stage.set_rig(self.rig)
-
-    def _adapt(self, index: int, depth: Tensor, K: Tensor, cam_from_head: Rigid, weights: Tensor) -> None:
-        model = self.expression_stage.model
-        if not self.adaptation_stage.active or model is None:
-            return
-        pose = Rigid(cam_from_head.rotation.float()[None], cam_from_head.translation.float()[None])
-        box = face_box(model, pose, weights[None].float(), K)
-        self.adaptation_stage.observe(index, depth, K, cam_from_head, weights, box)
 
     def _fit(self, frame: Frame, depth: Tensor, K: Tensor, cam_from_head: Rigid) -> ExpressionStep:
         """The expression stage at ``cam_from_head``; its weights become what ICP registers next."""

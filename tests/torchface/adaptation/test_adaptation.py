@@ -185,7 +185,7 @@ def test_online_adaptation_updates_only_with_new_keyframes_and_keeps_the_rig_lay
     assert not ad.due(0)
     depth = torch.zeros(480, 640)
     K = Intrinsics.kinect_v1().K(torch.float32)
-    assert ad.offer(0, depth, K, look_at_head(0.6), rig.zeros(), (200, 150, 440, 330))
+    assert ad.offer(0, depth, K, look_at_head(0.6), rig.zeros())
     assert ad.due(0)
     rec = ad.update(0)  # no depth: no rows, the prior keeps the template
     assert rec["rows"] == 0 and not ad.due(1)
