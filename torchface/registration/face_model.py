@@ -53,6 +53,13 @@ class ExpressionModel:
     albedo_sigma: Tensor | None = None
     texels_per_m: Tensor | None = None
 
+    def __post_init__(self) -> None:
+        # every round flattens the deltas to (m, 3N) for the blend (``View.of``): on a layout
+        # that is not contiguous (a point model built by einsum, say) that reshape copied them,
+        # twice per frame (measured: 0.6 ms a copy for the landmarks' 468 points)
+        if not self.deltas.is_contiguous():
+            object.__setattr__(self, "deltas", self.deltas.contiguous())
+
     @classmethod
     def from_rig(cls, rig: Rig, options: ExpressionOptions | None = None) -> ExpressionModel:
         opt = options or ExpressionOptions()
