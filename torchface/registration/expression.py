@@ -85,6 +85,7 @@ def fit_expression(
     initial: bool = False,
     joint: bool = False,
     landmarks: LandmarkTarget | None = None,
+    view: View | None = None,
 ) -> ExpressionResult:
     """Blendshape weights of a batch of frames with the head pose fixed (or refined: ``joint``).
 
@@ -99,7 +100,9 @@ def fit_expression(
     face's centroid per round (``terms.base.pose_columns``); the refined pose is
     ``result.cam_from_head``; landmarks: the frames' landmarks and their points on the rig
     (``terms.landmarks.LandmarkRig.observe``; the term's settings travel with them), or None
-    (no landmark term; also with their ``options.enabled`` off).
+    (no landmark term; also with their ``options.enabled`` off); view: ``View.of(model, pose,
+    x0 clamped to [0, 1], images.K)`` when the caller has it (the tracker's face box): the first
+    round's, not computed again (a multi-start fit ignores it).
     """
     opt = options or ExpressionOptions()
     if isinstance(texture, str):
@@ -109,7 +112,9 @@ def fit_expression(
             raise ExpressionError("texture='rig': the rig has no texture (uvs and texture) to aim at")
     x0 = x0.clamp(0.0, 1.0)
     if not (initial and opt.init_starts > 0):
-        return _fit_rounds(model, images, pose, x0, opt, texture, prior, history, initial, joint, landmarks)
+        return _fit_rounds(
+            model, images, pose, x0, opt, texture, prior, history, initial, joint, landmarks, view
+        )  # fmt: skip
     # multi-start: S starts per sample, solved as one batch of B * S problems
     B, m = x0.shape
     biggest = model.deltas.norm(dim=-1).amax(dim=-1).topk(min(opt.init_starts, m)).indices
@@ -232,8 +237,10 @@ def _fit_rounds(
     initial: bool,
     joint: bool = False,
     landmarks: LandmarkTarget | None = None,
+    view: View | None = None,
 ) -> ExpressionResult:
-    """The rounds of ``fit_expression`` from one start per sample."""
+    """The rounds of ``fit_expression`` from one start per sample (``view``: the first round's,
+    if the caller has it)."""
     if landmarks is not None and landmarks.points.shape[0] != x.shape[0]:
         raise ExpressionError(
             f"landmarks: expected {x.shape[0]} samples (one per frame), got {landmarks.points.shape[0]}"
@@ -253,7 +260,8 @@ def _fit_rounds(
             gated = replace(
                 opt, max_distance_m=max(opt.max_distance_m, opt.init_distance_m * INIT_GATE_DECAY**k)
             )
-        view = View.of(model, pose, x, images.K)
+        if k > 0 or view is None:
+            view = View.of(model, pose, x, images.K)
         center = view.X.mean(1) if joint else x.new_zeros(B, 3)
         state = FitState(model, images, gated, pose, x, view, unknowns, center, moved, k == 0, initial)
         z = state.z

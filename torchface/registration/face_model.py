@@ -59,6 +59,15 @@ class ExpressionModel:
         # twice per frame (measured: 0.6 ms a copy for the landmarks' 468 points)
         if not self.deltas.is_contiguous():
             object.__setattr__(self, "deltas", self.deltas.contiguous())
+        # neutral and its normals stacked (2N, 3): posing both is one product per view
+        object.__setattr__(self, "_rest", torch.cat((self.neutral, self.neutral_normals)))
+
+    @property
+    def rest(self) -> Tensor:
+        """(2N, 3) the neutral's vertices, then their normals (model frame): ``View.of`` rotates
+        both in one product."""
+        rest: Tensor = self._rest  # type: ignore[attr-defined]
+        return rest
 
     @classmethod
     def from_rig(cls, rig: Rig, options: ExpressionOptions | None = None) -> ExpressionModel:

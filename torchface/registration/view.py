@@ -34,9 +34,11 @@ class View:
         R, t = pose.rotation, pose.translation
         # moved[b, n, :] = R[b] sum_k x[b, k] deltas[k, n, :]
         moved = (x @ model.deltas.reshape(model.deltas.shape[0], -1)).view(x.shape[0], -1, 3) @ R.mT
-        X = model.neutral @ R.mT + t.unsqueeze(1) + moved
+        # the neutral and its normals rotated in one product (``ExpressionModel.rest``)
+        X0, n_cam = (model.rest @ R.mT).split(model.neutral.shape[0], dim=1)
+        X = X0 + t.unsqueeze(1) + moved
         p = project(X, K)
-        return cls(X, model.neutral_normals @ R.mT, p.u, p.v, p.iz, moved)
+        return cls(X, n_cam, p.u, p.v, p.iz, moved)
 
     def rows(self, index: Tensor | None) -> View:
         """The view of the vertices ``index`` only (None: all)."""

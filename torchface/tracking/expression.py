@@ -35,15 +35,17 @@ import torch
 from torch import Tensor
 
 from torchface.errors import TorchfaceError
+from torchface.geometry.projective import bounding_box
 from torchface.geometry.transforms import Rigid
 from torchface.landmarks.types import LandmarkEmbedding, Landmarks
 from torchface.models.rig import Rig
 from torchface.priors.runtime import MappedWindowPrior, WindowPrior
 from torchface.registration.expression import ExpressionResult, fit_expression
-from torchface.registration.face_model import ExpressionModel, face_box
+from torchface.registration.face_model import FACE_BOX_MARGIN_PX, ExpressionModel
 from torchface.registration.images import FrameImages
 from torchface.registration.shading import capture_texture
 from torchface.registration.terms.landmarks import LandmarkRig, LandmarkTarget
+from torchface.registration.view import View
 from torchface.tracking.config import ExpressionConfig, TextureReference
 
 log = logging.getLogger(__name__)
@@ -161,10 +163,12 @@ class ExpressionStage:
             return ExpressionStep(expression.clone())  # each result its own tensor
         opt = self._config.solver
         pose = Rigid(cam_from_head.rotation.float()[None], cam_from_head.translation.float()[None])
-        # the box of the current expression (an open jaw reaches well below the neutral's chin)
-        roi = face_box(self._model, pose, expression[None], K)
-        images = FrameImages.prepare(depth, color, K, roi=roi)
+        # the box of the current expression (an open jaw reaches well below the neutral's chin),
+        # from the model posed as the fit's first round poses it: the fit takes that view over
         x0 = expression[None]
+        view = View.of(self._model, pose, x0.clamp(0.0, 1.0), K)
+        roi = bounding_box(view.u, view.v, margin_px=FACE_BOX_MARGIN_PX)
+        images = FrameImages.prepare(depth, color, K, roi=roi)
         prior, history = None, None
         if self._priors and opt.use_prior:
             # a track's first frames have fewer than n previous solutions: the prior's exact
@@ -184,6 +188,7 @@ class ExpressionStage:
             initial=self._fresh,
             joint=self._config.joint,
             landmarks=self.landmark_target(landmarks),
+            view=view,
         )
         refined = None
         if res.cam_from_head is not None:  # joint refinement: the frame's pose is the refined one
