@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
+from functools import cached_property
 from typing import Any
 
 import kornia.filters as kf
@@ -109,6 +110,23 @@ class ExpressionModel:
             deltas=deltas,
             deltas_cnk=deltas.permute(2, 1, 0).contiguous(),
             neutral_normals=rig.normals(rig.neutral)[i].to(self.neutral.dtype),
+        )
+
+    @cached_property
+    def texture_model(self) -> ExpressionModel:
+        """The ``texture_rows`` vertices as a model of their own (this model when every vertex
+        has a row): what is seen only through the texture term is posed on them alone."""
+        sel = self.texture_rows
+        if sel is None:
+            return self
+        deltas = self.deltas[:, sel].contiguous()
+        return ExpressionModel(
+            index=self.index[sel],
+            neutral=self.neutral[sel],
+            deltas=deltas,
+            deltas_cnk=deltas.permute(2, 1, 0).contiguous(),
+            neutral_normals=self.neutral_normals[sel],
+            texture_gain=self.texture_gain[sel],
         )
 
     def to(self, dtype: torch.dtype) -> ExpressionModel:

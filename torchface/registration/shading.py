@@ -43,13 +43,25 @@ def capture_texture(
 
     on_surface: (B, N) the vertices known to lie on the measured surface (the fit's own test);
         None: tested here at (pose, x)
-    returns (T (B, N), valid (B, N)): valid where the vertex is on the measured surface.
+    returns (T (B, N), valid (B, N)): valid where the vertex is on the measured surface. Given
+    ``on_surface``, only the texture term's rows (``model.texture_rows``) are sampled, the only
+    ones it reads: T is 0 and valid false at the other vertices.
     """
     opt = options or ExpressionOptions()
-    view = View.of(model, pose, x, images.K)
     if on_surface is None:
+        view = View.of(model, pose, x, images.K)
         on_surface = visibility(view, images, opt.max_distance_m).on_surface
-    return images.sample(view.u, view.v)[:, 0], on_surface
+        return images.sample(view.u, view.v)[:, 0], on_surface
+    sel = model.texture_rows
+    rows = View.of(model.texture_model, pose, x, images.K)  # the rows' vertices alone
+    I = images.sample(rows.u, rows.v)[:, 0]
+    if sel is None:
+        return I, on_surface
+    T = I.new_zeros(on_surface.shape)
+    T[:, sel] = I
+    valid = torch.zeros_like(on_surface)
+    valid[:, sel] = on_surface[:, sel]
+    return T, valid
 
 
 def shaded_albedo(

@@ -400,6 +400,27 @@ def test_shaded_albedo_predicts_the_rendered_texture(rig, frames) -> None:
     assert float((T0 - seen0)[both].abs().median()) > 2 * float((T - seen)[both].abs().median())
 
 
+def test_capture_given_the_surface_samples_the_texture_rows_as_the_full_capture(rig, frames) -> None:
+    # the tracker's capture (its fit's on_surface given) samples only the texture term's rows:
+    # there it must equal the capture of every vertex, elsewhere be invalid
+    pose, _, posed = frames
+    opt = ExpressionOptions()
+    model = ExpressionModel.from_rig(rig, opt)
+    assert model.texture_rows is not None and 0 < len(model.texture_rows) < len(model.index)
+    images = images_of(posed)
+    x = true_weights(rig)[None]
+    full, on = capture_texture(model, pose, x, images, opt)
+    T, valid = capture_texture(model, pose, x, images, opt, on)
+    rows = model.texture_rows
+    assert torch.equal(T[:, rows], full[:, rows]) and torch.equal(valid[:, rows], on[:, rows])
+    others = torch.ones(len(model.index), dtype=torch.bool)
+    others[rows] = False
+    assert not bool(valid[:, others].any()) and int(valid.sum()) > 100
+    # what the texture term reads of either is the same
+    assert torch.equal(texture_rows(model, pose, x, T, valid, on, images, opt).b,
+                       texture_rows(model, pose, x, full, on, on, images, opt).b)  # fmt: skip
+
+
 def test_shaded_albedo_needs_a_textured_rig(rig, frames) -> None:
     pose, _, posed = frames
     model = ExpressionModel.from_rig(replace(rig, texture=None), ExpressionOptions(max_vertices=500))
