@@ -31,7 +31,8 @@ _MIN_ROI_PX = 3  # a box thinner than the Sobel stencil: the whole image instead
 class FrameImages:
     """One batch of frames prepared for the data terms.
 
-    depth: (B, H, W) metres, 0 = invalid (NaN replaced)
+    depth: (B, H, W) metres, 0 or NaN = hole (as given: every reader, the projective kernel
+        among them, cleans the pixels it gathers, so the frame's map is not copied)
     planes: (B, 3, h, w) grey intensity in [0, 1], d grey / du, d grey / dv on the crop
     origin: (u0, v0) full-image pixel of the crop's top-left pixel
     K: (B, 3, 3)
@@ -64,7 +65,7 @@ class FrameImages:
                 f"depth (B, H, W) and color (B, H, W, 3): got {tuple(depth.shape)} and {tuple(color.shape)}"
             )
         B, H, W = depth.shape
-        depth = torch.nan_to_num(depth.to(dtype), nan=0.0)
+        depth = depth.to(dtype)
         u0, v0, u1, v1 = (0, 0, W, H) if roi is None else roi
         u0, v0, u1, v1 = max(0, u0), max(0, v0), min(W, u1), min(H, v1)
         if u1 - u0 < _MIN_ROI_PX or v1 - v0 < _MIN_ROI_PX:

@@ -201,8 +201,8 @@ class Tracker:
         if adapted is not None:
             self.use_rig(adapted)
         d = np.asarray(frame.depth, dtype=np.float32)
-        # holes may stay NaN: the projective kernel cleans the pixels it gathers and the
-        # expression stage's images clean their copy; nothing writes into this tensor
+        # holes may stay NaN: the projective kernel and every other reader clean the pixels
+        # they gather; nothing writes into this tensor
         depth = torch.from_numpy(d if d.flags.writeable else d.copy())
         K = frame.intrinsics.K(torch.float32)
         lap("preprocess")

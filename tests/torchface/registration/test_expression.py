@@ -10,7 +10,7 @@ import torch
 
 from torchface.geometry.camera import Intrinsics
 from torchface.geometry.transforms import Rigid, axis_angle_to_matrix, look_at_head
-from torchface.registration.expression import fit_expression
+from torchface.registration.expression import fit_expression, start_scores
 from torchface.registration.face_model import ExpressionModel
 from torchface.registration.images import FrameImages
 from torchface.registration.options import ExpressionError, ExpressionOptions
@@ -199,6 +199,29 @@ def test_warm_started_fit_recovers_the_rendered_expression(rig, frames, target: 
     assert float(err.quantile(0.95)) < 0.5 * float(start_err.quantile(0.95))
     assert float(res.geometry_rms_m[0]) < 1e-3
     assert ((res.weights >= 0) & (res.weights <= 1)).all()
+
+
+def test_depth_holes_as_nan_fit_as_holes_as_zero(rig, frames) -> None:
+    # a frame's depth map reaches the fit as it is (not copied): NaN holes must read as 0 ones
+    # in every term and in the start scores
+    pose, _, posed = frames
+    opt = ExpressionOptions()
+    model = ExpressionModel.from_rig(rig, opt)
+    depth = torch.from_numpy(posed.depth).clone()
+    holes = torch.rand(depth.shape, generator=torch.Generator().manual_seed(2)) < 0.05
+    depth[holes] = 0.0
+    assert int((holes & (torch.from_numpy(posed.depth) > 0)).sum()) > 100  # holes in the face
+    with_nan = torch.where(depth > 0, depth, torch.nan)
+    color = torch.from_numpy(posed.color)
+    zero, nan = (FrameImages.prepare(d, color, K.K()) for d in (depth, with_nan))
+    assert bool(nan.depth.isnan().any())
+    start = 0.8 * true_weights(rig)[None]
+    a = fit_expression(model, zero, pose, start, opt, texture="rig", joint=True)
+    b = fit_expression(model, nan, pose, start, opt, texture="rig", joint=True)
+    assert torch.equal(a.weights, b.weights) and torch.equal(a.cost, b.cost)
+    assert torch.equal(
+        start_scores(model, pose, start, zero, opt), start_scores(model, pose, start, nan, opt)
+    )
 
 
 @pytest.mark.parametrize("texture, joint", [(None, False), ("rig", False), ("rig", True)])
