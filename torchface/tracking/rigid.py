@@ -25,9 +25,10 @@ from torch import Tensor
 
 from torchface.errors import TorchfaceError
 from torchface.geometry.camera import Intrinsics
+from torchface.geometry.mesh import vertex_normals
 from torchface.geometry.transforms import Rigid
 from torchface.landmarks.types import Landmarks
-from torchface.models.rig import Rig
+from torchface.models.rig import Rig, blend
 from torchface.registration.detect import (
     LANDMARK_POINTS,
     DetectOptions,
@@ -97,11 +98,23 @@ class IcpModel:
         vw = region_weights(rig.neutral, rig.regions, config.weights)
         self._idx = subsample(vw, config.max_points)
         self.vertex_weights = vw[self._idx]
-        self._sub_neutral = rig.neutral[self._idx]
-        self._sub_deltas = rig.deltas[:, self._idx]
+        # the points' normals need only the triangles around them: the mesh of those
+        # (``_patch``, its vertices ``_used``; the points at ``_at`` of them) is what a refresh
+        # blends, about half of a face rig's vertices
+        touching = torch.isin(rig.triangles, self._idx).any(dim=1)
+        self._used, local = torch.unique(rig.triangles[touching], return_inverse=True)
+        self._patch = local.reshape(-1, 3)
+        self._at = torch.searchsorted(self._used, self._idx)
+        self._set_geometry(rig)
         self.weights = weights
         self.points, self.normals = self._model_points(weights)
         self._normals_at = self.points  # the points the normals were computed at
+
+    def _set_geometry(self, rig: Rig) -> None:
+        self._sub_neutral = rig.neutral[self._idx]
+        self._sub_deltas = rig.deltas[:, self._idx]
+        self._patch_neutral = rig.neutral[self._used]
+        self._patch_deltas = rig.deltas[:, self._used].contiguous()
 
     def reshaped(self, rig: Rig) -> IcpModel:
         """This model for ``rig``, of the same topology and regions with other geometry (an
@@ -110,16 +123,19 @@ class IcpModel:
         new._rig = rig
         new._idx = self._idx
         new.vertex_weights = self.vertex_weights
-        new._sub_neutral = rig.neutral[self._idx]
-        new._sub_deltas = rig.deltas[:, self._idx]
+        new._used, new._patch, new._at = self._used, self._patch, self._at
+        new._set_geometry(rig)
         new.weights = self.weights
         new.points, new.normals = new._model_points(self.weights)
         new._normals_at = new.points
         return new
 
     def _model_points(self, weights: Tensor) -> tuple[Tensor, Tensor]:
-        verts = self._rig.evaluate(weights)
-        return verts[self._idx].contiguous(), self._rig.normals(verts)[self._idx].contiguous()
+        # the points and their vertex normals, on the patch of triangles around them (the same
+        # normals as the whole mesh's: a vertex normal sums the triangles that touch it)
+        verts = blend(weights, self._patch_neutral, self._patch_deltas)
+        normals = vertex_normals(verts, self._patch)
+        return verts[self._at].contiguous(), normals[self._at].contiguous()
 
     def named_points(self) -> dict[str, np.ndarray]:
         """The rig's named points (``Rig.landmarks`` that ``LANDMARK_POINTS`` knows), (3,)
