@@ -142,3 +142,18 @@ adapt:                      # online adaptation of the rig to the person (torchf
                             # move the face most, a tracked weight's error would be learnt as the shape
                             # (measured on the exact default rig: surface error after 2 s 1.03 mm with all
                             # regions, 0.54 with these left out; 0.50 not adapting)
+  albedo:                   # the person's texture, learnt from the first tracked frames when the rig has none
+                            # (the ICT kit ships none): the texture term then aims at it (texture_reference:
+                            # rig) instead of the previous frame; rig.npz carries it (torchface/adaptation/albedo.py)
+    enabled: true           # learn it when the rig has no texture (needs the rig's UVs)
+    replace: false          # learn it even when the rig has a texture (that texture is not the person's)
+    frames: 16              # [1, 1000] tracked frames learnt from; then the texture is final
+    every: 3                # [1, 10000] tracked frames between two kept ones
+    min_frames: 4           # [1, 1000] frames before the first texture
+    refit: 4                # [1, 1000] new frames that make a refit due
+    rounds: 3               # [1, 20] shading / albedo alternations
+    min_cos: 0.3            # [0, 1] cosine of view and normal under which a vertex gives no sample
+    huber: 0.1              # (0, 10] robust scale of the per-vertex combination, relative to the albedo
+    max_distance_m: 0.008   # (0, 1] the visibility's depth gate
+    texture_px: 256         # [8, 4096] side of the learnt texture
+    margin_px: 8            # [0, 1000] colour kept around the face's projected box

@@ -114,7 +114,8 @@ def check_result_rig(meta: dict[str, Any], rig: Rig, spec: str, result: object, 
 def write_adapted_rig(tracker: Any, out: Path) -> dict[str, Any] | None:
     """Write ``tracker``'s adapted rig as ``out/rig.npz`` (atomically; the input rig's file
     format, vertex order and shape names) and return diagnostics.json's ``adaptation`` entry:
-    the file, its record, and every update. None when the tracker did not adapt."""
+    the file, its record, and every update (the identity's, and the learnt texture's: the rig
+    then carries that texture). None when the tracker did not adapt."""
     from torchface.models.rig import save_rig
 
     stage = tracker.adaptation_stage
@@ -128,5 +129,6 @@ def write_adapted_rig(tracker: Any, out: Path) -> dict[str, Any] | None:
         "rig": path.name,
         RECORD_KEY: rig_identity(rig),
         "updates": stage.updates,
+        "albedo_updates": stage.albedo_updates,
         "errors": list(stage.errors),
     }

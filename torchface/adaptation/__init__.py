@@ -7,6 +7,8 @@ to the person while they are tracked.
   expression (and view) space they cover;
 - ``identity``: the identity coefficients (and a rigid correction per keyframe) by Gauss-Newton
   over the keyframes' depth, under the modes' N(0, 1) prior;
+- ``albedo``: the person's texture, from tracked frames' colour divided by the fitted shading,
+  baked into the rig's UV layout, when the rig has none (the ICT kit) or it is not theirs;
 - ``online``: what the tracker calls between frames: offer a frame, update, the adapted rig.
 
 The module never touches a tracker: ``torchface.tracking`` owns when updates are applied.

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchface.adaptation.albedo import AlbedoOptions
 from torchface.adaptation.basis import head_frame_basis
 from torchface.adaptation.identity import IdentityOptions, data_rows, fit_identity, identity_model
 from torchface.adaptation.keyframes import KeyframeOptions, KeyframeSet, crop_keyframe
@@ -36,7 +37,8 @@ class AdaptOptions:
     frame loop does not wait), else at once between frames (reproducible); min_keyframes:
     keyframes before the first update; min_new: new keyframes since the last update that make
     one due; interval: frames at least between updates (an update costs tens of milliseconds:
-    a background step, not every frame's); keyframes, identity: the parts' settings."""
+    a background step, not every frame's); keyframes, identity: the parts' settings; albedo: the
+    person's texture, learnt when the rig has none (``torchface.adaptation.albedo``)."""
 
     enabled: bool = True
     background: bool = False
@@ -45,6 +47,7 @@ class AdaptOptions:
     interval: int = ranged(10, 1, 100000)
     keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)
     identity: IdentityOptions = field(default_factory=IdentityOptions)
+    albedo: AlbedoOptions = field(default_factory=AlbedoOptions)
 
 
 class OnlineAdaptation:

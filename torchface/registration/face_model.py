@@ -129,6 +129,13 @@ class ExpressionModel:
             texture_gain=self.texture_gain[sel],
         )
 
+    def retextured(self, rig: Rig) -> ExpressionModel:
+        """This model with the albedo of ``rig``'s texture (the same topology and UVs, another
+        texture or none: one learnt while tracking, ``torchface.adaptation.albedo``); the rest
+        is kept."""
+        none: dict[str, Any] = {"albedo": None, "albedo_sigma": None, "texels_per_m": None}
+        return replace(self, **(_albedo_fields(rig, self.index) or none))
+
     def to(self, dtype: torch.dtype) -> ExpressionModel:
         """A copy with the floating-point arrays in ``dtype`` (e.g. float64 for checks)."""
 

@@ -111,11 +111,29 @@ class ExpressionStage:
 
     def set_rig(self, rig: Rig) -> None:
         """Fit ``rig`` from now on (an adapted one: same topology and shapes); the history and
-        the texture reference stay (they are per vertex and per shape)."""
+        the texture reference stay (they are per vertex and per shape). A rig of another texture
+        (one learnt while tracking, ``torchface.adaptation.albedo``, or none) changes the albedo
+        the texture term aims at: with ``texture_reference: rig`` the term aims at the rig's
+        texture from the next frame on, or at the previous frame's while the rig has none."""
+        retexture = rig.texture is not self._rig.texture
         self._rig = rig
         if self._model is not None:
             self._model = self._model.reshaped(rig)
+            if retexture:
+                self._model = self._model.retextured(rig)
+                self._aim_at_rig()
         self._landmarks = None  # the landmarks' points on the new rig, made at the next use
+
+    def _aim_at_rig(self) -> None:
+        """``texture_reference: rig`` after the rig's texture changed: the rig's albedo if it has
+        one, else the previous frame's intensities (captured from the next fit on)."""
+        if self._config.texture_reference != "rig" or self._model is None:
+            return
+        ref: TextureReference = "rig" if self._model.albedo is not None else "previous"
+        if ref != self.reference:
+            log.info("the rig's texture changed: the texture term aims at the %s's from now on", ref)
+            self.reference = ref
+            self._texture = None
 
     def reset(self) -> None:
         """A new track: the history goes, and a frame-to-frame texture (it belongs to the lost track)."""

@@ -156,6 +156,9 @@ class Tracker:
         self.filter = PoseFilter(c.filter)
         self.expression_stage = ExpressionStage(self.rig, c.expression, self.prior, embedding)
         self.adaptation_stage = AdaptationStage(self.rig, c.adapt, c.expression.solver)
+        start = self.adaptation_stage.start_rig()  # without a texture learnt to replace it
+        if start is not self.rig:
+            self.use_rig(start)
 
     # ------------------------------------------------------------------ state
     @property
@@ -240,7 +243,7 @@ class Tracker:
         # a fitted expression (not a fixed one) of a frame tracked on from the last
         fitted = self.expression_stage.model is not None and update.status == "tracking"
         if fitted and step is not None and filtered is not None:
-            self.adaptation_stage.observe(frame.index, depth, K, filtered, step.weights)
+            self.adaptation_stage.observe(frame.index, depth, K, filtered, step.weights, frame.color)
             lap("adapt")
         # the last ICP run on this frame: from the detection if one ran, else from the last pose
         icp = acquired.icp if acquired is not None else None
