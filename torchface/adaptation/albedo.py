@@ -74,9 +74,12 @@ class AlbedoOptions:
     first texture; refit: new frames that make a refit due; rounds: shading/albedo alternations;
     min_cos: the cosine of view and normal under which a vertex gives no sample; huber: the
     robust combination's scale, relative to the albedo (a sample this far off the median gets a
-    falling weight); max_distance_m: the visibility's depth gate; texture_px: the learnt
-    texture's side (the ICT face's UVs: 256 texels make ~1.2 mm a texel, its vertices lie ~3 mm
-    apart); margin_px: colour kept around the face's projected box."""
+    falling weight); max_distance_m: the visibility's depth gate; start: the first frame index
+    kept (the first frames are tracked with the template's identity, further off); refresh:
+    once ``frames`` are in, each new kept frame replaces the oldest and the texture keeps being
+    refitted (every ``refit`` frames: from frames tracked with the current rig and texture);
+    texture_px: the learnt texture's side (the ICT face's UVs: 256 texels make ~1.2 mm a texel,
+    its vertices lie ~3 mm apart); margin_px: colour kept around the face's projected box."""
 
     enabled: bool = True
     replace: bool = False
@@ -88,6 +91,8 @@ class AlbedoOptions:
     min_cos: float = ranged(0.3, 0.0, 1.0)
     huber: float = ranged(0.1, 0.0, 10.0, lo_open=True)
     max_distance_m: float = ranged(0.008, 0.0, 1.0, lo_open=True)
+    start: int = ranged(0, 0, 1_000_000)
+    refresh: bool = False
     texture_px: int = ranged(256, 8, 4096)
     margin_px: int = ranged(8, 0, 1000)
 
@@ -409,8 +414,12 @@ class AlbedoLearner:
 
     @property
     def done(self) -> bool:
-        """All the frames are in and the texture is fitted to them: nothing more to learn."""
-        return len(self.frames) >= self.options.frames and self._new == 0 and self.texture is not None
+        """All the frames are in and the texture is fitted to them: nothing more to learn (never
+        with ``refresh``)."""
+        opt = self.options
+        return (
+            len(self.frames) >= opt.frames and self._new == 0 and self.texture is not None and not opt.refresh
+        )
 
     def set_geometry(self, rig: Rig) -> None:
         """Fit on ``rig``'s geometry from now on (an adapted rig: same topology and UVs)."""
@@ -418,7 +427,9 @@ class AlbedoLearner:
 
     def wants(self, index: int) -> bool:
         """Whether ``offer`` would keep tracked frame ``index``."""
-        return len(self.frames) < self.options.frames and index - self._last_kept >= self.options.every
+        opt = self.options
+        room = len(self.frames) < opt.frames or opt.refresh
+        return room and index >= opt.start and index - self._last_kept >= opt.every
 
     def offer(
         self,
@@ -449,6 +460,9 @@ class AlbedoLearner:
             int(math.ceil(float(p.u.max()))) + m + 1,
             int(math.ceil(float(p.v.max()))) + m + 1,
         )
+        if len(self.frames) >= self.options.frames:  # refresh: the oldest frame goes
+            del self.frames[0]
+            del self._samples[:1]
         self.frames.append(crop_frame(color, depth, K, box, cam_from_head, weights, index))
         self._last_kept = index
         self._new += 1
@@ -460,7 +474,7 @@ class AlbedoLearner:
         n = len(self.frames)
         if self._new == 0 or n < opt.min_frames:
             return False
-        return self.texture is None or self._new >= opt.refit or n >= opt.frames
+        return self.texture is None or self._new >= opt.refit or (n >= opt.frames and not opt.refresh)
 
     def update(self, index: int) -> dict[str, Any]:
         """Fit the albedo over the kept frames and bake it (``texture``); the update's record."""

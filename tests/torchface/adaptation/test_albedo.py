@@ -219,3 +219,18 @@ def test_learner_bakes_into_the_rig_uv_texture(textured, renders):
 def test_a_rig_without_uvs_is_not_supported(textured):
     assert AlbedoLearner.supported(textured)
     assert not AlbedoLearner.supported(replace(textured, texture=None, uvs=None))
+
+
+@pytest.mark.parametrize("refresh", [False, True])
+def test_learner_keeps_frames_from_start_every_and_refreshes(textured, refresh):
+    rig = replace(textured, texture=None)
+    opt = AlbedoOptions(frames=3, every=2, start=4, min_frames=2, refit=2, refresh=refresh)
+    learner = AlbedoLearner(rig, opt)
+    K = Intrinsics.kinect_v1().K(torch.float32)
+    pose = _poses(1)[0]
+    color, depth = np.zeros((480, 640, 3), np.uint8), torch.zeros(480, 640)
+    kept = [i for i in range(13) if learner.offer(i, color, depth, K, pose, rig.zeros())]
+    assert kept == ([4, 6, 8, 10, 12] if refresh else [4, 6, 8])
+    assert [f.index for f in learner.frames] == ([8, 10, 12] if refresh else [4, 6, 8])
+    assert learner.due()  # nothing fitted yet
+    assert not learner.done
