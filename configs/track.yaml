@@ -147,6 +147,10 @@ adapt:                      # online adaptation of the rig to the person (torchf
                             # rig) instead of the previous frame; rig.npz carries it (torchface/adaptation/albedo.py)
     enabled: true           # learn it when the rig has no texture (needs the rig's UVs)
     replace: false          # learn it even when the rig has a texture (that texture is not the person's)
+    start: 60               # [0, 1e6] the first frame index kept: the first frames are tracked with the
+                            # template's identity, further off, and their error would be baked in (measured,
+                            # bench/albedo.py, one person: surface 1.67 mm from frame 0, 1.36 from 60)
+    refresh: false          # once `frames` are in, a new kept frame replaces the oldest (refitted every `refit`)
     frames: 16              # [1, 1000] tracked frames learnt from; then the texture is final
     every: 3                # [1, 10000] tracked frames between two kept ones
     min_frames: 4           # [1, 1000] frames before the first texture

@@ -91,7 +91,7 @@ class AlbedoOptions:
     min_cos: float = ranged(0.3, 0.0, 1.0)
     huber: float = ranged(0.1, 0.0, 10.0, lo_open=True)
     max_distance_m: float = ranged(0.008, 0.0, 1.0, lo_open=True)
-    start: int = ranged(0, 0, 1_000_000)
+    start: int = ranged(60, 0, 1_000_000)
     refresh: bool = False
     texture_px: int = ranged(256, 8, 4096)
     margin_px: int = ranged(8, 0, 1000)
