@@ -8,10 +8,10 @@ People: ``synthetic_user`` of the ICT kit, seeds 1000 + i (identity and expressi
 with head motion, at 0.6-0.9 m, Kinect v1 noise on depth and sensor noise on colour.
 
 Variants (``texture_reference: rig`` throughout, the default):
-- ``learnt``: ``adapt.albedo`` on (the default): the texture term aims at the previous frame
-  until the first texture is learnt, then at the learnt one;
-- ``previous``: ``adapt.albedo.enabled=false``: a rig without a texture falls back to the
-  previous frame (what the tracker did before);
+- ``learnt``: ``adapt.albedo.enabled=true``: the texture term aims at the previous frame until
+  the first texture is learnt, then at the learnt one;
+- ``previous``: ``adapt.albedo.enabled=false`` (the default): a rig without a texture falls
+  back to the previous frame;
 - ``truth``: the person's own albedo baked into the template's UVs (the bound: a perfect
   texture, still shaded by the fitted first-order shading).
 
@@ -172,7 +172,7 @@ def main() -> None:
         for variant in variants:
             rig, sets = template, list(base)
             if variant == "learnt":
-                sets += args.set
+                sets += ["adapt.albedo.enabled=true", *args.set]
             if variant == "previous":
                 sets.append("adapt.albedo.enabled=false")
             elif variant == "truth":

@@ -145,7 +145,9 @@ adapt:                      # online adaptation of the rig to the person (torchf
   albedo:                   # the person's texture, learnt from the first tracked frames when the rig has none
                             # (the ICT kit ships none): the texture term then aims at it (texture_reference:
                             # rig) instead of the previous frame; rig.npz carries it (torchface/adaptation/albedo.py)
-    enabled: true           # learn it when the rig has no texture (needs the rig's UVs)
+    enabled: false          # learn it when the rig has no texture (needs the rig's UVs); off: measured
+                            # (bench/albedo.py, 4 ICT people, landmarks on), the learnt texture tracks slightly
+                            # worse than the previous frame's (see bench/albedo.py's docstring); the true one better
     replace: false          # learn it even when the rig has a texture (that texture is not the person's)
     start: 60               # [0, 1e6] the first frame index kept: the first frames are tracked with the
                             # template's identity, further off, and their error would be baked in (measured,

@@ -37,8 +37,8 @@ def take(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, object]:
 
 def _batch(take: Path, rig: Path, out: Path, *flags: str) -> dict:
     args = ["batch", "--source", str(take), "--rig", str(rig), "--out", str(out)]
-    sets = ["expression.landmarks.enabled=false", "adapt.albedo.start=0", "adapt.albedo.every=2",
-            "adapt.albedo.frames=6"]  # fmt: skip
+    sets = ["expression.landmarks.enabled=false", "adapt.albedo.enabled=true", "adapt.albedo.start=0",
+            "adapt.albedo.every=2", "adapt.albedo.frames=6"]  # fmt: skip
     assert main([*args, *(x for s in sets for x in ("--set", s)), *flags]) == 0
     return json.loads((out / "diagnostics.json").read_text())
 

@@ -67,7 +67,10 @@ class AlbedoError(TorchfaceError):
 
 @dataclass(frozen=True)
 class AlbedoOptions:
-    """enabled: learn the person's albedo when the rig has no texture (with ``adapt.enabled``);
+    """enabled: learn the person's albedo when the rig has no texture (with ``adapt.enabled``;
+    off by default: measured on synthetic ICT people, bench/albedo.py, the learnt texture is
+    ~0.75 correlated with the person's and tracks slightly worse than the previous frame's,
+    where the true one tracks much better);
     replace: learn it even when the rig has a texture (that texture is not the person's);
     frames: tracked frames learnt from (then the texture is final); every: tracked frames between
     two kept ones (spread over the head's motion and expressions); min_frames: frames before the
@@ -81,7 +84,7 @@ class AlbedoOptions:
     texture_px: the learnt texture's side (the ICT face's UVs: 256 texels make ~1.2 mm a texel,
     its vertices lie ~3 mm apart); margin_px: colour kept around the face's projected box."""
 
-    enabled: bool = True
+    enabled: bool = False
     replace: bool = False
     frames: int = ranged(16, 1, 1000)
     every: int = ranged(3, 1, 10000)

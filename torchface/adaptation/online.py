@@ -38,7 +38,7 @@ class AdaptOptions:
     keyframes before the first update; min_new: new keyframes since the last update that make
     one due; interval: frames at least between updates (an update costs tens of milliseconds:
     a background step, not every frame's); keyframes, identity: the parts' settings; albedo: the
-    person's texture, learnt when the rig has none (``torchface.adaptation.albedo``)."""
+    person's texture, learnt (``enabled``) when the rig has none (``torchface.adaptation.albedo``)."""
 
     enabled: bool = True
     background: bool = False

@@ -6,8 +6,8 @@ timing), or in a worker thread (live mode: the frame loop does not wait for it).
 rig is taken up between frames (``take``), never in the middle of a frame's solve: the tracker
 asks at the start of each frame.
 
-The person's texture (``adapt.albedo``, ``torchface.adaptation.albedo``) is learnt the same way
-when the rig has none (or ``albedo.replace``: its texture is not the person's; tracking then
+With ``adapt.albedo.enabled`` the person's texture (``torchface.adaptation.albedo``) is learnt
+the same way when the rig has none (or ``albedo.replace``: its texture is not the person's; tracking then
 starts without it): ``observe`` keeps some of the first frames' colour, an update fits the
 albedo and every rig the stage hands out from then on carries it as its texture, the adapted
 identity's or the rig's own geometry alike.

@@ -20,7 +20,8 @@ def rig():
 
 @pytest.mark.parametrize("adapt", ["true", "false"])
 def test_a_textured_rig_keeps_its_texture(rig, adapt):
-    cfg = load_config(None, [f"adapt.enabled={adapt}", "expression.landmarks.enabled=false"])
+    sets = [f"adapt.enabled={adapt}", "adapt.albedo.enabled=true", "expression.landmarks.enabled=false"]
+    cfg = load_config(None, sets)
     tracker = Tracker(rig, cfg)
     stage = tracker.adaptation_stage
     assert stage.start_rig() is tracker.rig
@@ -33,7 +34,8 @@ def test_a_textured_rig_keeps_its_texture(rig, adapt):
 
 
 def test_replace_starts_without_the_rig_texture(rig):
-    cfg = load_config(None, ["adapt.albedo.replace=true", "expression.landmarks.enabled=false"])
+    sets = ["adapt.albedo.enabled=true", "adapt.albedo.replace=true", "expression.landmarks.enabled=false"]
+    cfg = load_config(None, sets)
     tracker = Tracker(rig, cfg)
     assert tracker.rig.texture is None and tracker.rig.uvs is not None
     assert tracker.expression_stage.reference == "previous"  # not another person's texture
@@ -41,10 +43,12 @@ def test_replace_starts_without_the_rig_texture(rig):
 
 def test_a_rig_without_texture_or_uvs(rig):
     bare = replace(rig, texture=None)
-    cfg = load_config(None, ["expression.landmarks.enabled=false"])
+    cfg = load_config(None, ["expression.landmarks.enabled=false", "adapt.albedo.enabled=true"])
     assert Tracker(bare, cfg).adaptation_stage._albedo is not None
-    off = load_config(None, ["expression.landmarks.enabled=false", "adapt.albedo.enabled=false"])
+    off = load_config(None, ["expression.landmarks.enabled=false"])  # off by default
     assert Tracker(bare, off).adaptation_stage._albedo is None
+    no_adapt = load_config(None, ["adapt.enabled=false", "adapt.albedo.enabled=true"])
+    assert Tracker(bare, no_adapt).adaptation_stage._albedo is None  # --no-adapt: nothing changes
     no_uv = Tracker(replace(bare, uvs=None), cfg)
     assert no_uv.adaptation_stage._albedo is None
     assert no_uv.expression_stage.reference == "previous"
