@@ -193,7 +193,7 @@ def test_learnt_albedo_converges_to_the_rendered_texture(textured, renders):
 def test_learner_bakes_into_the_rig_uv_texture(textured, renders):
     rig, frames = textured, renders
     bare = replace(rig, texture=None)
-    opt = AlbedoOptions(frames=4, every=1, min_frames=4, texture_px=128)
+    opt = AlbedoOptions(frames=4, every=1, start=0, min_frames=4, texture_px=128)
     learner = AlbedoLearner(bare, opt)
     assert learner.textured(bare) is bare  # nothing learnt yet
     K = Intrinsics.kinect_v1().K(torch.float32)
