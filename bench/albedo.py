@@ -23,6 +23,23 @@ figures of ``bench/adaptation.py``: tracked surface against the truth after 2 s 
 ARKit weight MAE, correlations of jawOpen, blinks, smiles and browInnerUp where the truth moves;
 ``alb_ms``: the mean duration of a texture update, ``alb_n`` their number.
 
+Measured (``--people 4 --frames 150``, 2026-12-21, one core each, a loaded 2-core machine), per
+person 1000..1003, the median after 2 s of the surface error (mm) and the whole take's ARKit MAE:
+
+- learnt (from frame 60): surface 1.36 1.84 1.36 2.30 (median 1.60), MAE 0.067 0.115 0.071 0.111
+  (0.091); learnt albedo RMS 0.050-0.096 against a truth spread of 0.075-0.112, correlation
+  0.55-0.86 (median 0.74);
+- previous (the default): surface 1.29 1.65 1.31 2.39 (1.48), MAE 0.069 0.105 0.069 0.107 (0.087);
+- truth: surface 0.98 1.26 1.01 1.51 (1.14), MAE 0.063 0.093 0.070 0.094 (0.081) (its baked
+  albedo: RMS 0.018-0.026, correlation 0.97).
+
+The true texture helps much; the learnt one, ~0.75 correlated with it, tracks slightly worse than
+the previous frame's: so ``adapt.albedo`` is off by default. With the true poses and the
+person's own rig the same frames give a 0.90-correlated albedo: the tracked poses' 1-2 mm and
+1-2 degrees are what it lacks (an alignment of each frame to the frames' consensus did not help).
+``--no-landmarks`` gave the same figures: these takes' frames carry no landmarks, so the landmark
+term was not measured. A texture update costs 170-890 ms wall (16 frames of 9,409 vertices).
+
     .venv/bin/python bench/albedo.py [--people 3] [--frames 150] [--no-landmarks] [--work DIR]
 """
 
