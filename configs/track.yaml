@@ -138,10 +138,17 @@ adapt:                      # online adaptation of the rig to the person (torchf
     max_distance_m: 0.01    # (0, 1] correspondence gate
     max_vertices: 1500      # [10, 1e6] template vertices used (evenly strided)
     final_rms: false        # re-associate after the last iteration for its RMS (diagnostics)
+    max_expression_m: 0.0   # [0, 1] vertices some expression moves farther than this give no rows (0: off)
     skip_regions: [mouth, eye_left, eye_right, brow_left, brow_right]  # no rows there: where expressions
                             # move the face most, a tracked weight's error would be learnt as the shape
                             # (measured on the exact default rig: surface error after 2 s 1.03 mm with all
                             # regions, 0.54 with these left out; 0.50 not adapting)
+  correctives:              # smooth per-vertex corrections of the neutral beyond the identity basis
+                            # (torchface/adaptation/correctives.py), fitted with it
+    count: 0                # [0, 2000] face harmonics (x3 axes); 0: off (on synthetic validation people
+                            # inside the identity basis they fit noise: surface error up 0.95 -> 1.08 mm)
+    amplitude_m: 0.002      # (0, 1] prior std of the smoothest harmonic's displacement
+    region: face            # the rig region corrected (fades to zero where it meets the rest)
   albedo:                   # the person's texture, learnt from the first tracked frames when the rig has none
                             # (the ICT kit ships none): the texture term then aims at it (texture_reference:
                             # rig) instead of the previous frame; rig.npz carries it (torchface/adaptation/albedo.py)

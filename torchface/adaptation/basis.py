@@ -54,6 +54,12 @@ def head_frame_basis(rig: Rig) -> Tensor:
     (k, V, 3) in the rig's dtype. A rig without a ``rigid`` region uses all its vertices."""
     if rig.identity is None:
         raise RigError("the rig has no identity basis: nothing to adapt the neutral along")
+    return without_rigid_motion(rig, rig.identity)
+
+
+def without_rigid_motion(rig: Rig, modes: Tensor) -> Tensor:
+    """Displacement modes (k, V, 3) of the rig's neutral less the infinitesimal rigid motion that
+    best explains each on the rig's ``rigid`` region (all vertices without one), in the rig's dtype."""
     rigid = rig.regions.get("rigid")
     mask = (
         rigid if rigid is not None and bool(rigid.any()) else torch.ones(rig.num_vertices, dtype=torch.bool)
@@ -62,7 +68,7 @@ def head_frame_basis(rig: Rig) -> Tensor:
     c = N[mask].mean(0)  # about the rigid region's centroid: a well-conditioned system
     G = rigid_fields(N - c)  # (6, V, 3)
     Gr = G[:, mask].reshape(6, -1)  # (6, 3R)
-    modes = rig.identity.double()
+    modes = modes.double()
     # coefficients a[j] = argmin |I_j - a . G| on the rigid region (normal equations, 6 x 6)
     a = torch.linalg.solve(Gr @ Gr.T, Gr @ modes[:, mask].reshape(modes.shape[0], -1).T).T  # (k, 6)
     # I'[j, v, c] = I[j, v, c] - sum_s a[j, s] G[s, v, c]

@@ -12,6 +12,9 @@ projective association and rejections, ``terms.geometry.associate``) and minimis
 
     sum_f sum_v (n . (X_fv - q_fv))^2 / (rho sigma^2) + |y|^2 + sum_f |(w_f, tau_f)|^2_P
 
+The same fit takes any modes whose coefficients are N(0, 1) a priori: the smooth corrections of
+``correctives`` (scaled by their prior std) join the identity modes as further columns.
+
 ``rho`` (``row_correlation``) counts how many rows make one independent measurement: Kinect
 depth noise is correlated over several pixels and the subsample has several vertices per such
 patch, so without it thousands of rows would drown the prior and fit the noise. The poses are
@@ -46,7 +49,9 @@ class IdentityOptions:
     correction's prior std; max_distance_m: the association's gate; max_vertices: the template's
     vertices used (evenly strided; a few hundred rows per keyframe determine ten coefficients well);
     final_rms: re-associate once more after the last iteration, for its RMS (diagnostics; one more pass
-    over the keyframes); skip_regions: rig regions whose vertices give no rows (where expressions move
+    over the keyframes); max_expression_m: vertices that some expression of the rig moves farther
+    than this give no rows either (0: no such limit; the same reason, found from the rig's own
+    deltas rather than named); skip_regions: rig regions whose vertices give no rows (where expressions move
     the face most and depth sees least: a mouth or a lid the tracked weights got slightly wrong would
     otherwise be learnt as the person's shape)."""
 
@@ -58,6 +63,7 @@ class IdentityOptions:
     max_distance_m: float = ranged(0.01, 0.0, 1.0, lo_open=True)
     max_vertices: int = ranged(1500, 10, 1_000_000)
     final_rms: bool = False
+    max_expression_m: float = ranged(0.0, 0.0, 1.0)
     skip_regions: list[str] = field(
         default_factory=lambda: ["mouth", "eye_left", "eye_right", "brow_left", "brow_right"]
     )
@@ -189,10 +195,14 @@ def _increment(dp: Tensor, center: Tensor) -> Rigid:
     return Rigid(R, t[None])
 
 
-def data_rows(model: ExpressionModel, regions: dict[str, Tensor], skip: Sequence[str]) -> Tensor:
+def data_rows(
+    model: ExpressionModel, regions: dict[str, Tensor], skip: Sequence[str], max_expression_m: float = 0.0
+) -> Tensor:
     """(N,) bool over the model's subsample: vertices in none of the ``skip`` regions (those the
-    rig has)."""
+    rig has) and, with ``max_expression_m`` > 0, that no expression moves farther than that."""
     out = torch.ones(model.index.shape[0], dtype=torch.bool)
+    if max_expression_m > 0 and model.deltas.shape[0]:
+        out &= model.deltas.norm(dim=-1).amax(0) <= max_expression_m
     for name in skip:
         if name in regions:
             out &= ~regions[name][model.index]

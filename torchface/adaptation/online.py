@@ -20,7 +20,8 @@ import torch
 from torch import Tensor
 
 from torchface.adaptation.albedo import AlbedoOptions
-from torchface.adaptation.basis import head_frame_basis
+from torchface.adaptation.basis import head_frame_basis, without_rigid_motion
+from torchface.adaptation.correctives import CorrectiveOptions, corrective_basis
 from torchface.adaptation.identity import IdentityOptions, data_rows, fit_identity, identity_model
 from torchface.adaptation.keyframes import KeyframeOptions, KeyframeSet, crop_keyframe
 from torchface.config import ranged
@@ -37,7 +38,7 @@ class AdaptOptions:
     frame loop does not wait), else at once between frames (reproducible); min_keyframes:
     keyframes before the first update; min_new: new keyframes since the last update that make
     one due; interval: frames at least between updates (an update costs tens of milliseconds:
-    a background step, not every frame's); keyframes, identity: the parts' settings; albedo: the
+    a background step, not every frame's); keyframes, identity, correctives: the parts' settings; albedo: the
     person's texture, learnt (``enabled``) when the rig has none (``torchface.adaptation.albedo``)."""
 
     enabled: bool = True
@@ -47,6 +48,7 @@ class AdaptOptions:
     interval: int = ranged(10, 1, 100000)
     keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)
     identity: IdentityOptions = field(default_factory=IdentityOptions)
+    correctives: CorrectiveOptions = field(default_factory=CorrectiveOptions)
     albedo: AlbedoOptions = field(default_factory=AlbedoOptions)
 
 
@@ -61,13 +63,21 @@ class OnlineAdaptation:
         self.options = options or AdaptOptions()
         self.template = template
         self.association = association or ExpressionOptions()
-        self.basis = head_frame_basis(template)
+        V = template.num_vertices
+        self.basis = (
+            head_frame_basis(template)
+            if template.identity is not None
+            else template.neutral.new_zeros(0, V, 3)
+        )
+        self.identity_count = self.basis.shape[0]
         # the identity's own subsample: far fewer rows than the expression fit needs
         sub = replace(self.association, max_vertices=self.options.identity.max_vertices)
         self.model = ExpressionModel.from_rig(template, sub)
         self.modes = identity_model(self.model, self.basis)
-        self.rows = data_rows(self.model, template.regions, self.options.identity.skip_regions)
+        ident = self.options.identity
+        self.rows = data_rows(self.model, template.regions, ident.skip_regions, ident.max_expression_m)
         self.coeffs = template.neutral.new_zeros(self.basis.shape[0], dtype=torch.float64)
+        self._correctives_added = False
         self.version = 0  # updates applied so far
         self.keyframes = KeyframeSet(self.options.keyframes)
         self.updates: list[dict[str, Any]] = []
@@ -115,6 +125,7 @@ class OnlineAdaptation:
         in ``updates``)."""
         t0 = time.perf_counter()
         self._last = index
+        self._add_correctives()
         fit = fit_identity(
             self.model,
             self.modes,
@@ -133,7 +144,8 @@ class OnlineAdaptation:
             "frame": index,
             "version": self.version,
             "keyframes": [f.index for f in self.keyframes.frames],
-            "coeffs": [round(float(c), 5) for c in fit.coeffs],
+            "coeffs": [round(float(c), 5) for c in fit.coeffs[: self.identity_count]],
+            "corrective_mm": round(self.corrective_rms_m() * 1e3, 4),
             "step": round(step, 5),
             "rms_mm": [round(r * 1e3, 4) for r in fit.rms_m],
             "rows": fit.rows,
@@ -147,5 +159,31 @@ class OnlineAdaptation:
         regions, head frame); ``meta['adaptation']`` says how it was made."""
         N, _ = self.neutral_of(self.coeffs)
         meta = dict(self.template.meta)
-        meta["adaptation"] = {"identity_coeffs": [float(c) for c in self.coeffs], "updates": self.version}
+        meta["adaptation"] = {
+            "identity_coeffs": [float(c) for c in self.coeffs[: self.identity_count]],
+            "corrective_rms_mm": self.corrective_rms_m() * 1e3,
+            "updates": self.version,
+        }
         return replace(self.template, neutral=N.to(self.template.neutral.dtype), meta=meta)
+
+    def _add_correctives(self) -> None:
+        """Join the smooth corrections' modes to the identity's, once, at the first update (their
+        harmonics cost up to seconds to compute: an update's work, not the tracker's start)."""
+        opt = self.options.correctives
+        if self._correctives_added or opt.count == 0:
+            return
+        self._correctives_added = True
+        extra = without_rigid_motion(
+            self.template, corrective_basis(self.template, opt.count, opt.amplitude_m, opt.region)
+        )
+        self.basis = torch.cat((self.basis, extra.to(self.basis.dtype)))
+        self.modes = identity_model(self.model, self.basis)
+        self.coeffs = torch.cat((self.coeffs, self.coeffs.new_zeros(extra.shape[0])))
+
+    def corrective_rms_m(self) -> float:
+        """The RMS over the rig's vertices of the smooth correction learnt so far (metres)."""
+        z = self.coeffs[self.identity_count :]
+        if z.numel() == 0:
+            return 0.0
+        d = torch.einsum("j,jvc->vc", z.to(self.basis.dtype), self.basis[self.identity_count :])
+        return float(d.double().square().sum(-1).mean().sqrt())

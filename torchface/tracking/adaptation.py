@@ -34,14 +34,14 @@ log = logging.getLogger(__name__)
 
 
 class AdaptationStage:
-    """``observe`` per tracked frame, ``take`` between frames (module docstring). A rig without
-    an identity basis keeps its shape; one that has a texture (and no ``albedo.replace``) or no
-    UVs keeps its texture; ``active`` is False when neither changes."""
+    """``observe`` per tracked frame, ``take`` between frames (module docstring). A rig with
+    neither an identity basis nor correctives keeps its shape; one that has a texture (and no
+    ``albedo.replace``) or no UVs keeps its texture; ``active`` is False when neither changes."""
 
     def __init__(self, rig: Rig, options: AdaptOptions, association: ExpressionOptions) -> None:
-        identity = options.enabled and rig.identity is not None
-        if options.enabled and rig.identity is None:
-            log.info("the rig has no identity basis: its shape is tracked as it is (no adaptation)")
+        identity = options.enabled and (rig.identity is not None or options.correctives.count > 0)
+        if options.enabled and not identity:
+            log.info("the rig has no identity basis (and correctives are off): its shape is tracked as it is")
         self._online = OnlineAdaptation(rig, options, association) if identity else None
         al = options.albedo
         learn = options.enabled and al.enabled and (rig.texture is None or al.replace)
