@@ -108,7 +108,11 @@ expression:                 # the non-rigid stage: blendshape weights by a MAP f
     back_facing: false      # also landmarks whose place on the rig faces away from the camera (guessed)
     groups: {contour: 0.0, unstable: 0.25}  # [0, 1] embedding group -> weight (0 = left out; a point's weight
                             # is the product over the listed groups it is in); measured on renders: contour
-                            # 3.4-4.2 px off (silhouette points slide), unstable 2.2-2.9 px, lids and lips ~1 px
+                            # 3.4-4.2 px off (silhouette points slide), unstable 2.2-2.9 px, lids and lips ~1 px;
+                            # `other`: the mesh points in no named group (cheeks, forehead, chin). On validation
+                            # wink takes (exact ICT rig) other 0.25 or 0 lowered the mouth error (0.74 -> 0.62-0.64,
+                            # 0.59 -> 0.56) but raised the eyes' (0.33 -> 0.33-0.37, 0.21 -> 0.23-0.26) and lost
+                            # blink correlation: left at 1
     irises: auto            # auto (when the rig's eyes turn: some shape moves the iris points) | on | off
     offset_px: 10.0         # [0, 1000] the landmarks' shared 2D offset (colour registered to depth only
                             # approximately): std of its Gaussian prior, eliminated per frame (0 = none);

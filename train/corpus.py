@@ -11,6 +11,12 @@
   refuses the take naming the file and the shapes, ``missing="zero"`` fills 0 and reports it.
 - Windows: ``n + 1`` consecutive frames stacked oldest first, current last (the layout of
   ``torchface.priors.runtime``): ``y[j * m + i]`` = frame j of the window, shape i.
+- Sides apart (``with_sides_apart``): real takes move the two lids together nearly always, so a
+  prior fitted on them alone ties one lid to the other (measured on the shared takes: given the
+  history, the current frame's eyeBlink left and right correlate 0.93) and reads a wink as half a
+  blink of both eyes. Copies of each take whose right-side channels of chosen shapes come from
+  another time of the same take keep every channel's own dynamics (a real blink's speed, a real
+  squint's hold) while making the two sides independent in the copies.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ import torch
 
 from torchface.errors import TorchfaceError
 from torchface.io.livelink import read_weights
-from torchface.models.names import ARKIT52, mapping_for
+from torchface.models.names import ARKIT52, mapping_for, split_side
 from torchface.sensors.frame import Skipped
 
 log = logging.getLogger(__name__)
@@ -249,3 +255,57 @@ def split_by_take(corpus: Corpus, holdout: Sequence[str] | str = "auto") -> tupl
     if not train:
         raise CorpusError(f"holdout: every take is held out ({names}); keep at least one to fit on")
     return corpus.subset(train), corpus.subset(list(holdout))
+
+
+def side_columns(names: Sequence[str], stems: Sequence[str]) -> list[int]:
+    """Columns of ``names`` that are the right side of a shape stem in ``stems`` (case-insensitive:
+    ``eyeBlink`` names ``eyeBlinkRight``, ``EyeBlinkRight`` and ``eyeBlink_R``) and whose left side
+    is in ``names`` too."""
+    want = {s.lower() for s in stems}
+    sides: dict[tuple[str, str], int] = {}
+    for i, name in enumerate(names):
+        base, side = split_side(name)
+        if side is not None and base.lower() in want:
+            sides[(base.lower(), side)] = i
+    return sorted(i for (base, side), i in sides.items() if side == "Right" and (base, "Left") in sides)
+
+
+def with_sides_apart(corpus: Corpus, stems: Sequence[str], copies: int) -> Corpus:
+    """``corpus`` and ``copies`` copies of each take whose right-side columns of ``stems``
+    (``side_columns``) are taken from another time of the same segment (module docstring).
+
+    Copy c of a segment of T frames reads those columns ``s = round(c T / (copies + 1))`` frames
+    later, wrapping round; it is split where the wrap falls, so no window of a copy jumps. A
+    copy's take is named ``NAME~sides{c}``. Nothing to move (no such columns, ``copies`` 0): the
+    corpus itself."""
+    cols = side_columns(corpus.names, stems)
+    if copies < 0:
+        raise CorpusError(f"sides apart: copies must be >= 0, got {copies}")
+    if not cols or copies == 0:
+        return corpus
+    out = list(corpus.takes)
+    for take in corpus.takes:
+        for c in range(1, copies + 1):
+            segments = []
+            for seg in take.segments:
+                T = seg.shape[0]
+                s = round(c * T / (copies + 1)) % T if T else 0
+                moved = seg.copy()
+                # moved[t, cols] = seg[(t + s) mod T, cols]: the right side from s frames later
+                moved[:, cols] = np.roll(seg[:, cols], -s, axis=0)
+                segments += [part for part in (moved[: T - s], moved[T - s :]) if len(part)]
+            out.append(
+                CorpusTake(
+                    f"{take.name}~sides{c}",
+                    take.path,
+                    segments,
+                    take.fps,
+                    take.source_fps,
+                    take.source_frames,
+                    [],
+                    take.missing,
+                )  # fmt: skip
+            )
+    log.info("sides apart: %d copies of %d takes, columns %s", copies, len(corpus.takes),
+             [corpus.names[i] for i in cols])  # fmt: skip
+    return Corpus(out, corpus.names, corpus.fps)

@@ -34,11 +34,14 @@ from torchface.io.atomic import atomic_path, atomic_write_text
 from torchface.models.names import ARKIT52
 from torchface.priors.mppca import Floors, MPPCAParams, fit_em, log_density, responsibilities, split_chunks
 from torchface.priors.prior_file import Prior, save_prior
-from train.corpus import Corpus, load_corpus, split_by_take
+from train.corpus import Corpus, load_corpus, split_by_take, with_sides_apart
 
 log = logging.getLogger(__name__)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "prior.yaml"
+SIDES_APART = ("eyeBlink",)
+"""Shape stems whose left and right the prior learns apart (``train.corpus.with_sides_apart``):
+the lids' blinks, which real takes move together nearly always (configs/prior.yaml: what it measured)."""
 
 
 @dataclass
@@ -80,10 +83,13 @@ class PriorConfig:
     chunk_size: int = ranged(4096, 1, 10_000_000)
     dask: str | None = None
     plot_shapes: list[str] = field(default_factory=lambda: ["jawOpen", "eyeBlinkLeft", "mouthSmileLeft"])
+    sides_apart: list[str] = field(default_factory=lambda: list(SIDES_APART))
+    sides_copies: int = ranged(3, 0, 16)
     search: SearchConfig = field(default_factory=SearchConfig)
 
     def __post_init__(self) -> None:
-        for name, low in (("n", 0), ("K", 1), ("q", 1), ("max_iter", 1), ("chunk_size", 1)):
+        lows = (("n", 0), ("K", 1), ("q", 1), ("max_iter", 1), ("chunk_size", 1), ("sides_copies", 0))
+        for name, low in lows:
             if not getattr(self, name) >= low:
                 raise ConfigError(f"{name}: expected an integer >= {low}, got {getattr(self, name)!r}")
         for name in ("fps", "max_gap_s", "tol"):
@@ -247,6 +253,7 @@ def run(cfg: PriorConfig, progress: Callable[[int, int], None] | None = None) ->
             names = tuple(open_rig(cfg.rig).names)
         corpus = load_corpus(cfg.corpus, names, cfg.fps, cfg.missing, cfg.max_gap_s)
         train, held = split_by_take(corpus, cfg.holdout)
+        fit_on = with_sides_apart(train, cfg.sides_apart, cfg.sides_copies)  # evaluated on train
     log.info("train takes %s, held-out takes %s", [t.name for t in train.takes], [t.name for t in held.takes])
 
     client_ctx: Any = nullcontext(None)
@@ -265,7 +272,7 @@ def run(cfg: PriorConfig, progress: Callable[[int, int], None] | None = None) ->
                 )
             with _stage(timings, "search"):
                 for Ks, qs, ns in itertools.product(cfg.search.K, cfg.search.q, cfg.search.n):
-                    Ytr = train.windows(ns)
+                    Ytr = fit_on.windows(ns)
                     if Ytr.shape[0] < Ks or qs >= Ytr.shape[1]:
                         continue
                     t0 = time.perf_counter()
@@ -297,7 +304,7 @@ def run(cfg: PriorConfig, progress: Callable[[int, int], None] | None = None) ->
             K, q, n = best["K"], best["q"], best["n"]
             log.info("search: best K=%d q=%d n=%d", K, q, n)
         with _stage(timings, "fit"):
-            Y = train.windows(n)
+            Y = fit_on.windows(n)
             _check_fit_sizes(Y, K, q, "train windows")
             t0 = time.perf_counter()
             params, hist = fit(Y, K, q, show=True)

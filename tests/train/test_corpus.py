@@ -8,7 +8,16 @@ import pytest
 from tests._shared import shared_data
 from torchface.io.livelink import write_livelink_csv, write_weights
 from torchface.models.names import ARKIT52
-from train.corpus import CorpusError, load_corpus, load_take, resample, split_by_take, window_stack
+from train.corpus import (
+    CorpusError,
+    load_corpus,
+    load_take,
+    resample,
+    side_columns,
+    split_by_take,
+    window_stack,
+    with_sides_apart,
+)
 
 
 def smooth_take(T: int, fps: float, seed: int, m: int = len(ARKIT52)) -> np.ndarray:
@@ -146,3 +155,55 @@ def test_one_wild_timestamp_costs_rows_not_the_take(where) -> None:
 def test_damaged_time_axis_is_an_error_not_a_huge_grid() -> None:
     with pytest.raises(CorpusError, match="x.npz: a segment spans .* the times are damaged"):
         resample(np.arange(10) * 1e9, np.ones((10, 2)), 30.0, max_gap_s=1e12, what="x.npz")
+
+
+# ------------------------------------------------------------------------------ sides apart
+def test_side_columns_are_right_sides_in_any_spelling() -> None:
+    names = ("eyeBlinkLeft", "eyeBlinkRight", "EyeSquint_L", "EyeSquint_R", "eyeWideRight", "jawOpen")
+    # eyeWideRight has no left partner: nothing to move it against
+    assert side_columns(names, ["eyeblink", "EyeSquint", "eyeWide"]) == [1, 3]
+    assert side_columns(ARKIT52, ["jawOpen"]) == []
+
+
+def blink_take(T: int, seed: int) -> np.ndarray:
+    """(T, 52) a take whose lids blink together (left = right), every other shape smooth."""
+    w = smooth_take(T, 30.0, seed)
+    t = np.arange(T)
+    blink = np.zeros(T)
+    for t0 in np.random.default_rng(seed).choice(T - 10, size=T // 60, replace=False):
+        blink = np.maximum(blink, np.exp(-0.5 * ((t - t0 - 4) / 1.5) ** 2))
+    for name in ("eyeBlinkLeft", "eyeBlinkRight"):
+        w[:, ARKIT52.index(name)] = blink
+    return w
+
+
+def test_sides_apart_copies_move_only_the_right_side_and_keep_each_lids_own_motion(tmp_path) -> None:
+    path = write_livelink_csv(tmp_path / "a.csv", None, blink_take(600, seed=4), ARKIT52, fps=30)
+    corpus = load_corpus([path])
+    seg = corpus.takes[0].segments[0]
+    out = with_sides_apart(corpus, ["eyeBlink"], copies=3)
+    assert [t.name for t in out.takes] == ["a", "a~sides1", "a~sides2", "a~sides3"]
+    assert out.takes[0] is corpus.takes[0]
+    L, R = ARKIT52.index("eyeBlinkLeft"), ARKIT52.index("eyeBlinkRight")
+    others = [i for i in range(len(ARKIT52)) if i != R]
+    for c, take in enumerate(out.takes[1:], start=1):
+        moved = np.concatenate(take.segments)
+        assert moved.shape == seg.shape and len(take.segments) == 2  # split where the wrap falls
+        np.testing.assert_array_equal(moved[:, others], seg[:, others])
+        s = round(c * len(seg) / 4)
+        np.testing.assert_array_equal(moved[:, R], np.roll(seg[:, R], -s))
+        for part in take.segments:  # no window of a copy jumps: each part is a stretch of the take
+            starts = range(len(seg) - len(part) + 1)
+            assert any(np.array_equal(seg[j : j + len(part), R], part[:, R]) for j in starts)
+    frames = np.concatenate([s for t in out.takes for s in t.segments])
+    assert np.corrcoef(seg[:, L], seg[:, R])[0, 1] > 0.99
+    assert abs(np.corrcoef(frames[:, L], frames[:, R])[0, 1]) < 0.4  # a quarter coupled
+
+
+def test_sides_apart_with_nothing_to_move_is_the_corpus(tmp_path) -> None:
+    path = write_livelink_csv(tmp_path / "a.csv", None, blink_take(120, seed=5), ARKIT52, fps=30)
+    corpus = load_corpus([path])
+    assert with_sides_apart(corpus, ["eyeBlink"], copies=0) is corpus
+    assert with_sides_apart(corpus, ["cheekRaiser"], copies=2) is corpus
+    with pytest.raises(CorpusError, match="copies"):
+        with_sides_apart(corpus, ["eyeBlink"], copies=-1)

@@ -273,3 +273,34 @@ def test_search_skips_window_sizes_the_held_out_take_is_too_short_for(takes, tmp
     cfg.search = SearchConfig(enabled=True, K=[1], q=[1], n=[0, 3])
     rep = run(cfg)
     assert [r["n"] for r in rep.search] == [0] and rep.n == 0  # n=3: no window of 4 frames in 3
+
+
+def lid_correlation_given_history(prior) -> float:
+    """Correlation of the current frame's eyeBlinkLeft and eyeBlinkRight given the history."""
+    import torch
+
+    from torchface.priors.mppca import dense_covariances
+
+    m, n = len(prior.names), prior.n
+    C = dense_covariances(prior.params)[0]
+    cur, hist = slice(n * m, (n + 1) * m), slice(0, n * m)
+    Cc = C[cur, cur] - C[cur, hist] @ torch.linalg.solve(C[hist, hist], C[hist, cur])
+    L, R = prior.names.index("eyeBlinkLeft"), prior.names.index("eyeBlinkRight")
+    return float(Cc[L, R] / (Cc[L, L] * Cc[R, R]).sqrt())
+
+
+def test_a_prior_fitted_with_sides_apart_lets_one_lid_move_alone(tmp_path) -> None:
+    # a corpus whose lids always blink together: the prior fitted on it alone ties them; with
+    # the right lid taken from other times of the take the current frames' lids are nearly
+    # independent (what a wink needs), and sides_copies 0 is the plain fit
+    from tests.train.test_corpus import blink_take
+
+    path = write_livelink_csv(tmp_path / "lids.csv", None, blink_take(900, seed=6), ARKIT52, fps=30)
+    corr = {}
+    for copies in (0, 3):
+        out = tmp_path / f"p{copies}.npz"
+        run(load_config(None, dict(corpus=[str(path)], out=str(out), K=1, q=24, n=1, max_iter=30,
+                                   holdout=[], sides_apart=["eyeBlink"], sides_copies=copies)))  # fmt: skip
+        corr[copies] = lid_correlation_given_history(load_prior(out))
+    assert corr[0] > 0.9
+    assert abs(corr[3]) < 0.4  # 0.31 here (a quarter of the windows coupled, and a small latent)

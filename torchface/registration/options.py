@@ -55,7 +55,8 @@ class LandmarkOptions:
     groups: the embedding's group name -> weight in [0, 1] (0 leaves the group out); a
         landmark's weight is the product of the weights of the listed groups it is in (1 in
         none), so a quality group (``unstable``) scales whatever else the point is; groups the
-        embedding lacks are skipped
+        embedding lacks are skipped; ``other`` names the face-mesh points in none of
+        MediaPipe's named groups (cheeks, forehead, chin: ``terms.landmarks.OTHER_GROUP``)
     irises: the iris landmarks (ids from 468 on): ``auto`` uses them when some shape of the rig
         moves them (the rig's eyes turn), ``on``, ``off``
     offset_px: the colour image's registration to the depth is approximate (a Kinect v1's by

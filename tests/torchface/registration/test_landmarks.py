@@ -590,3 +590,20 @@ def test_the_embedding_is_got_once_at_the_first_frame_with_landmarks(rig, embedd
         assert failing.landmark_target(lm) is None and failing.landmark_target(lm) is None
     assert calls == ["found", "missing"]
     assert "landmark term is off for this run: no stored embedding" in caplog.text
+
+
+def test_the_other_group_weighs_the_mesh_points_no_named_group_has(rig, embedding) -> None:
+    # MediaPipe's ids: 386 a lid point, 13 a lip, 10 the face oval's top, 50 and 205 on the
+    # cheeks (in no named group), 473 the left iris centre
+    from torchface.landmarks.groups import GROUP_NAMES, group_ids
+
+    ids = np.array([386, 13, 10, 50, 205, 473], dtype=np.int64)
+    named = np.concatenate([group_ids(g) for g in GROUP_NAMES])
+    assert list(np.isin(ids, named)) == [True, True, True, False, False, True]
+    emb = replace(embedding, ids=ids, vertices=embedding.vertices[:6], weights=embedding.weights[:6])
+    emb = replace(emb, groups={})
+    opt = LandmarkOptions(groups={"other": 0.5}, irises="on")
+    torch.testing.assert_close(LandmarkRig.of(rig, emb, opt).prior, torch.tensor([1, 1, 1, 0.5, 0.5, 1.0]))
+    # an embedding with a group of that name: it is that group
+    own = replace(emb, groups={"other": np.array([0])})
+    torch.testing.assert_close(LandmarkRig.of(rig, own, opt).prior, torch.tensor([0.5, 1, 1, 1, 1, 1.0]))

@@ -43,6 +43,7 @@ from torch import Tensor
 
 from torchface.geometry.projective import MIN_DEPTH_M
 from torchface.geometry.transforms import Rigid
+from torchface.landmarks.groups import GROUP_NAMES, group_ids
 from torchface.landmarks.types import LANDMARK_COUNT, LandmarkEmbedding, Landmarks
 from torchface.models.rig import Rig
 from torchface.registration.face_model import ExpressionModel
@@ -53,6 +54,12 @@ from torchface.solvers.terms import NormalEquations
 
 IRIS_FIRST = 468
 """MediaPipe's iris landmarks are ids 468..477 (after the 468 face-mesh points)."""
+
+OTHER_GROUP = "other"
+"""``LandmarkOptions.groups`` key of the face-mesh points in none of MediaPipe's named groups
+(``torchface.landmarks.groups``: lids, lips, brows, nose, corners, contour, irises): cheeks,
+forehead and chin, where the landmarker has little image evidence and places the points by its
+own learned face shape (unless the embedding itself has a group of that name)."""
 
 IRIS_MOVES_M = 5e-4
 """``irises: auto``: the iris landmarks take part when some shape moves one of them by more than
@@ -163,6 +170,10 @@ class LandmarkRig:
             prior = torch.where(inside, prior * float(weight), prior)
         ids = torch.as_tensor(embedding.ids, dtype=torch.long)
         iris = ids >= IRIS_FIRST
+        if OTHER_GROUP in options.groups and OTHER_GROUP not in embedding.groups:
+            named_ids = np.concatenate([group_ids(g) for g in GROUP_NAMES])
+            named = torch.as_tensor(np.isin(embedding.ids, named_ids))
+            prior = torch.where(~named & ~iris, prior * float(options.groups[OTHER_GROUP]), prior)
         moves = float(model.deltas[:, iris].norm(dim=-1).amax()) > IRIS_MOVES_M if bool(iris.any()) else False
         if options.irises == "off" or (options.irises == "auto" and not moves):
             prior = torch.where(iris, 0.0, prior)
