@@ -31,10 +31,10 @@ import torch
 from torchface.config import ConfigError, load, ranged, ranged_items
 from torchface.errors import TorchfaceError
 from torchface.io.atomic import atomic_path, atomic_write_text
-from torchface.models.names import ARKIT52
+from torchface.models.names import ARKIT52, mirror_name
 from torchface.priors.mppca import Floors, MPPCAParams, fit_em, log_density, responsibilities, split_chunks
 from torchface.priors.prior_file import Prior, save_prior
-from train.corpus import Corpus, load_corpus, split_by_take, with_sides_apart
+from train.corpus import Corpus, load_corpus, side_columns, split_by_take, with_sides_apart
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +111,28 @@ def load_config(
 
 
 # ----------------------------------------------------------------------------------------- evaluation
+
+
+def side_correlation(prior: Prior, stem: str) -> float | None:
+    """How much the prior ties the two sides of shape ``stem`` (e.g. ``eyeBlink``): the
+    correlation of the current frame's left and right given the history, per component from its
+    dense covariance (``C_xx - C_xh C_hh^-1 C_hx``), averaged with the mixing weights; None when
+    the prior lacks either side. 0.93 for the lids of a prior fitted on real takes alone."""
+    from torchface.priors.mppca import dense_covariances
+
+    cols = side_columns(prior.names, [stem])
+    if not cols:
+        return None
+    R = cols[0]
+    L = prior.names.index(mirror_name(prior.names[R]) or "")
+    m, n = len(prior.names), prior.n
+    C = dense_covariances(prior.params)
+    cur, hist = slice(n * m, (n + 1) * m), slice(0, n * m)
+    Cc = C[:, cur, cur]
+    if n:
+        Cc = Cc - C[:, cur, hist] @ torch.linalg.solve(C[:, hist, hist], C[:, hist, cur])
+    corr = Cc[:, L, R] / (Cc[:, L, L] * Cc[:, R, R]).sqrt()
+    return float((prior.params.pi * corr).sum())
 
 
 def conditional_log_density(params: MPPCAParams, Y: torch.Tensor, n: int, m: int) -> torch.Tensor:
@@ -329,6 +351,7 @@ def run(cfg: PriorConfig, progress: Callable[[int, int], None] | None = None) ->
         "heldout_cond_ll_per_frame": ev_held["cond_ll_per_frame"] if ev_held else None,
         "em": hist.summary(),
         "seed": cfg.seed,
+        "side_correlation": {s: side_correlation(prior, s) for s in ("eyeBlink", "eyeSquint", "browDown")},
     }
     with _stage(timings, "write"):
         # an earlier run's report never sits beside this run's prior (a kill between the writes

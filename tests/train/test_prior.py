@@ -14,7 +14,7 @@ from torchface.models.names import ARKIT52
 from torchface.models.rig import save_rig
 from torchface.priors.prior_file import load_prior
 from train.cli import main
-from train.prior import ConfigError, PriorConfig, SearchConfig, load_config, run
+from train.prior import ConfigError, PriorConfig, SearchConfig, load_config, run, side_correlation
 
 
 @pytest.fixture(scope="module")
@@ -301,6 +301,10 @@ def test_a_prior_fitted_with_sides_apart_lets_one_lid_move_alone(tmp_path) -> No
         out = tmp_path / f"p{copies}.npz"
         run(load_config(None, dict(corpus=[str(path)], out=str(out), K=1, q=24, n=1, max_iter=30,
                                    holdout=[], sides_apart=["eyeBlink"], sides_copies=copies)))  # fmt: skip
-        corr[copies] = lid_correlation_given_history(load_prior(out))
+        prior = load_prior(out)
+        corr[copies] = lid_correlation_given_history(prior)
+        assert side_correlation(prior, "eyeBlink") == pytest.approx(corr[copies], abs=1e-9)
+        assert prior.summary["side_correlation"]["eyeBlink"] == pytest.approx(corr[copies], abs=1e-9)
     assert corr[0] > 0.9
+    assert side_correlation(prior, "jawOpen") is None  # no sides
     assert abs(corr[3]) < 0.4  # 0.31 here (a quarter of the windows coupled, and a small latent)
