@@ -23,20 +23,20 @@ q: 96                 # [1, 4096] latent size of each PPCA component (q < (n+1) 
 # Real takes move both lids together nearly always: fitted on the shared takes alone, the prior's
 # current-frame eyeBlink left and right correlate 0.93 given the history (a wink reads as half a
 # blink of both eyes, the open lid dragged down with the closed one). The fit also sees copies of
-# each training take whose right-side channels of these shapes come from another time of the same
-# take (train/corpus.py with_sides_apart): every channel keeps its real motion, the sides decouple
-# (0.93 -> 0.44 with 1 copy, 0.21 with 3). Chosen on validation wink takes, not the benchmark's:
-# alex_rom_4 with winks of seed 2 at 25 s and 95 s, exact ICT and default rigs, with landmarks,
-# prior on alex_rom_3 + jmtechart. eyeBlink correlation L/R, copies 0 -> 3 (ICT 25 s, 95 s;
-# default 25 s, 95 s): 0.35/0.28 -> 0.25/0.56, 0.79/0.64 -> 0.86/0.89, 0.94/0.69 -> 0.96/0.99,
-# 0.81/0.38 -> 0.84/0.99; weight MAE 0.054 -> 0.054, 0.043 -> 0.040, 0.062 -> 0.059, 0.047 ->
-# 0.041 (1 copy: ICT 25 s 0.35/0.58, MAE 0.052). Also apart eyeSquint and eyeWide: MAE 0.051,
-# 0.042, 0.061, 0.043 (worse on three of four: squint and wide are barely seen, and their sides
-# pooled help), and on the benchmark's default rig it raised eyeSquintRight's error 0.07 -> 0.10.
-# Held-out log p(x_t | history) of the real takes falls a little (191.1 -> 189.2 nats/frame on
-# the training takes, which are coupled).
+# each training take whose eyeBlink of one side (the right in odd copies, the left in even ones)
+# comes from another time of the same take (train/corpus.py with_sides_apart): every channel keeps
+# its real motion, the sides decouple (the report's side_correlation: 0.93 -> 0.2-0.4). Chosen on
+# validation wink takes, not the benchmark's: alex_rom_4 with winks of seed 2 at 25 s and 95 s,
+# exact ICT rig, with landmarks, prior on alex_rom_3 + jmtechart. eyeBlink correlation L/R and
+# weight MAE (25 s; 95 s): none 0.35/0.28 0.054; 0.79/0.64 0.043 -> 2 copies, both sides in turn
+# 0.94/0.60 0.048; 0.89/0.88 0.041. Measured and not kept: 3 copies all of the right side
+# (0.25/0.56 0.054; 0.86/0.89 0.040: the right lid, free of the rest of the face in every copy,
+# read noisier in ordinary blinks: bench/track.py's ICT blinkR 0.96 -> 0.93); eyeSquint and eyeWide
+# apart too (MAE worse on three of four validation takes of the ICT and default rigs: they are
+# barely seen, and their two sides pooled help). Held-out log p(x_t | history) of the real takes
+# falls a little (191.1 -> 189.3 nats/frame on the training takes, which are coupled).
 sides_apart: [eyeBlink]  # ARKit shape stems (any spelling: eyeBlink_R, EyeBlinkRight, eyeblink)
-sides_copies: 3       # [0, 16] decoupled copies of each training take (0 = the corpus as it is)
+sides_copies: 2       # [0, 16] decoupled copies of each training take (0 = the corpus as it is)
 
 # EM -----------------------------------------------------------------------------------------
 max_iter: 200         # [1, 100000] M-steps at most

@@ -33,7 +33,7 @@ import torch
 
 from torchface.errors import TorchfaceError
 from torchface.io.livelink import read_weights
-from torchface.models.names import ARKIT52, mapping_for, split_side
+from torchface.models.names import ARKIT52, mapping_for, mirror_name, split_side
 from torchface.sensors.frame import Skipped
 
 log = logging.getLogger(__name__)
@@ -271,27 +271,31 @@ def side_columns(names: Sequence[str], stems: Sequence[str]) -> list[int]:
 
 
 def with_sides_apart(corpus: Corpus, stems: Sequence[str], copies: int) -> Corpus:
-    """``corpus`` and ``copies`` copies of each take whose right-side columns of ``stems``
-    (``side_columns``) are taken from another time of the same segment (module docstring).
+    """``corpus`` and ``copies`` copies of each take whose columns of one side of ``stems``
+    (``side_columns``: the right side in odd copies, the left in even ones, so that neither side
+    is the one the rest of the face predicts less) are taken from another time of the same
+    segment (module docstring).
 
     Copy c of a segment of T frames reads those columns ``s = round(c T / (copies + 1))`` frames
     later, wrapping round; it is split where the wrap falls, so no window of a copy jumps. A
     copy's take is named ``NAME~sides{c}``. Nothing to move (no such columns, ``copies`` 0): the
     corpus itself."""
-    cols = side_columns(corpus.names, stems)
+    right = side_columns(corpus.names, stems)
+    left = [corpus.names.index(mirror_name(corpus.names[i]) or "") for i in right]
     if copies < 0:
         raise CorpusError(f"sides apart: copies must be >= 0, got {copies}")
-    if not cols or copies == 0:
+    if not right or copies == 0:
         return corpus
     out = list(corpus.takes)
     for take in corpus.takes:
         for c in range(1, copies + 1):
+            cols = right if c % 2 else left  # both sides in turn: neither lid becomes the freer one
             segments = []
             for seg in take.segments:
                 T = seg.shape[0]
                 s = round(c * T / (copies + 1)) % T if T else 0
                 moved = seg.copy()
-                # moved[t, cols] = seg[(t + s) mod T, cols]: the right side from s frames later
+                # moved[t, cols] = seg[(t + s) mod T, cols]: that side from s frames later
                 moved[:, cols] = np.roll(seg[:, cols], -s, axis=0)
                 segments += [part for part in (moved[: T - s], moved[T - s :]) if len(part)]
             out.append(
@@ -307,5 +311,5 @@ def with_sides_apart(corpus: Corpus, stems: Sequence[str], copies: int) -> Corpu
                 )  # fmt: skip
             )
     log.info("sides apart: %d copies of %d takes, columns %s", copies, len(corpus.takes),
-             [corpus.names[i] for i in cols])  # fmt: skip
+             [corpus.names[i] for i in right + left])  # fmt: skip
     return Corpus(out, corpus.names, corpus.fps)

@@ -84,7 +84,7 @@ class PriorConfig:
     dask: str | None = None
     plot_shapes: list[str] = field(default_factory=lambda: ["jawOpen", "eyeBlinkLeft", "mouthSmileLeft"])
     sides_apart: list[str] = field(default_factory=lambda: list(SIDES_APART))
-    sides_copies: int = ranged(3, 0, 16)
+    sides_copies: int = ranged(2, 0, 16)
     search: SearchConfig = field(default_factory=SearchConfig)
 
     def __post_init__(self) -> None:

@@ -177,7 +177,7 @@ def blink_take(T: int, seed: int) -> np.ndarray:
     return w
 
 
-def test_sides_apart_copies_move_only_the_right_side_and_keep_each_lids_own_motion(tmp_path) -> None:
+def test_sides_apart_copies_move_one_side_in_turn_and_keep_each_lids_own_motion(tmp_path) -> None:
     path = write_livelink_csv(tmp_path / "a.csv", None, blink_take(600, seed=4), ARKIT52, fps=30)
     corpus = load_corpus([path])
     seg = corpus.takes[0].segments[0]
@@ -185,16 +185,17 @@ def test_sides_apart_copies_move_only_the_right_side_and_keep_each_lids_own_moti
     assert [t.name for t in out.takes] == ["a", "a~sides1", "a~sides2", "a~sides3"]
     assert out.takes[0] is corpus.takes[0]
     L, R = ARKIT52.index("eyeBlinkLeft"), ARKIT52.index("eyeBlinkRight")
-    others = [i for i in range(len(ARKIT52)) if i != R]
     for c, take in enumerate(out.takes[1:], start=1):
+        side = R if c % 2 else L  # the right side in odd copies, the left in even ones
+        others = [i for i in range(len(ARKIT52)) if i != side]
         moved = np.concatenate(take.segments)
         assert moved.shape == seg.shape and len(take.segments) == 2  # split where the wrap falls
         np.testing.assert_array_equal(moved[:, others], seg[:, others])
         s = round(c * len(seg) / 4)
-        np.testing.assert_array_equal(moved[:, R], np.roll(seg[:, R], -s))
+        np.testing.assert_array_equal(moved[:, side], np.roll(seg[:, side], -s))
         for part in take.segments:  # no window of a copy jumps: each part is a stretch of the take
             starts = range(len(seg) - len(part) + 1)
-            assert any(np.array_equal(seg[j : j + len(part), R], part[:, R]) for j in starts)
+            assert any(np.array_equal(seg[j : j + len(part), side], part[:, side]) for j in starts)
     frames = np.concatenate([s for t in out.takes for s in t.segments])
     assert np.corrcoef(seg[:, L], seg[:, R])[0, 1] > 0.99
     assert abs(np.corrcoef(frames[:, L], frames[:, R])[0, 1]) < 0.4  # a quarter coupled
