@@ -133,10 +133,13 @@ adapt:                      # online adaptation of the rig to the person (torchf
     margin_px: 16           # [0, 1000] depth kept around the face's projected box
     refresh: true           # a frame near a kept one tracked with an older rig replaces it
   identity:
-    iterations: 2           # [1, 100] Gauss-Newton iterations per update
+    iterations: 3           # [1, 100] Gauss-Newton iterations per update
     sigma_m: 0.002          # (0, 1] depth noise of one row
-    row_correlation: 30.0   # [1, 1e6] rows per independent measurement (Kinect noise is correlated over
-                            # several pixels): against the identity modes' N(0, 1) prior
+    row_correlation: 5.0    # [1, 1e6] rows per independent measurement (Kinect noise is correlated over
+                            # several pixels): against the identity modes' N(0, 1) prior. Chosen on validation
+                            # people (seed 101, alex_rom_4): lower fits the identity closer, and drifts an
+                            # exact rig more (surface after 2 s, ICT / default: 30 -> 1.34 / -, 10 -> 1.19 /
+                            # 0.94, 3 -> 0.95 / 1.17 mm; exact default rig 0.54 at 30, 0.72 at 3)
     pose_sigma_deg: 2.0     # (0, 90] prior std of each keyframe's rigid correction
     pose_sigma_m: 0.005     # (0, 1]
     max_distance_m: 0.01    # (0, 1] correspondence gate
@@ -152,7 +155,7 @@ adapt:                      # online adaptation of the rig to the person (torchf
     count: 0                # [0, 2000] face harmonics (x3 axes); 0: off (on synthetic validation people
                             # inside the identity basis they fit noise: surface error up 0.95 -> 1.08 mm)
     amplitude_m: 0.002      # (0, 1] prior std of the smoothest harmonic's displacement
-    region: face            # the rig region corrected (fades to zero where it meets the rest)
+                            # (the face region: it fades to zero where the face meets the rest of the rig)
   albedo:                   # the person's texture, learnt from the first tracked frames when the rig has none
                             # (the ICT kit ships none): the texture term then aims at it (texture_reference:
                             # rig) instead of the previous frame; rig.npz carries it (torchface/adaptation/albedo.py)

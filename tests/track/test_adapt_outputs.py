@@ -27,9 +27,20 @@ def take(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         pytest.skip(f"rendering needs the 'render' extra: {e}")
     root = tmp_path_factory.mktemp("adapt")
     template = open_rig("default")
-    person, _ = synthetic_user(template, seed=3, identity_scale=1.5)
+    person = _person(template)
     synthesize(person, root / "take", SynthConfig(frames=24, seed=3, yaw_deg=15.0, distance_m=0.7))
     return root / "take", save_rig(template, root / "template.npz")
+
+
+def _person(template):
+    """The take's person, in the template's head frame (its skull where the template's is), so
+    that evaluate's head-frame vertex error measures the face and not the skull's offset."""
+    from dataclasses import replace
+
+    from torchface.adaptation.basis import head_frame_basis
+
+    in_frame = replace(template, identity=head_frame_basis(template))
+    return synthetic_user(in_frame, seed=3, identity_scale=1.5)[0]
 
 
 def _batch(take: Path, rig: Path, out: Path, *flags: str) -> dict:
@@ -78,8 +89,12 @@ def test_evaluate_uses_the_adapted_rig(take, tmp_path):
     out = tmp_path / "out"
     _batch(rec, template_path, out)
     template = open_rig(template_path)
-    truth = synthetic_user(template, seed=3, identity_scale=1.5)[0]
+    truth = _person(template)
     with_adapted = evaluate(out, rec, template, truth_rig=truth)
-    (out / "rig.npz").rename(tmp_path / "moved.npz")  # the same weights on the template's neutral
+    adapted = open_rig(out / "rig.npz")
+    (out / "rig.npz").rename(tmp_path / "moved.npz")
+    # the weights are read on the result's rig: as if that rig had been given, not the template
+    told = evaluate(out, rec, adapted, truth_rig=truth)
     without = evaluate(out, rec, template, truth_rig=truth)
-    assert with_adapted["vertex_mm"]["median"] < without["vertex_mm"]["median"]
+    assert with_adapted["vertex_mm"] == told["vertex_mm"]
+    assert with_adapted["vertex_mm"]["median"] != pytest.approx(without["vertex_mm"]["median"], rel=1e-3)

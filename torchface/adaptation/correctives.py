@@ -34,12 +34,11 @@ from torchface.models.rig import Rig
 @dataclass(frozen=True)
 class CorrectiveOptions:
     """count: harmonics of the correction (each moves three axes; 0: the identity basis alone);
-    amplitude_m: the prior std of the smoothest harmonic's displacement; region: the rig region
-    corrected (pinned to zero where it meets the rest of the rig)."""
+    amplitude_m: the prior std of the smoothest harmonic's displacement. The rig's ``face``
+    region is corrected (all of it when it has none)."""
 
     count: int = ranged(0, 0, 2000)
     amplitude_m: float = ranged(0.002, 0.0, 1.0, lo_open=True)
-    region: str = "face"
 
 
 def cotangent_laplacian(vertices: np.ndarray, triangles: np.ndarray) -> tuple[object, np.ndarray]:

@@ -55,9 +55,9 @@ class IdentityOptions:
     the face most and depth sees least: a mouth or a lid the tracked weights got slightly wrong would
     otherwise be learnt as the person's shape)."""
 
-    iterations: int = ranged(2, 1, 100)
+    iterations: int = ranged(3, 1, 100)
     sigma_m: float = ranged(0.002, 0.0, 1.0, lo_open=True)
-    row_correlation: float = ranged(30.0, 1.0, 1e6)
+    row_correlation: float = ranged(5.0, 1.0, 1e6)
     pose_sigma_deg: float = ranged(2.0, 0.0, 90.0, lo_open=True)
     pose_sigma_m: float = ranged(0.005, 0.0, 1.0, lo_open=True)
     max_distance_m: float = ranged(0.01, 0.0, 1.0, lo_open=True)

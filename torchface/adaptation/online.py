@@ -174,7 +174,7 @@ class OnlineAdaptation:
             return
         self._correctives_added = True
         extra = without_rigid_motion(
-            self.template, corrective_basis(self.template, opt.count, opt.amplitude_m, opt.region)
+            self.template, corrective_basis(self.template, opt.count, opt.amplitude_m)
         )
         self.basis = torch.cat((self.basis, extra.to(self.basis.dtype)))
         self.modes = identity_model(self.model, self.basis)

@@ -217,3 +217,16 @@ def test_align_head_frame_undoes_a_rigid_offset_and_moves_the_shapes_with_it(rig
     assert float(torch.det(R_o)) == pytest.approx(1.0)
     with pytest.raises(RigError, match="not one mesh"):
         align_head_frame(rig, make_tiny_rig())
+
+
+def test_data_rows_leave_out_named_regions_and_vertices_an_expression_moves_far(rig):
+    from torchface.adaptation.identity import data_rows
+
+    model = ExpressionModel.from_rig(rig)
+    rows = data_rows(model, rig.regions, ["mouth"], max_expression_m=0.003)
+    idx = model.index.numpy()
+    reach = np.zeros(len(idx))
+    for d in rig.deltas.numpy():  # shape by shape, in numpy
+        reach = np.maximum(reach, np.linalg.norm(d[idx], axis=-1))
+    np.testing.assert_array_equal(rows.numpy(), ~rig.regions["mouth"].numpy()[idx] & (reach <= 0.003))
+    assert 0 < int(rows.sum()) < rows.numel()
