@@ -20,9 +20,10 @@ Figures per person and variant:
   stage, updates included: the batch mode runs them in the loop), and ``cpu_med``: the tracking
   thread's CPU time per frame.
 ``exact-adapted``: the person's own rig adapting too (an exact rig must track at least as well
-adapting as not). The exact rig is the person's own true rig: a calibrated rig
-(``torchface-train rig``) can only be farther from the truth, so ``ratio`` (adapted / exact, after
-2 s) is the stricter test of the issue's "within 1.3x of the calibrated rig".
+adapting as not). The exact rig is the person's own true rig; ``calibrated`` is the person's rig
+from ``torchface-train rig`` on a capture of the protocol (bench/calibrate.py's sampled scans, the
+protocol performed imperfectly), tracked without adapting. ``ratio`` is adapted / exact and
+``ratio_cal`` adapted / calibrated (after 2 s): the issue's "within 1.3x of the calibrated rig".
 
     .venv/bin/python bench/adaptation.py [--people 4] [--rigs ict,default] [--frames 150] [--work DIR]
 """
@@ -44,7 +45,7 @@ from bench._common import report  # noqa: E402
 from bench.track import DRIVE, KEYS, prior_for, rig_spec  # noqa: E402
 from torchface.models.rig import Rig  # noqa: E402
 
-VARIANTS = ("template", "adapted", "exact", "exact-adapted")
+VARIANTS = ("template", "adapted", "exact", "exact-adapted", "calibrated")
 
 
 def take(rig: Rig, out: Path, frames: int, seed: int, start_s: float, distance_m: float) -> Path:
@@ -57,6 +58,31 @@ def take(rig: Rig, out: Path, frames: int, seed: int, start_s: float, distance_m
         )  # fmt: skip
         synthesize(rig, out, cfg)
     return out
+
+
+def calibrated(template: Rig, person: Rig, seed: int, path: Path) -> Rig:
+    """The person's rig from ``torchface-train rig`` on a capture of the protocol
+    (bench/calibrate.py's sampled scans; the protocol's weights performed imperfectly), cached
+    at ``path``."""
+    from bench.calibrate import sampled_scans
+    from torchface.calibration.protocol import load_protocol
+    from torchface.models import open_rig
+    from torchface.models.rig import save_rig
+    from torchface.synth.user import performed_weights
+    from train.rig import build_user_rig, load_config
+
+    if path.is_file():
+        return open_rig(path).to(dtype=template.neutral.dtype)
+    protocol = load_protocol()
+    labels = list(protocol.names)
+    G = protocol.weights_for(template.names)
+    P = performed_weights(G, seed=seed + 1)
+    res = build_user_rig(
+        template, sampled_scans(person, labels, P, seed), dict(zip(labels, G)), load_config()
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_rig(res.rig, path)
+    return res.rig.to(dtype=template.neutral.dtype)
 
 
 def track(seq: Path, rig: Rig, truth: Rig, prior: Any, adapt: bool) -> dict[str, Any]:
@@ -159,6 +185,8 @@ def main() -> None:
             )
             for variant in variants:
                 rig = person if variant.startswith("exact") else template
+                if variant == "calibrated":
+                    rig = calibrated(template, person, seed, args.work / f"{rig_name}_{seed}_calibrated.npz")
                 row = {"rig": rig_name, "person": seed, "dist_m": round(distance, 2), "variant": variant}
                 row.update(track(seq, rig, person, prior, adapt=variant.endswith("adapted")))
                 rows.append(row)
@@ -193,8 +221,14 @@ def main() -> None:
                 if x["rig"] == r["rig"] and x["person"] == r["person"] and x["variant"] == "exact"
             ]
             r["ratio"] = r["surf_2s"] / ex[0]["surf_2s"] if ex else None
+            cal = [
+                x
+                for x in rows
+                if x["rig"] == r["rig"] and x["person"] == r["person"] and x["variant"] == "calibrated"
+            ]
+            r["ratio_cal"] = r["surf_2s"] / cal[0]["surf_2s"] if cal else None
     cols = ["rig", "person", "dist_m", "variant", "surf_2s", "surf_p95", "s1", "s2", "s3", "s4", "s5", "mae",
-            *KEYS.values(), "ratio", "adapt_ms", "cpu_med", "updates"]  # fmt: skip
+            *KEYS.values(), "ratio", "ratio_cal", "adapt_ms", "cpu_med", "updates"]  # fmt: skip
     report("adaptation", cols, rows + summary, {"frames": args.frames, "start_s": args.start,
                                                  "wall_s": round(time.perf_counter() - t0, 1)})  # fmt: skip
 
