@@ -140,6 +140,9 @@ adapt:                      # online adaptation of the rig to the person (torchf
                             # people (seed 101, alex_rom_4): lower fits the identity closer, and drifts an
                             # exact rig more (surface after 2 s, ICT / default: 30 -> 1.34 / -, 10 -> 1.19 /
                             # 0.94, 3 -> 0.95 / 1.17 mm; exact default rig 0.54 at 30, 0.72 at 3)
+    calibrated_row_correlation: 30.0  # [1, 1e6] the same for a rig calibrated to the person (torchface-train
+                            # rig): the capture measured its identity, tracking refines it (the demo's user rig,
+                            # face vertices in the head frame: 0.47 mm at 30, 0.51 at 15, 0.97 at 5, 0.70 not adapting)
     pose_sigma_deg: 2.0     # (0, 90] prior std of each keyframe's rigid correction
     pose_sigma_m: 0.005     # (0, 1]
     max_distance_m: 0.01    # (0, 1] correspondence gate

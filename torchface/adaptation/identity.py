@@ -44,20 +44,24 @@ from torchface.registration.view import View
 
 @dataclass(frozen=True)
 class IdentityOptions:
-    """iterations: Gauss-Newton iterations per update; sigma_m: depth noise of one row; row_correlation:
-    rows per independent measurement (module docstring); pose_sigma_deg / pose_sigma_m: the per-keyframe
-    correction's prior std; max_distance_m: the association's gate; max_vertices: the template's
-    vertices used (evenly strided; a few hundred rows per keyframe determine ten coefficients well);
-    final_rms: re-associate once more after the last iteration, for its RMS (diagnostics; one more pass
-    over the keyframes); max_expression_m: vertices that some expression of the rig moves farther
-    than this give no rows either (0: no such limit; the same reason, found from the rig's own
-    deltas rather than named); skip_regions: rig regions whose vertices give no rows (where expressions move
-    the face most and depth sees least: a mouth or a lid the tracked weights got slightly wrong would
-    otherwise be learnt as the person's shape)."""
+    """iterations: Gauss-Newton iterations per update; sigma_m: depth noise of one row;
+    row_correlation: rows per independent measurement (module docstring);
+    calibrated_row_correlation: the same for a rig calibrated to the person (``torchface-train
+    rig``: ``meta['calibration']``), whose identity the capture already measured, so that tracking
+    refines it rather than refits it; pose_sigma_deg / pose_sigma_m: the per-keyframe correction's
+    prior std; max_distance_m: the association's gate; max_vertices: the template's vertices used
+    (evenly strided; a few hundred rows per keyframe determine ten coefficients well); final_rms:
+    re-associate once more after the last iteration, for its RMS (diagnostics; one more pass over
+    the keyframes); max_expression_m: vertices that some expression of the rig moves farther than
+    this give no rows either (0: no such limit; the same reason, found from the rig's own deltas
+    rather than named); skip_regions: rig regions whose vertices give no rows (where expressions
+    move the face most and depth sees least: a mouth or a lid the tracked weights got slightly
+    wrong would otherwise be learnt as the person's shape)."""
 
     iterations: int = ranged(3, 1, 100)
     sigma_m: float = ranged(0.002, 0.0, 1.0, lo_open=True)
     row_correlation: float = ranged(5.0, 1.0, 1e6)
+    calibrated_row_correlation: float = ranged(30.0, 1.0, 1e6)
     pose_sigma_deg: float = ranged(2.0, 0.0, 90.0, lo_open=True)
     pose_sigma_m: float = ranged(0.005, 0.0, 1.0, lo_open=True)
     max_distance_m: float = ranged(0.01, 0.0, 1.0, lo_open=True)

@@ -60,7 +60,11 @@ class OnlineAdaptation:
     def __init__(
         self, template: Rig, options: AdaptOptions | None = None, association: ExpressionOptions | None = None
     ) -> None:
-        self.options = options or AdaptOptions()
+        opt = options or AdaptOptions()
+        if "calibration" in template.meta:
+            ident = replace(opt.identity, row_correlation=opt.identity.calibrated_row_correlation)
+            opt = replace(opt, identity=ident)
+        self.options = opt
         self.template = template
         self.association = association or ExpressionOptions()
         V = template.num_vertices

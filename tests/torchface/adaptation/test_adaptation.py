@@ -230,3 +230,14 @@ def test_data_rows_leave_out_named_regions_and_vertices_an_expression_moves_far(
         reach = np.maximum(reach, np.linalg.norm(d[idx], axis=-1))
     np.testing.assert_array_equal(rows.numpy(), ~rig.regions["mouth"].numpy()[idx] & (reach <= 0.003))
     assert 0 < int(rows.sum()) < rows.numel()
+
+
+def test_a_calibrated_rig_weighs_the_depth_as_its_own_setting_says(rig):
+    from dataclasses import replace
+
+    from torchface.adaptation.identity import IdentityOptions
+
+    opts = AdaptOptions(identity=IdentityOptions(row_correlation=5.0, calibrated_row_correlation=30.0))
+    assert OnlineAdaptation(rig, opts).options.identity.row_correlation == 5.0
+    user = replace(rig, meta={**rig.meta, "calibration": {"scans": ["neutral"]}})
+    assert OnlineAdaptation(user, opts).options.identity.row_correlation == 30.0
