@@ -175,3 +175,28 @@ def test_correctives_recover_a_smooth_shape_the_identity_basis_cannot_say():
     before = float(bump[sel].median())
     # measured: 2.2 mm before, 1.0 mm in the identity basis alone, 0.3 mm with the correctives
     assert errors[30] < 0.5 * errors[0] and errors[0] < before
+
+
+def test_a_rig_without_an_identity_basis_adapts_through_its_correctives():
+    from dataclasses import replace
+
+    from torchface.adaptation.correctives import CorrectiveOptions
+    from torchface.adaptation.online import AdaptOptions, OnlineAdaptation
+    from torchface.geometry.camera import Intrinsics
+    from torchface.geometry.transforms import look_at_head
+    from torchface.models import open_rig
+    from torchface.registration.options import ExpressionOptions
+    from torchface.tracking.adaptation import AdaptationStage
+
+    rig = replace(open_rig("default").to(dtype=torch.float32), identity=None)
+    opts = AdaptOptions(min_keyframes=1, interval=1, correctives=CorrectiveOptions(count=4))
+    assert AdaptationStage(rig, opts, ExpressionOptions()).active
+    assert not AdaptationStage(
+        rig, replace(opts, correctives=CorrectiveOptions(count=0)), ExpressionOptions()
+    ).active
+    ad = OnlineAdaptation(rig, opts)
+    K = Intrinsics.kinect_v1().K(torch.float32)
+    assert ad.offer(0, torch.zeros(480, 640), K, look_at_head(0.6), rig.zeros())
+    rec = ad.update(0)  # no depth, no rows: the prior keeps the neutral
+    assert rec["coeffs"] == [] and rec["corrective_mm"] == 0.0
+    assert ad.basis.shape[0] == 12 and torch.allclose(ad.rig().neutral, rig.neutral)
