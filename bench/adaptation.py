@@ -85,7 +85,9 @@ def calibrated(template: Rig, person: Rig, seed: int, path: Path) -> Rig:
     return res.rig.to(dtype=template.neutral.dtype)
 
 
-def track(seq: Path, rig: Rig, truth: Rig, prior: Any, adapt: bool) -> dict[str, Any]:
+def track(seq: Path, rig: Rig, truth: Rig, prior: Any, overrides: list[str]) -> tuple[dict[str, Any], Any]:
+    """Track ``seq`` with ``rig`` (config ``overrides``) against the person's ``truth``: the row's
+    figures (module docstring) and the tracker, as it ended."""
     from torchface.io.livelink import read_livelink_csv
     from torchface.io.table import read_weights_table
     from torchface.models.names import mapping_for
@@ -94,7 +96,7 @@ def track(seq: Path, rig: Rig, truth: Rig, prior: Any, adapt: bool) -> dict[str,
     from torchface.tracking.config import load_config
     from torchface.tracking.tracker import Tracker
 
-    tracker = Tracker(rig, load_config(None, [f"adapt.enabled={'true' if adapt else 'false'}"]), prior=prior)
+    tracker = Tracker(rig, load_config(None, overrides), prior=prior)
     _, P = read_tum_trajectory(seq / "groundtruth.txt")
     _, W, _ = read_weights_table(seq / "weights_gt_rig.csv")
     A_gt = read_livelink_csv(seq / "weights_gt.csv").weights
@@ -142,7 +144,7 @@ def track(seq: Path, rig: Rig, truth: Rig, prior: Any, adapt: bool) -> dict[str,
         g, a = A_gt[: len(A), j], A[:, j]
         ok = np.isfinite(a)
         row[short] = float(np.corrcoef(g[ok], a[ok])[0, 1]) if g[ok].std() >= 0.05 else None
-    return row
+    return row, tracker
 
 
 def main() -> None:
@@ -188,7 +190,8 @@ def main() -> None:
                 if variant == "calibrated":
                     rig = calibrated(template, person, seed, args.work / f"{rig_name}_{seed}_calibrated.npz")
                 row = {"rig": rig_name, "person": seed, "dist_m": round(distance, 2), "variant": variant}
-                row.update(track(seq, rig, person, prior, adapt=variant.endswith("adapted")))
+                adapt = "true" if variant.endswith("adapted") else "false"
+                row.update(track(seq, rig, person, prior, [f"adapt.enabled={adapt}"])[0])
                 rows.append(row)
                 print(
                     f"{rig_name} {seed} {variant:9s} surf {row['surf_2s']:.2f} mm (s1..s5 "

@@ -58,6 +58,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._common import report  # noqa: E402
+from bench.adaptation import track as adaptation_track  # noqa: E402
 from bench.track import DRIVE, KEYS, prior_for, rig_spec  # noqa: E402
 from torchface.models.rig import Rig  # noqa: E402
 
@@ -92,55 +93,11 @@ def albedo_error(learnt: Rig, truth_grey: torch.Tensor, mask: torch.Tensor) -> d
 
 
 def track(seq: Path, rig: Rig, truth: Rig, prior: Any, overrides: list[str]) -> tuple[dict[str, Any], Any]:
-    from torchface.io.livelink import read_livelink_csv
-    from torchface.io.table import read_weights_table
-    from torchface.models.names import ARKIT52, mapping_for
-    from torchface.sensors.sources import open_source
-    from torchface.sensors.tum import read_tum_trajectory
-    from torchface.tracking.config import load_config
-    from torchface.tracking.tracker import Tracker
-
-    tracker = Tracker(rig, load_config(None, overrides), prior=prior)
-    _, P = read_tum_trajectory(seq / "groundtruth.txt")
-    _, W, _ = read_weights_table(seq / "weights_gt_rig.csv")
-    A_gt = read_livelink_csv(seq / "weights_gt.csv").weights
-    to_arkit = mapping_for(rig.names).to_arkit.double()
-    face = rig.regions.get("face", torch.ones(rig.num_vertices, dtype=torch.bool))
-    surf, arkit, cpu = [], [], []
-    src = open_source(str(seq))
-    fps = 30.0
-    try:
-        for f in src:
-            r = tracker.process(f)
-            cpu.append(r.timings_ms.get("cpu", float("nan")))
-            if r.cam_from_head is None or r.weights is None:
-                surf.append(np.nan)
-                arkit.append(np.full(A_gt.shape[1], np.nan))
-                continue
-            with torch.no_grad():
-                est = tracker.rig.evaluate(r.weights.float())[face].double()
-                est = est @ r.cam_from_head.rotation.T.double() + r.cam_from_head.translation.double()
-                gt = truth.evaluate(torch.from_numpy(W[f.index]).to(truth.neutral.dtype))[face].double()
-                gt = gt @ torch.from_numpy(P[f.index, :3, :3]).T + torch.from_numpy(P[f.index, :3, 3])
-            surf.append(float((est - gt).norm(dim=-1).median()) * 1e3)
-            arkit.append((r.weights.double() @ to_arkit.T).clamp(0, 1).numpy())
-    finally:
-        src.close()
-    e, A = np.asarray(surf), np.asarray(arkit)
-    first = int(2 * fps)
+    """bench/adaptation.py's figures of the run, and its albedo updates."""
+    row, tracker = adaptation_track(seq, rig, truth, prior, overrides)
     ups = tracker.adaptation_stage.albedo_updates
-    row: dict[str, Any] = {
-        "surf_2s": float(np.nanmedian(e[first:])),
-        "mae": float(np.nanmean(np.abs(A - A_gt[: len(A)]))),
-        "cpu_med": float(np.nanmedian(cpu)),
-        "alb_n": len(ups),
-        "alb_ms": float(np.mean([u["ms"] for u in ups])) if ups else None,
-    }
-    for name, short in KEYS.items():
-        j = list(ARKIT52).index(name)
-        g, a = A_gt[: len(A), j], A[:, j]
-        ok = np.isfinite(a)
-        row[short] = float(np.corrcoef(g[ok], a[ok])[0, 1]) if g[ok].std() >= 0.05 else None
+    row["alb_n"] = len(ups)
+    row["alb_ms"] = float(np.mean([u["ms"] for u in ups])) if ups else None
     return row, tracker
 
 
