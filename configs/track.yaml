@@ -121,7 +121,10 @@ adapt:                      # online adaptation of the rig to the person (torchf
                             # in the rig's identity basis, learnt from keyframes while tracking (a rig without
                             # an identity basis is tracked as it is); the result folder gets rig.npz
   enabled: true             # --adapt / --no-adapt
-  background: false         # updates in a worker thread (live sets it when frames do not wait)
+  lag_frames: 5             # [0, 1000] an update due after frame k runs in a worker thread beside the next
+                            # frames; its rig is taken up at frame k + lag_frames, waited for if not done
+                            # (results do not depend on timing); 0 = in the loop, between frames
+  background: false         # take an update's rig up as soon as it is done, never wait (live sets it)
   min_keyframes: 3          # [1, 1000] keyframes before the first update
   min_new: 1                # [1, 1000] new keyframes since the last update that make one due
   interval: 10              # [1, 100000] frames at least between updates

@@ -411,9 +411,9 @@ def run(
 
     src, is_live = open_live_source(cfg.source, cfg.timeout_s)
     if is_live or cfg.realtime:
-        # frames that do not wait: the rig's adaptation updates run in a worker thread, taken up
-        # between frames, so that the frame loop never waits for one (a lockstep replay runs them
-        # in the loop, as batch does, and gives batch's results)
+        # frames that do not wait: an adaptation update's rig is taken up at the first frame
+        # after it has finished, so that the frame loop never waits for one (a lockstep replay
+        # takes it up at its fixed frame, as batch does, and gives batch's results)
         tracker.adaptation_stage.background = True
     # landmarks in their own thread beside the tracker, one frame ahead (latency): if it falls
     # behind, the sensor side drops frames and counts them, nothing queues up

@@ -121,9 +121,9 @@ def write_adapted_rig(tracker: Any, out: Path) -> dict[str, Any] | None:
     stage = tracker.adaptation_stage
     if not stage.active:
         return None
-    stage.close()  # a running background update finishes first: its rig is the take's last
-    pending = stage.take()
-    rig = pending if pending is not None else stage.rig()
+    stage.close()  # a running update finishes first: its rig is the take's last
+    rig = stage.rig()
+    assert rig is not None  # an active stage has one
     path = save_rig(rig.to(dtype=torch.float32), Path(out) / ADAPTED_RIG)
     return {
         "rig": path.name,

@@ -34,14 +34,18 @@ from torchface.registration.options import ExpressionOptions
 
 @dataclass(frozen=True)
 class AdaptOptions:
-    """enabled: adapt while tracking; background: run updates in a worker thread (live mode: the
-    frame loop does not wait), else at once between frames (reproducible); min_keyframes:
+    """enabled: adapt while tracking; lag_frames: an update due after frame k runs in a worker
+    thread beside the tracking of the next frames and its rig is taken up at frame k +
+    lag_frames, waited for if it has not finished (a batch run's results do not depend on
+    timing); 0 runs it in the loop, between frames k and k + 1; background: take the rig up as
+    soon as its update has finished instead (live mode: the frame loop never waits); min_keyframes:
     keyframes before the first update; min_new: new keyframes since the last update that make
     one due; interval: frames at least between updates (an update costs tens of milliseconds:
     a background step, not every frame's); keyframes, identity, correctives: the parts' settings; albedo: the
     person's texture, learnt (``enabled``) when the rig has none (``torchface.adaptation.albedo``)."""
 
     enabled: bool = True
+    lag_frames: int = ranged(5, 0, 1000)
     background: bool = False
     min_keyframes: int = ranged(3, 1, 1000)
     min_new: int = ranged(1, 1, 1000)

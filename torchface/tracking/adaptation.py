@@ -1,10 +1,19 @@
 """The adaptation stage: the tracker's rig fitted to the person while tracking (``torchface.adaptation``).
 
-After each tracked frame ``observe`` offers it as a keyframe; when an update is due it runs —
-at once (``background: false``, the default: a batch run's results then do not depend on
-timing), or in a worker thread (live mode: the frame loop does not wait for it). An update's
-rig is taken up between frames (``take``), never in the middle of a frame's solve: the tracker
-asks at the start of each frame.
+After each tracked frame ``observe`` offers it as a keyframe; when an update is due after frame
+k it runs in a worker thread while the next frames are tracked (``adapt.lag_frames``), and the
+tracker takes its rig up between frames (``take``), never in the middle of a frame's solve:
+
+- at frame k + ``lag_frames``, waiting for the update if it has not finished: which frame gets
+  which rig does not depend on timing, so a batch run's results are reproducible;
+- with ``background`` (live mode) at the first frame after it has finished: the frame loop never
+  waits;
+- with ``lag_frames: 0`` the update runs in the loop, and frame k + 1 has its rig.
+
+The worker also prepares the rig for the tracker (``prepare``: the stages' models built from it),
+so that taking it up is a swap: an update costs the tracking thread nothing but its keyframes.
+Frames tracked while an update runs are offered when it has finished, in order: the keyframes an
+update reads are never changed under it, and none is lost.
 
 With ``adapt.albedo.enabled`` the person's texture (``torchface.adaptation.albedo``) is learnt
 the same way when the rig has none (or ``albedo.replace``: its texture is not the person's; tracking then
@@ -17,8 +26,9 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 import torch
@@ -32,13 +42,23 @@ from torchface.registration.options import ExpressionOptions
 
 log = logging.getLogger(__name__)
 
+P = TypeVar("P")
 
-class AdaptationStage:
+MAX_QUEUED_FRAMES = 60
+"""Frames tracked while an update runs that are kept to be offered when it has finished (live
+mode's update may take many frames on a loaded machine; older ones are dropped, and counted)."""
+
+
+class AdaptationStage(Generic[P]):
     """``observe`` per tracked frame, ``take`` between frames (module docstring). A rig with
     neither an identity basis nor correctives keeps its shape; one that has a texture (and no
-    ``albedo.replace``) or no UVs keeps its texture; ``active`` is False when neither changes."""
+    ``albedo.replace``) or no UVs keeps its texture; ``active`` is False when neither changes.
+    ``prepare``: what ``take`` hands out for an updated rig, made in the update's thread (the
+    tracker's ``prepare_rig``)."""
 
-    def __init__(self, rig: Rig, options: AdaptOptions, association: ExpressionOptions) -> None:
+    def __init__(
+        self, rig: Rig, options: AdaptOptions, association: ExpressionOptions, prepare: Callable[[Rig], P]
+    ) -> None:
         identity = options.enabled and (rig.identity is not None or options.correctives.count > 0)
         if options.enabled and not identity:
             log.info("the rig has no identity basis (and correctives are off): its shape is tracked as it is")
@@ -50,12 +70,17 @@ class AdaptationStage:
             learn = False
         self._template = rig
         self._albedo = AlbedoLearner(rig, al) if learn else None
+        self._prepare = prepare
         self.active = identity or learn
         self.background = options.background
+        self.lag_frames = options.lag_frames
         self._lock = threading.Lock()
         self._worker: threading.Thread | None = None
-        self._ready: Rig | None = None
+        self._take_at = 0  # the frame that takes the running update's rig up (not background)
+        self._queued: list[tuple[Any, ...]] = []  # frames tracked while it runs, to offer after
+        self._ready: P | None = None
         self.errors: list[str] = []
+        self.dropped_offers = 0  # frames not offered: more came while an update ran than are kept
 
     @property
     def updates(self) -> list[dict[str, Any]]:
@@ -92,27 +117,45 @@ class AdaptationStage:
         color: np.ndarray | Tensor | None = None,
     ) -> None:
         """A tracked frame (``OnlineAdaptation.offer``; with its colour (H, W, 3) uint8 also
-        ``AlbedoLearner.offer``); runs an update when one is due."""
-        online, albedo = self._online, self._albedo
-        if online is None and albedo is None:
+        ``AlbedoLearner.offer``); starts an update when one is due (module docstring). The
+        arrays are kept, not copied: the caller must not change them in place."""
+        if self._online is None and self._albedo is None:
             return
-        if self._worker is not None and self._worker.is_alive():
-            return  # the keyframes stay as the running update sees them
-        if online is not None:
-            online.offer(index, depth, K, cam_from_head, weights)
-        if albedo is not None and color is not None:
-            albedo.offer(index, color, depth, K, cam_from_head, weights)
+        frame = (index, depth, K, cam_from_head, weights, color)
+        if self._worker is not None:  # the keyframes stay as the running update sees them
+            self._queued.append(frame)
+            if len(self._queued) > MAX_QUEUED_FRAMES:
+                del self._queued[0]
+                self.dropped_offers += 1
+            return
+        self._offer(*frame)
+        online, albedo = self._online, self._albedo
         shape = online is not None and online.due(index)
         texture = albedo is not None and albedo.due()
         if not (shape or texture):
             return
-        if self.background:
-            self._worker = threading.Thread(
-                target=self._update, args=(index, shape, texture), name="torchface-adapt", daemon=True
-            )
-            self._worker.start()
-        else:
+        if self.lag_frames == 0 and not self.background:
             self._update(index, shape, texture)
+            return
+        self._take_at = index + self.lag_frames
+        self._worker = threading.Thread(
+            target=self._update, args=(index, shape, texture), name="torchface-adapt", daemon=True
+        )
+        self._worker.start()
+
+    def _offer(
+        self,
+        index: int,
+        depth: Tensor,
+        K: Tensor,
+        cam_from_head: Rigid,
+        weights: Tensor,
+        color: np.ndarray | Tensor | None,
+    ) -> None:
+        if self._online is not None:
+            self._online.offer(index, depth, K, cam_from_head, weights)
+        if self._albedo is not None and color is not None:
+            self._albedo.offer(index, color, depth, K, cam_from_head, weights)
 
     def _update(self, index: int, shape: bool = True, texture: bool = False) -> None:
         online, albedo = self._online, self._albedo
@@ -132,18 +175,37 @@ class AdaptationStage:
                 self.errors.append(f"frame {index} ({part}): {e}")
                 continue
             log.debug("adaptation update (%s) %d at frame %d: %s", part, record["version"], index, record)
-        with torch.inference_mode():
-            rig = self.rig()
+        try:
+            with torch.inference_mode():
+                rig = self.rig()
+                ready = None if rig is None else self._prepare(rig)
+        except Exception as e:  # the rig cannot be taken up: tracking goes on with the last one
+            log.warning("adaptation update at frame %d: its rig cannot be used: %s", index, e)
+            self.errors.append(f"frame {index} (prepare): {e}")
+            return
         with self._lock:
-            self._ready = rig
+            self._ready = ready
 
-    def take(self) -> Rig | None:
-        """The rig of an update finished since the last call, once (None: nothing new)."""
+    def take(self, index: int) -> P | None:
+        """Between frames, before frame ``index``: what ``prepare`` made of the rig of an update
+        whose turn it is (module docstring), once; None: nothing new."""
+        worker = self._worker
+        if worker is not None:
+            if self.background and worker.is_alive():
+                return None
+            if not self.background and index < self._take_at:
+                return None
+            worker.join()
+            self._worker = None
+            queued, self._queued = self._queued, []
+            for frame in queued:
+                self._offer(*frame)
         with self._lock:
-            rig, self._ready = self._ready, None
-        return rig
+            ready, self._ready = self._ready, None
+        return ready
 
     def close(self) -> None:
-        """Wait for a running update (its rig is then available from ``take``)."""
+        """Wait for a running update: ``rig`` is then the last update's (the frames tracked
+        meanwhile are not offered: nothing more is learnt from them)."""
         if self._worker is not None:
             self._worker.join()

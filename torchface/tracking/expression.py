@@ -70,6 +70,18 @@ class ExpressionStep:
     stats: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class StageParts:
+    """What ``ExpressionStage`` fits one rig with: the rig, its ``ExpressionModel`` (None with
+    ``fit: false``), the landmarks' points on it (None: made at the next frame with landmarks)
+    and whether its texture differs from the rig's before it."""
+
+    rig: Rig
+    model: ExpressionModel | None
+    landmarks: LandmarkRig | None
+    retextured: bool
+
+
 class ExpressionStage:
     """``fit(frame images, pose, expression) -> ExpressionStep`` per tracked frame (module docstring).
 
@@ -109,20 +121,38 @@ class ExpressionStage:
         """The rig's part the fit uses (None with ``fit: false``)."""
         return self._model
 
-    def set_rig(self, rig: Rig) -> None:
-        """Fit ``rig`` from now on (an adapted one: same topology and shapes); the history and
-        the texture reference stay (they are per vertex and per shape). A rig of another texture
+    def parts_for(self, rig: Rig) -> StageParts:
+        """What the stage fits ``rig`` with (an adapted rig: same topology and shapes), made
+        from what no frame changes, so that an adaptation update's thread may call it: the
+        model reshaped (and retextured when the texture changed), the landmarks' points on it
+        once they are in use."""
+        model = self._model
+        retexture = rig.texture is not self._rig.texture
+        if model is not None:
+            model = model.reshaped(rig)
+            if retexture:
+                model = model.retextured(rig)
+        embedding = self._embedding
+        landmarks = None
+        if self._landmarks is not None and embedding is not None and not callable(embedding):
+            landmarks = LandmarkRig.of(rig, embedding, self._config.landmarks)
+        return StageParts(rig, model, landmarks, retexture)
+
+    def set_parts(self, parts: StageParts) -> None:
+        """Fit with ``parts`` (``parts_for``) from the next frame on; the history and the
+        texture reference stay (they are per vertex and per shape). A rig of another texture
         (one learnt while tracking, ``torchface.adaptation.albedo``, or none) changes the albedo
         the texture term aims at: with ``texture_reference: rig`` the term aims at the rig's
         texture from the next frame on, or at the previous frame's while the rig has none."""
-        retexture = rig.texture is not self._rig.texture
-        self._rig = rig
-        if self._model is not None:
-            self._model = self._model.reshaped(rig)
-            if retexture:
-                self._model = self._model.retextured(rig)
-                self._aim_at_rig()
-        self._landmarks = None  # the landmarks' points on the new rig, made at the next use
+        self._rig = parts.rig
+        self._model = parts.model
+        self._landmarks = parts.landmarks  # None: made at the next frame with landmarks
+        if parts.retextured:
+            self._aim_at_rig()
+
+    def set_rig(self, rig: Rig) -> None:
+        """Fit ``rig`` from the next frame on (``parts_for`` and ``set_parts``)."""
+        self.set_parts(self.parts_for(rig))
 
     def _aim_at_rig(self) -> None:
         """``texture_reference: rig`` after the rig's texture changed: the rig's albedo if it has

@@ -175,10 +175,20 @@ class RigidStage:
     def reset(self) -> None:
         self.pose = None
 
+    def model_for(self, rig: Rig) -> IcpModel:
+        """The ICP model of ``rig`` (an adapted one: same topology), the same points of it; it
+        reads only what no frame changes, so an adaptation update's thread may call it."""
+        return self.model.reshaped(rig)
+
+    def set_model(self, model: IcpModel) -> None:
+        """Register ``model`` (``model_for``) from now on, posed in the current expression; the
+        pose stays."""
+        model.set_expression(self.model.weights)
+        self.model = model
+
     def set_rig(self, rig: Rig) -> None:
-        """Register ``rig`` from now on (an adapted one: same topology), posed in the current
-        expression; the pose stays."""
-        self.model = self.model.reshaped(rig)
+        """Register ``rig`` from now on (``model_for`` and ``set_model``)."""
+        self.set_model(self.model_for(rig))
 
     def follow(self, depth: Tensor, K: Tensor) -> RigidStep:
         """ICP from ``pose`` (which must be set); the pose moves on only when accepted.

@@ -15,12 +15,13 @@ composes the stages, each with its own state:
   refines it too; the *refined* pose then goes through the filter and is the frame's
   ``cam_from_head``; the raw ICP pose starts the next frame's ICP.
 - ``adaptation_stage`` (``torchface.tracking.adaptation``): each tracked frame is offered as a
-  keyframe; updates of the rig to the person (``adapt``) are taken up at the start of a frame,
-  never mid-solve. ``rig`` is the rig in use.
+  keyframe; updates of the rig to the person (``adapt``) run in a worker thread beside the next
+  frames and are taken up at the start of a frame, never mid-solve (``prepare_rig`` builds the
+  stages' models of the new rig there, ``install_rig`` swaps them in). ``rig`` is the rig in use.
 
 Stages per frame are timed, milliseconds in ``FrameResult.timings_ms``: ``preprocess`` (the
 depth map to a tensor), ``rigid``, ``detect`` (only when not tracking), ``filter``,
-``expression``, ``adapt`` (keyframes, and an update when one runs in the loop) and
+``expression``, ``adapt`` (keyframes, and an update when one runs in the loop: ``lag_frames: 0``) and
 ``total``. Poses are ``cam_from_head``: the rig's model frame to the OpenCV camera frame,
 metres.
 """
@@ -47,8 +48,8 @@ from torchface.registration.filter import PoseFilter
 from torchface.sensors.frame import Frame
 from torchface.tracking.adaptation import AdaptationStage
 from torchface.tracking.config import TrackConfig
-from torchface.tracking.expression import EmbeddingSource, ExpressionStage, ExpressionStep
-from torchface.tracking.rigid import Acquisition, RigidStage, RigidStep
+from torchface.tracking.expression import EmbeddingSource, ExpressionStage, ExpressionStep, StageParts
+from torchface.tracking.rigid import Acquisition, IcpModel, RigidStage, RigidStep
 from torchface.tracking.status import Status, StatusMachine
 
 # diagnostics.json precision: 0.1 micrometre, 1e-7 of a ratio; timestamps to the microsecond,
@@ -115,6 +116,16 @@ class FrameResult:
         }
 
 
+@dataclass(frozen=True)
+class PreparedRig:
+    """A rig (float32) with the stages' models of it (``Tracker.prepare_rig``): taking it up
+    between frames is a swap (``Tracker.install_rig``)."""
+
+    rig: Rig
+    icp: IcpModel
+    expression: StageParts
+
+
 class Tracker:
     """``Tracker(rig, config, prior=None)``; ``process(frame) -> FrameResult`` per frame.
 
@@ -155,7 +166,7 @@ class Tracker:
         self.status_machine = StatusMachine()
         self.filter = PoseFilter(c.filter)
         self.expression_stage = ExpressionStage(self.rig, c.expression, self.prior, embedding)
-        self.adaptation_stage = AdaptationStage(self.rig, c.adapt, c.expression.solver)
+        self.adaptation_stage = AdaptationStage(self.rig, c.adapt, c.expression.solver, self.prepare_rig)
         start = self.adaptation_stage.start_rig()  # without a texture learnt to replace it
         if start is not self.rig:
             self.use_rig(start)
@@ -200,9 +211,9 @@ class Tracker:
             timings[name] = timings.get(name, 0.0) + (now - clock[0]) * 1e3
             clock[0] = now
 
-        adapted = self.adaptation_stage.take()  # between frames: never mid-solve
+        adapted = self.adaptation_stage.take(frame.index)  # between frames: never mid-solve
         if adapted is not None:
-            self.use_rig(adapted)
+            self.install_rig(adapted)
         d = np.asarray(frame.depth, dtype=np.float32)
         # holes may stay NaN: the projective kernel and every other reader clean the pixels
         # they gather; nothing writes into this tensor
@@ -273,9 +284,20 @@ class Tracker:
     def use_rig(self, rig: Rig) -> None:
         """Track with ``rig`` from the next frame on (an adapted rig: the same topology, shape
         names and head frame); pose, filter and expression history stay."""
-        self.rig = rig.to(dtype=torch.float32)
-        self.rigid_stage.set_rig(self.rig)
-        self.expression_stage.set_rig(self.rig)
+        self.install_rig(self.prepare_rig(rig))
+
+    def prepare_rig(self, rig: Rig) -> PreparedRig:
+        """``rig`` (an adapted rig, as ``use_rig`` takes) with the stages' models built from it:
+        the costly part of changing rigs, which reads nothing a frame changes, so that an
+        adaptation update's thread makes it while frames are tracked."""
+        r = rig.to(dtype=torch.float32)
+        return PreparedRig(r, self.rigid_stage.model_for(r), self.expression_stage.parts_for(r))
+
+    def install_rig(self, prepared: PreparedRig) -> None:
+        """Track with a ``prepare_rig`` result from the next frame on (``use_rig``)."""
+        self.rig = prepared.rig
+        self.rigid_stage.set_model(prepared.icp)
+        self.expression_stage.set_parts(prepared.expression)
 
     def _fit(self, frame: Frame, depth: Tensor, K: Tensor, cam_from_head: Rigid) -> ExpressionStep:
         """The expression stage at ``cam_from_head``; its weights become what ICP registers next."""

@@ -190,9 +190,9 @@ def test_a_rig_without_an_identity_basis_adapts_through_its_correctives():
 
     rig = replace(open_rig("default").to(dtype=torch.float32), identity=None)
     opts = AdaptOptions(min_keyframes=1, interval=1, correctives=CorrectiveOptions(count=4))
-    assert AdaptationStage(rig, opts, ExpressionOptions()).active
+    assert AdaptationStage(rig, opts, ExpressionOptions(), prepare=lambda r: r).active
     assert not AdaptationStage(
-        rig, replace(opts, correctives=CorrectiveOptions(count=0)), ExpressionOptions()
+        rig, replace(opts, correctives=CorrectiveOptions(count=0)), ExpressionOptions(), prepare=lambda r: r
     ).active
     ad = OnlineAdaptation(rig, opts)
     K = Intrinsics.kinect_v1().K(torch.float32)

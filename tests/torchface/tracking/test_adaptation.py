@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch import Tensor
 
 from torchface.io.table import read_weights_table
 from torchface.models import open_rig
@@ -102,3 +103,81 @@ def test_a_reshaped_model_equals_one_built_from_the_adapted_rig(template):
     assert torch.allclose(icp_built.points, icp_reshaped.points, atol=1e-7)
     assert torch.allclose(icp_built.normals, icp_reshaped.normals, atol=1e-6)
     assert torch.equal(icp_built.vertex_weights, icp_reshaped.vertex_weights)
+
+
+def _run_recording_rigs(
+    take: Path, template: Rig, overrides: list[str]
+) -> tuple[list[int], list[Tensor], Tracker]:
+    """Track the take; per frame the adapted rig's version in use for it and the weights."""
+    tracker = Tracker(template, load_config(None, overrides))
+    versions, weights = [], []
+    rigs: dict[int, int] = {}  # id of a rig in use -> the number of rigs taken up before it
+    for f in open_source(str(take)):
+        r = tracker.process(f)
+        versions.append(rigs.setdefault(id(tracker.rig.neutral), len(rigs)))
+        weights.append(r.weights)
+    return versions, weights, tracker
+
+
+def test_an_update_is_taken_up_lag_frames_later_whatever_it_takes(person, template, monkeypatch):
+    """An update due after frame k runs beside frames k+1.. and its rig tracks frame k + lag
+    on, whether the update is quick or slow: the results do not depend on timing."""
+    import time
+
+    from torchface.adaptation.online import OnlineAdaptation
+
+    _, take = person
+    lag = 3
+    quick_versions, quick_w, quick = _run_recording_rigs(take, template, [f"adapt.lag_frames={lag}"])
+    starts = [u["frame"] for u in quick.adaptation_stage.updates]
+    assert len(starts) >= 2
+    # the rig in use changes exactly at frame k + lag of each update k (and at no other frame)
+    changes = [i for i in range(1, len(quick_versions)) if quick_versions[i] != quick_versions[i - 1]]
+    assert changes == [k + lag for k in starts if k + lag < len(quick_versions)]
+
+    update = OnlineAdaptation.update
+
+    def slow(self, index):  # an update that outlasts several frames
+        time.sleep(0.15)
+        return update(self, index)
+
+    monkeypatch.setattr(OnlineAdaptation, "update", slow)
+    slow_versions, slow_w, slow_tracker = _run_recording_rigs(take, template, [f"adapt.lag_frames={lag}"])
+    assert slow_versions == quick_versions
+    assert [u["frame"] for u in slow_tracker.adaptation_stage.updates] == starts
+    for a, b in zip(quick_w, slow_w):
+        assert torch.equal(a, b)
+
+
+def test_frames_tracked_during_an_update_are_offered_after_it_in_order(person, template, monkeypatch):
+    from torchface.tracking.adaptation import AdaptationStage
+
+    _, take = person
+    offered: list[int] = []
+    offer = AdaptationStage._offer
+
+    def record(self, index, *rest):
+        offered.append(index)
+        return offer(self, index, *rest)
+
+    monkeypatch.setattr(AdaptationStage, "_offer", record)
+    tracker = Tracker(template, load_config(None, ["adapt.lag_frames=4"]))
+    tracked = [f.index for f in open_source(str(take)) if tracker.process(f).status == "tracking"]
+    tracker.adaptation_stage.close()
+    stage = tracker.adaptation_stage
+    assert len(stage.updates) >= 2
+    queued = [i for i in tracked if i not in offered]
+    # every tracked frame is offered once, in order, but those after the last update started
+    assert offered == sorted(set(offered)) and set(offered) <= set(tracked)
+    last = stage.updates[-1]["frame"]
+    assert all(i > last for i in queued), (queued, last)
+
+
+def test_lag_zero_runs_the_update_in_the_loop(person, template):
+    """``lag_frames: 0``: the update runs between frames k and k + 1 (no worker thread)."""
+    _, take = person
+    versions, _, tracker = _run_recording_rigs(take, template, ["adapt.lag_frames=0"])
+    starts = [u["frame"] for u in tracker.adaptation_stage.updates]
+    changes = [i for i in range(1, len(versions)) if versions[i] != versions[i - 1]]
+    assert starts and changes == [k + 1 for k in starts if k + 1 < len(versions)]
+    assert tracker.adaptation_stage._worker is None
