@@ -121,13 +121,15 @@ adapt:                      # online adaptation of the rig to the person (torchf
                             # in the rig's identity basis, learnt from keyframes while tracking (a rig without
                             # an identity basis is tracked as it is); the result folder gets rig.npz
   enabled: true             # --adapt / --no-adapt
-  lag_frames: 5             # [0, 1000] an update due after frame k runs in a worker thread beside the next
+  lag_frames: 3             # [0, 1000] an update due after frame k runs in a worker thread beside the next
                             # frames; its rig is taken up at frame k + lag_frames, waited for if not done
                             # (results do not depend on timing); 0 = in the loop, between frames
   background: false         # take an update's rig up as soon as it is done, never wait (live sets it)
   min_keyframes: 3          # [1, 1000] keyframes before the first update
   min_new: 1                # [1, 1000] new keyframes since the last update that make one due
   interval: 10              # [1, 100000] frames at least between updates
+  settled_mm: 0.1           # [0, 1000] an update moving the fit's vertices less than this (RMS) doubles
+  max_interval: 300         # [1, 1e6] the frames to the next update, up to this; a larger move resets it
   keyframes:
     capacity: 12            # [1, 1000] frames kept
     min_novelty: 0.3        # [0, 100] distance to the kept frames a frame needs: |x - x_f| (weights) with

@@ -41,15 +41,21 @@ class AdaptOptions:
     soon as its update has finished instead (live mode: the frame loop never waits); min_keyframes:
     keyframes before the first update; min_new: new keyframes since the last update that make
     one due; interval: frames at least between updates (an update costs tens of milliseconds:
-    a background step, not every frame's); keyframes, identity, correctives: the parts' settings; albedo: the
-    person's texture, learnt (``enabled``) when the rig has none (``torchface.adaptation.albedo``)."""
+    a background step, not every frame's); settled_mm, max_interval: an update that moves the
+    fit's vertices by less than ``settled_mm`` (RMS) doubles the frames to the next, up to
+    ``max_interval`` (a settled identity is not refitted three times a second for the rest of a
+    take), one that moves them more brings ``interval`` back; keyframes, identity, correctives:
+    the parts' settings; albedo: the person's texture, learnt (``enabled``) when the rig has
+    none (``torchface.adaptation.albedo``)."""
 
     enabled: bool = True
-    lag_frames: int = ranged(5, 0, 1000)
+    lag_frames: int = ranged(3, 0, 1000)
     background: bool = False
     min_keyframes: int = ranged(3, 1, 1000)
     min_new: int = ranged(1, 1, 1000)
     interval: int = ranged(10, 1, 100000)
+    settled_mm: float = ranged(0.1, 0.0, 1000.0)
+    max_interval: int = ranged(300, 1, 1000000)
     keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)
     identity: IdentityOptions = field(default_factory=IdentityOptions)
     correctives: CorrectiveOptions = field(default_factory=CorrectiveOptions)
@@ -91,6 +97,7 @@ class OnlineAdaptation:
         self.updates: list[dict[str, Any]] = []
         self._new = 0  # keyframes kept since the last update
         self._last = -(1 << 30)  # the frame index of the last update
+        self._interval = opt.interval  # frames from the last update to the next (``settled_mm``)
 
     def neutral_of(self, y: Tensor) -> tuple[Tensor, Tensor]:
         """The adapted neutral (V, 3) at coefficients y (k,) and its normals (V, 3)."""
@@ -105,15 +112,18 @@ class OnlineAdaptation:
         K: Tensor,
         cam_from_head: Rigid,
         weights: Tensor,
+        version: int | None = None,
     ) -> bool:
-        """A tracked frame: depth (H, W) metres, K (3, 3), its pose (3, 3)/(3,) and weights (m,).
-        True if kept as a keyframe (only then is the face's box projected: most frames are not)."""
+        """A tracked frame: depth (H, W) metres, K (3, 3), its pose (3, 3)/(3,) and weights (m,);
+        version: the update whose rig tracked it (None: the last one). True if kept as a
+        keyframe (only then is the face's box projected: most frames are not)."""
+        version = self.version if version is None else version
         R = cam_from_head.rotation.reshape(3, 3)
-        if not self.keyframes.wants(weights, R, self.version):
+        if not self.keyframes.wants(weights, R, version):
             return False
         pose = Rigid(R.float()[None], cam_from_head.translation.float().reshape(1, 3))
         box = face_box(self.model, pose, weights.float()[None], K, margin_px=self.options.keyframes.margin_px)
-        kf = crop_keyframe(depth, K, box, cam_from_head, weights, index, self.version)
+        kf = crop_keyframe(depth, K, box, cam_from_head, weights, index, version)
         kept = self.keyframes.offer(kf)
         self._new += int(kept)
         return kept
@@ -125,7 +135,7 @@ class OnlineAdaptation:
             opt.enabled
             and len(self.keyframes.frames) >= opt.min_keyframes
             and self._new >= opt.min_new
-            and index - self._last >= opt.interval
+            and index - self._last >= self._interval
         )
 
     def update(self, index: int) -> dict[str, Any]:
@@ -145,6 +155,13 @@ class OnlineAdaptation:
             self.rows,
         )
         step = float((fit.coeffs - self.coeffs).norm())
+        # how far the update moved the fit's vertices: RMS of sum_j dy_j mode_j
+        dy = (fit.coeffs - self.coeffs).to(self.modes.deltas.dtype)
+        moved = torch.einsum("j,jnc->nc", dy, self.modes.deltas)
+        moved_mm = float(moved.square().sum(-1).mean().sqrt()) * 1e3
+        opt = self.options
+        settled = moved_mm < opt.settled_mm
+        self._interval = min(2 * self._interval, opt.max_interval) if settled else opt.interval
         self.coeffs = fit.coeffs
         self.version += 1
         self._new = 0
@@ -155,6 +172,8 @@ class OnlineAdaptation:
             "coeffs": [round(float(c), 5) for c in fit.coeffs[: self.identity_count]],
             "corrective_mm": round(self.corrective_rms_m() * 1e3, 4),
             "step": round(step, 5),
+            "moved_mm": round(moved_mm, 4),
+            "next_in": self._interval,
             "rms_mm": [round(r * 1e3, 4) for r in fit.rms_m],
             "rows": fit.rows,
             "ms": round((time.perf_counter() - t0) * 1e3, 2),

@@ -79,6 +79,8 @@ class AdaptationStage(Generic[P]):
         self._take_at = 0  # the frame that takes the running update's rig up (not background)
         self._queued: list[tuple[Any, ...]] = []  # frames tracked while it runs, to offer after
         self._ready: P | None = None
+        self._ready_version = 0
+        self._in_use = 0  # the identity update whose rig tracks the frames (its keyframes say so)
         self.errors: list[str] = []
         self.dropped_offers = 0  # frames not offered: more came while an update ran than are kept
 
@@ -121,7 +123,7 @@ class AdaptationStage(Generic[P]):
         arrays are kept, not copied: the caller must not change them in place."""
         if self._online is None and self._albedo is None:
             return
-        frame = (index, depth, K, cam_from_head, weights, color)
+        frame = (index, depth, K, cam_from_head, weights, color, self._in_use)
         if self._worker is not None:  # the keyframes stay as the running update sees them
             self._queued.append(frame)
             if len(self._queued) > MAX_QUEUED_FRAMES:
@@ -151,9 +153,10 @@ class AdaptationStage(Generic[P]):
         cam_from_head: Rigid,
         weights: Tensor,
         color: np.ndarray | Tensor | None,
+        version: int,
     ) -> None:
         if self._online is not None:
-            self._online.offer(index, depth, K, cam_from_head, weights)
+            self._online.offer(index, depth, K, cam_from_head, weights, version)
         if self._albedo is not None and color is not None:
             self._albedo.offer(index, color, depth, K, cam_from_head, weights)
 
@@ -185,6 +188,7 @@ class AdaptationStage(Generic[P]):
             return
         with self._lock:
             self._ready = ready
+            self._ready_version = 0 if self._online is None else self._online.version
 
     def take(self, index: int) -> P | None:
         """Between frames, before frame ``index``: what ``prepare`` made of the rig of an update
@@ -197,11 +201,14 @@ class AdaptationStage(Generic[P]):
                 return None
             worker.join()
             self._worker = None
-            queued, self._queued = self._queued, []
-            for frame in queued:
-                self._offer(*frame)
         with self._lock:
             ready, self._ready = self._ready, None
+            if ready is not None:
+                self._in_use = self._ready_version
+        # the frames tracked while it ran, as they were tracked (by the rig before it)
+        queued, self._queued = self._queued, []
+        for frame in queued:
+            self._offer(*frame)
         return ready
 
     def close(self) -> None:

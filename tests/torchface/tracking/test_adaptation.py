@@ -181,3 +181,26 @@ def test_lag_zero_runs_the_update_in_the_loop(person, template):
     changes = [i for i in range(1, len(versions)) if versions[i] != versions[i - 1]]
     assert starts and changes == [k + 1 for k in starts if k + 1 < len(versions)]
     assert tracker.adaptation_stage._worker is None
+
+
+@pytest.mark.parametrize("settled_mm", [0.0, 1000.0])
+def test_a_settled_identity_is_refitted_less_and_less_often(person, template, settled_mm):
+    """An update that moves the fit's vertices less than ``settled_mm`` doubles the frames to
+    the next (``moved_mm``, ``next_in`` in its record); one that moves them more keeps the
+    interval."""
+    _, take = person
+    _, _, tracker = _run_recording_rigs(
+        take, template, [f"adapt.settled_mm={settled_mm}", "adapt.interval=6", "adapt.lag_frames=0"]
+    )
+    ups = tracker.adaptation_stage.updates
+    assert len(ups) >= 2
+    interval = 6
+    for u in ups:
+        interval = min(2 * interval, 300) if u["moved_mm"] < settled_mm else 6
+        assert u["next_in"] == interval
+    for a, b in zip(ups, ups[1:]):
+        assert b["frame"] - a["frame"] >= a["next_in"]
+    if settled_mm > 0:
+        assert [u["next_in"] for u in ups] == [12 * 2**i for i in range(len(ups))]
+    else:
+        assert all(u["next_in"] == 6 for u in ups)
