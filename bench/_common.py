@@ -11,6 +11,8 @@ from typing import Any
 
 import torch
 
+from torchface.io.atomic import atomic_write_text
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -45,7 +47,9 @@ def report(
         "threads": torch.get_num_threads(),
         "when": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
-    path.write_text(json.dumps({"benchmark": name, "meta": meta, "rows": rows, **(extra or {})}, indent=2))
+    # atomic: a bench interrupted while writing leaves the last complete results readable
+    doc = {"benchmark": name, "meta": meta, "rows": rows, **(extra or {})}
+    atomic_write_text(path, json.dumps(doc, indent=2))
     print(f"\nwrote {path}")
     return path
 
