@@ -33,10 +33,9 @@ from collections.abc import Iterator
 from typing import Any
 
 from torchface.errors import TorchfaceError
-from torchface.geometry.camera import Intrinsics
 from torchface.landmarks.landmarker import Landmarker, open_landmarker
 from torchface.landmarks.types import Landmarks
-from torchface.sensors.frame import Frame, FrameSource, Skipped
+from torchface.sensors.frame import Frame, FrameSource, WrappedSource
 from torchface.sensors.prefetch import PrefetchSource
 
 log = logging.getLogger(__name__)
@@ -50,28 +49,12 @@ only adds memory and, live, latency (a frame waits behind the ones queued before
 MAX_REPORTED = 20  # warnings per iteration; the rest counted in ``errors`` only
 
 
-class _Annotated:
+class _Annotated(WrappedSource):
     """``source``'s frames with landmarks; what PrefetchSource's reader thread iterates."""
 
     def __init__(self, owner: LandmarkSource) -> None:
+        super().__init__(owner.source)
         self.owner = owner
-        self.source = owner.source
-        self.path = getattr(owner.source, "path", None)  # PrefetchSource names its source by it
-
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return self.source.intrinsics
-
-    @property
-    def fps(self) -> float:
-        return self.source.fps
-
-    @property
-    def skipped(self) -> list[Skipped]:
-        return self.source.skipped
-
-    def __len__(self) -> int:
-        return len(self.source)  # type: ignore[arg-type]
 
     def __iter__(self) -> Iterator[Frame]:
         owner = self.owner
@@ -83,7 +66,7 @@ class _Annotated:
         self.source.close()
 
 
-class LandmarkSource:
+class LandmarkSource(WrappedSource):
     """``source``'s frames with ``frame.landmarks`` filled ahead of the consumer (module docstring).
 
     source: any ``FrameSource``; this object owns it from now on (``close`` closes it)
@@ -98,8 +81,7 @@ class LandmarkSource:
 
     def __init__(self, source: FrameSource, landmarker: Landmarker, ahead: int = DEFAULT_AHEAD,
                  name: str = "landmarks") -> None:  # fmt: skip
-        self.source = source
-        self.path = getattr(source, "path", None)  # as the source names itself, for messages
+        super().__init__(source)
         self.landmarker = landmarker
         self.errors: list[tuple[int, str]] = []
         self.found = 0
@@ -126,28 +108,6 @@ class LandmarkSource:
             self.seconds += time.perf_counter() - t
         self.found += got is not None
         return got
-
-    # -- the source's facts
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return self.source.intrinsics
-
-    @property
-    def fps(self) -> float:
-        return self.source.fps
-
-    @property
-    def skipped(self) -> list[Skipped]:
-        return self.source.skipped
-
-    def __len__(self) -> int:
-        return len(self.source)  # type: ignore[arg-type]  # TypeError for live sources, as theirs
-
-    def info(self) -> dict[str, Any]:
-        info = getattr(self.source, "info", None)
-        if info is None:
-            raise AttributeError(f"{type(self.source).__name__} has no info()")
-        return dict(info())
 
     def stats(self) -> dict[str, Any]:
         """What the landmarker did, for a run's diagnostics."""

@@ -75,3 +75,34 @@ class FrameSource(Protocol):
     def __iter__(self) -> Iterator[Frame]: ...
 
     def close(self) -> None: ...
+
+
+class WrappedSource:
+    """A source that wraps another (``source``, which it owns) and says what that one says
+    about itself: ``intrinsics``, ``fps``, ``skipped``, ``len`` and ``info()`` are the
+    source's, ``path`` names it. Subclasses give the frames (``__iter__``) and ``close``."""
+
+    def __init__(self, source: FrameSource) -> None:
+        self.source = source
+        self.path = getattr(source, "path", None)  # as the source names itself, for messages
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self.source.intrinsics
+
+    @property
+    def fps(self) -> float:
+        return self.source.fps
+
+    @property
+    def skipped(self) -> list[Skipped]:
+        return self.source.skipped
+
+    def __len__(self) -> int:
+        return len(self.source)  # type: ignore[arg-type]  # TypeError for live sources, as theirs
+
+    def info(self) -> dict[str, Any]:
+        info = getattr(self.source, "info", None)
+        if info is None:
+            raise AttributeError(f"{type(self.source).__name__} has no info()")
+        return dict(info())

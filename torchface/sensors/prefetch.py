@@ -30,8 +30,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from torchface.errors import TorchfaceError
-from torchface.geometry.camera import Intrinsics
-from torchface.sensors.frame import Frame, FrameSource, Skipped
+from torchface.sensors.frame import Frame, FrameSource, WrappedSource
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +89,7 @@ class _Channel:
             self._cond.notify_all()
 
 
-class PrefetchSource:
+class PrefetchSource(WrappedSource):
     """``source`` read ``ahead`` frames ahead in a thread (module docstring).
 
     source: any ``FrameSource``; this object owns it from now on (``close`` closes it)
@@ -110,34 +109,12 @@ class PrefetchSource:
             raise TorchfaceError(f"ahead: expected an integer >= 1, got {ahead!r}")
         if max_frames is not None and max_frames < 0:
             raise TorchfaceError(f"max_frames: expected None or >= 0, got {max_frames!r}")
-        self.source = source
+        super().__init__(source)
         self.ahead = ahead
         self.max_frames = max_frames
         self.name = name
         self._running: tuple[_Channel, threading.Thread] | None = None
         self._closed = False
-
-    # -- what the source says about itself
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return self.source.intrinsics
-
-    @property
-    def fps(self) -> float:
-        return self.source.fps
-
-    @property
-    def skipped(self) -> list[Skipped]:
-        return self.source.skipped
-
-    def __len__(self) -> int:
-        return len(self.source)  # type: ignore[arg-type]  # TypeError for live sources, as theirs
-
-    def info(self) -> dict[str, Any]:
-        info = getattr(self.source, "info", None)
-        if info is None:
-            raise AttributeError(f"{type(self.source).__name__} has no info()")
-        return dict(info())
 
     # -- iteration
     def __iter__(self) -> Iterator[Frame]:
@@ -210,7 +187,7 @@ class PrefetchSource:
                             "left behind (a daemon thread)", self._what(), JOIN_TIMEOUT_S)  # fmt: skip
 
     def _what(self) -> str:
-        return str(getattr(self.source, "path", None) or type(self.source).__name__)
+        return str(self.path or type(self.source).__name__)
 
     def __enter__(self) -> PrefetchSource:
         return self
