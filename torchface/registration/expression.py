@@ -32,7 +32,7 @@ from torchface.geometry.transforms import Rigid, rodrigues
 from torchface.registration.face_model import ExpressionModel
 from torchface.registration.images import FrameImages
 from torchface.registration.options import ExpressionError, ExpressionOptions
-from torchface.registration.terms.base import FitState, FitTerm, Unknowns
+from torchface.registration.terms.base import FitState, FitTerm, RowTerm, Unknowns, stacked_normal_equations
 from torchface.registration.terms.geometry import GeometryTerm, associate
 from torchface.registration.terms.landmarks import LandmarkTarget, LandmarkTerm
 from torchface.registration.terms.pose_prior import PosePriorTerm
@@ -246,6 +246,8 @@ def _fit_rounds(
             f"landmarks: expected {x.shape[0]} samples (one per frame), got {landmarks.points.shape[0]}"
         )
     terms = fit_terms(opt, texture, prior, history, joint, landmarks)
+    stacked = [t for t in terms if isinstance(t, RowTerm) and t.stacks]
+    others = [t for t in terms if not (isinstance(t, RowTerm) and t.stacks)]
     B, m = x.shape
     unknowns = Unknowns(m, joint)
     lower, upper = unknowns.bounds(x)
@@ -265,12 +267,15 @@ def _fit_rounds(
         center = view.X.mean(1) if joint else x.new_zeros(B, 3)
         state = FitState(model, images, gated, pose, x, view, unknowns, center, moved, k == 0, initial)
         z = state.z
-        # every term's normal equations, expanded about z: the solver sums them
-        quadratics = []
-        for term in terms:
-            ne = term.normal_equations(state)
-            quadratics.append(QuadraticTerm(ne.hessian, ne.gradient, ne.cost, center=z))
-        res = solve_box(quadratics, z, lower, upper, max_iter=opt.inner_iterations, damping=_SOLVER_DAMPING)
+        # every term's normal equations, expanded about z, summed: the row terms on the
+        # subsample in one product (``stacked_normal_equations``), the others one by one
+        ne = stacked_normal_equations(stacked, state) if stacked else None
+        for term in others:
+            part = term.normal_equations(state)
+            ne = part if ne is None else ne + part
+        assert ne is not None  # the geometry term is always there
+        energy = QuadraticTerm(ne.hessian, ne.gradient, ne.cost, center=z)
+        res = solve_box(energy, z, lower, upper, max_iter=opt.inner_iterations, damping=_SOLVER_DAMPING)
         x, cost, converged = res.x[:, :m], res.cost, res.converged
         iterations = iterations + res.iterations
         if joint:

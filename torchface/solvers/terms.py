@@ -236,10 +236,19 @@ class QuadraticTerm(Term):
     c: float or (B,), energy at ``center`` (default 0)
     center: (P,) or (B, P) expansion point (default 0); expanding about a point near the
         solution keeps float32 costs free of cancellation.
+    symmetric: the caller vouches that H is symmetric (an H derived from checked ones: the
+        same energy about another point, a weighted sum): the check is skipped. Left False, H
+        is checked (exactly first, then to float32 round-off).
     """
 
     def __init__(
-        self, H: Tensor, g: Tensor | None = None, c: Weight = 0.0, center: Tensor | None = None
+        self,
+        H: Tensor,
+        g: Tensor | None = None,
+        c: Weight = 0.0,
+        center: Tensor | None = None,
+        *,
+        symmetric: bool = False,
     ) -> None:
         if H.ndim not in (2, 3) or H.shape[-1] != H.shape[-2]:
             raise ShapeError(f"H: expected shape (P, P) or (B, P, P), got {tuple(H.shape)}")
@@ -248,8 +257,10 @@ class QuadraticTerm(Term):
             if v is not None and (v.ndim not in (1, 2) or v.shape[-1] != P):
                 raise ShapeError(f"{name}: expected shape (P={P},) or (B, P), got {tuple(v.shape)}")
         # exact symmetry first: the normal equations of rows are symmetric by construction
-        if not torch.equal(H, H.mT) and not torch.allclose(
-            H, H.mT, rtol=1e-5, atol=1e-8 * float(H.abs().max().clamp_min(1e-30))
+        if (
+            not symmetric
+            and not torch.equal(H, H.mT)
+            and not torch.allclose(H, H.mT, rtol=1e-5, atol=1e-8 * float(H.abs().max().clamp_min(1e-30)))
         ):
             raise TorchfaceError("QuadraticTerm: H must be symmetric")
         self.H = H
@@ -276,7 +287,7 @@ class QuadraticTerm(Term):
         c = 0.5 * (e * He).sum(-1) + self.c
         if self.g is not None:
             c = c + (self.g * e).sum(-1)
-        return QuadraticTerm(self.H, g, c, center=center)
+        return QuadraticTerm(self.H, g, c, center=center, symmetric=True)
 
     def cost(self, x: Tensor) -> Tensor:
         d = self._d(x)
@@ -340,7 +351,8 @@ class TermSum(Term):
             g = gq if g is None else (g if gq is None else g + gq)
             c = cq if c is None else c + cq
         assert H is not None and c is not None
-        return QuadraticTerm(H, g, c, center=first.center)
+        # a weighted sum of checked symmetric matrices is symmetric
+        return QuadraticTerm(H, g, c, center=first.center, symmetric=True)
 
 
 def check_normal_equations(ne: NormalEquations, x: Tensor, who: str = "term") -> None:

@@ -522,6 +522,48 @@ def test_row_terms_normal_equations_equal_the_dense_rows(rig, frames, joint: boo
         torch.testing.assert_close(got.cost, ref.cost, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("joint", [False, True])
+def test_stacked_row_terms_equal_the_sum_of_their_dense_rows(rig, frames, joint: bool) -> None:
+    """Geometry and texture in one product (``stacked_normal_equations``, the fit's path) give
+    the sum of each term's dense normal equations, and each term's statistics are those of its
+    own rows (its residual RMS and accepted share as when built alone)."""
+    from torchface.registration.terms.base import FitState, Unknowns, pose_columns, stacked_normal_equations
+    from torchface.registration.terms.geometry import GeometryTerm
+    from torchface.registration.terms.texture import TextureTerm
+    from torchface.solvers.terms import gauss_newton_system
+
+    pose, _, posed = frames
+    pose64 = Rigid(pose.rotation.double(), pose.translation.double())
+    opt = ExpressionOptions(max_vertices=900)
+    model = ExpressionModel.from_rig(rig.to(torch.float64), opt).to(torch.float64)
+    images = images_of(posed, torch.float64)
+    x = true_weights(rig).double()[None] * 0.7
+    view = View.of(model, pose64, x, images.K)
+    unknowns = Unknowns(rig.num_shapes, joint)
+    center = view.X.mean(1)
+    state = FitState(model, images, opt, pose64, x, view, unknowns, center, x.new_zeros(1, 6), True, False)
+    terms = (GeometryTerm(), TextureTerm("rig"))
+    got = stacked_normal_equations(terms, state)
+    ref = None
+    for term in terms:
+        rows = term.rows(state)
+        J = jacobian(model, pose64, rows)
+        if joint:
+            J = torch.cat((J, pose_columns(rows.points, center, rows.directions)), -1)
+        part = gauss_newton_system((J @ state.z[0]) - rows.b, J, rows.weight)
+        ref = part if ref is None else ref + part
+        # the statistics of the term's own rows: dense, rejected rows left out
+        keep = rows.weight[0] > 0
+        r = (J[0, :, : rig.num_shapes] @ x[0] - rows.b[0])[keep]
+        rms, share = term.rms(x)
+        torch.testing.assert_close(rms, (r * r).mean().sqrt()[None], rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(share, keep.double().mean()[None].float())
+    assert ref is not None
+    torch.testing.assert_close(got.hessian, ref.hessian, rtol=1e-9, atol=1e-6)
+    torch.testing.assert_close(got.gradient, ref.gradient, rtol=1e-9, atol=1e-8)
+    torch.testing.assert_close(got.cost, ref.cost, rtol=1e-9, atol=1e-12)
+
+
 def test_min3x3_is_the_neighbourhood_minimum() -> None:
     """The z-buffer's 3 x 3 minimum against a naive loop (borders: only the pixels inside)."""
     from torchface.registration.visibility import _min3x3

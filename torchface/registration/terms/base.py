@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -31,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from torchface.errors import TorchfaceError
 from torchface.geometry.transforms import Rigid
 from torchface.registration.face_model import ExpressionModel
 from torchface.registration.images import FrameImages
@@ -144,50 +146,110 @@ class Rows:
 @dataclass(frozen=True)
 class KeptRows:
     """One sample's accepted rows (weight > 0) with their Jacobian: A (K, P) over the round's
-    unknowns, b (K,), weight (K,)."""
+    unknowns, b (K,), weight (K,); source (K,) long: their positions among the rows offered
+    (ascending; the stack's rows when several terms share the product)."""
 
     A: Tensor
     b: Tensor
     weight: Tensor
+    source: Tensor | None = None
 
 
 class RowTerm(FitTerm):
     """A data term given by rows (``Rows``): the Jacobian, the pose columns and the normal
     equations follow, over the accepted rows only (a rejected row adds nothing; at a tracker's
     sizes most of a head's vertices face away or miss the depth). ``last`` holds the last
-    round's accepted rows per sample and ``accepted`` their share, for the statistics at the
-    solution (``rms``)."""
+    round's accepted rows per sample (with ``span``, this term's share of them when its rows
+    were stacked with other terms'), for the statistics at the solution (``rms``)."""
+
+    stacks: bool = True
+    """The term's rows are on the fit's subsample (``Rows.model`` None) and its normal
+    equations are its rows' own: the fit stacks them with the other such terms' rows and builds
+    all of them in one product per round (``stacked_normal_equations``). A term that does more
+    with its rows (the landmarks' offset elimination) says False and builds its own."""
 
     def __init__(self) -> None:
         self.last: list[KeptRows] | None = None
-        self.accepted: Tensor | None = None
+        self.span: tuple[int, int] | None = None  # this term's rows in ``last``'s sources
+        self._weight: Tensor | None = None  # the last round's row weights (B, N)
 
     @abstractmethod
     def rows(self, state: FitState) -> Rows:
         """This round's rows at ``state``."""
 
     def normal_equations(self, state: FitState) -> NormalEquations:
-        rows = self.rows(state)
-        kept = [
-            kept_rows(state.model, state.pose.rotation[i], rows, i, state.center[i], state.unknowns.pose)
-            for i in range(rows.b.shape[0])
-        ]
-        self.last = kept
-        self.accepted = (rows.weight > 0).float().mean(-1)
-        return row_normal_equations(kept, state.z)
+        return stacked_normal_equations([self], state)
+
+    def remember(self, kept: list[KeptRows], weight: Tensor, span: tuple[int, int] | None = None) -> None:
+        """Keep a round's accepted rows (``kept``), the term's row weights (B, N) and its rows'
+        positions ``span`` (first, end) among the sources of ``kept`` (None: all of them)."""
+        self.last, self._weight, self.span = kept, weight, span
+
+    @property
+    def accepted(self) -> Tensor | None:
+        """The share of the last round's rows accepted, (B,) (None before a round)."""
+        return None if self._weight is None else (self._weight > 0).float().mean(-1)
 
     def rms(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """At weights x (B, m), with the last round's rows: the RMS of the unweighted residuals
         over the accepted rows (B,) and the fraction of rows accepted (B,)."""
-        if self.last is None or self.accepted is None:
+        accepted = self.accepted
+        if self.last is None or accepted is None:
             nan = x.new_full((x.shape[0],), math.nan)
             return nan, nan
         m = x.shape[-1]
         rms = []
         for k, xi in zip(self.last, x):
-            r = k.A[:, :m] @ xi - k.b
+            A, b = k.A, k.b
+            if self.span is not None and k.source is not None:
+                # the sources ascend: this term's kept rows are one run of the stack's
+                first, end = torch.searchsorted(k.source, k.source.new_tensor(self.span)).tolist()
+                A, b = A[first:end], b[first:end]
+            r = A[:, :m] @ xi - b
             rms.append(((r * r).sum() / max(r.numel(), 1)).sqrt())
-        return torch.stack(rms), self.accepted
+        return torch.stack(rms), accepted
+
+
+def stack_rows(rows: Sequence[Rows]) -> Rows:
+    """Several terms' rows on the fit's subsample as one ``Rows``, in order (each term's rows
+    keep their vertices: ``vertices`` is given whenever more than one term is stacked)."""
+    if len(rows) == 1:
+        return rows[0]
+    if any(r.model is not None for r in rows):
+        raise TorchfaceError("stack_rows: rows on a point model of their own cannot be stacked")
+
+    def vertices(r: Rows) -> Tensor:
+        return r.vertices if r.vertices is not None else torch.arange(r.b.shape[-1], device=r.b.device)
+
+    return Rows(
+        torch.cat([r.b for r in rows], 1),
+        torch.cat([r.weight for r in rows], 1),
+        torch.cat([r.directions for r in rows], 1),
+        torch.cat([r.points for r in rows], 1),
+        torch.cat([vertices(r) for r in rows]),
+    )
+
+
+def stacked_normal_equations(terms: Sequence[RowTerm], state: FitState) -> NormalEquations:
+    """The summed normal equations of row terms on the fit's subsample (``RowTerm.stacks``) in
+    one pass: their rows stacked, one Jacobian of the accepted rows and one product per sample
+    (``row_normal_equations``); each term remembers its share of the rows (``RowTerm.rms``)."""
+    rows = [t.rows(state) for t in terms]
+    if len(rows) > 1:
+        for t, r in zip(terms, rows):
+            if r.model is not None:
+                raise TorchfaceError(f"{t.name}: rows on a point model of their own cannot be stacked")
+    stack = stack_rows(rows)
+    kept = [
+        kept_rows(state.model, state.pose.rotation[i], stack, i, state.center[i], state.unknowns.pose)
+        for i in range(stack.b.shape[0])
+    ]
+    first = 0
+    for t, r in zip(terms, rows):
+        end = first + r.b.shape[-1]
+        t.remember(kept, r.weight, None if len(terms) == 1 else (first, end))
+        first = end
+    return row_normal_equations(kept, state.z)
 
 
 def kept_rows(model: ExpressionModel, R: Tensor, rows: Rows, i: int, center: Tensor, pose: bool) -> KeptRows:
@@ -201,7 +263,7 @@ def kept_rows(model: ExpressionModel, R: Tensor, rows: Rows, i: int, center: Ten
     A = model.rows(d @ R, vertices)  # d @ R = R^T d as row vectors
     if pose:
         A = torch.cat((A, pose_columns(rows.points[i].index_select(0, keep), center, d)), -1)
-    return KeptRows(A, rows.b[i].index_select(0, keep), rows.weight[i].index_select(0, keep))
+    return KeptRows(A, rows.b[i].index_select(0, keep), rows.weight[i].index_select(0, keep), keep)
 
 
 def row_normal_equations(kept: list[KeptRows], z: Tensor) -> NormalEquations:

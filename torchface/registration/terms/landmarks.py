@@ -302,6 +302,7 @@ class LandmarkTerm(RowTerm):
     round's gates (``stats``)."""
 
     name = "landmarks"
+    stacks = False  # its rows are on the landmarks' own point model, its offset eliminated
 
     def __init__(self, target: LandmarkTarget) -> None:
         super().__init__()
@@ -323,8 +324,7 @@ class LandmarkTerm(RowTerm):
             kept_rows(state.model, state.pose.rotation[i], rows, i, state.center[i], state.unknowns.pose)
             for i in range(B)
         ]
-        self.last = kept
-        self.accepted = (rows.weight > 0).float().mean(-1)
+        self.remember(kept, rows.weight)
         return offset_normal_equations(kept, state.z, 1.0 / sigma**2)
 
     def stats(self, pose: Rigid, x: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
