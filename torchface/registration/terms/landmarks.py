@@ -34,6 +34,7 @@ at the round's start. The offset is the same for all landmarks, so it couples no
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -249,28 +250,30 @@ def landmark_rows(target: LandmarkTarget, view: View, K: Tensor) -> tuple[Rows, 
     options = target.options
     res = landmark_residuals(target, view)
     X, iz = view.X, view.iz
-    fx, fy = K[:, 0, 0, None], K[:, 1, 1, None]
-    zero = torch.zeros_like(iz)
-    # rows of J_pi: d(u)/dX = (fx/z, 0, -fx X/z^2), d(v)/dX = (0, fy/z, -fy Y/z^2)
-    du = torch.stack((fx * iz, zero, -fx * X[..., 0] * iz * iz), -1)
-    dv = torch.stack((zero, fy * iz, -fy * X[..., 1] * iz * iz), -1)
     B, Kp = iz.shape
-    directions = torch.stack((du, dv), dim=2).reshape(B, 2 * Kp, 3)
-    r = res.error.reshape(B, 2 * Kp)
-    moved = view.moved.repeat_interleave(2, dim=1)
+    # rows of J_pi, (B, K, 2, 3): d(u)/dX = (fx/z, 0, -fx X/z^2), d(v)/dX = (0, fy/z, -fy Y/z^2)
+    fiz = K.diagonal(dim1=1, dim2=2)[:, None, :2] * iz[..., None]  # (B, K, 2): fx/z, fy/z
+    J = torch.cat((torch.diag_embed(fiz), (-fiz * X[..., :2] * iz[..., None])[..., None]), -1)
     # r(x') ~= r + d . (moved(x') - moved) = A x' - b
-    b = (directions * moved).sum(-1) - r
+    b = (J * view.moved[:, :, None]).sum(-1) - res.error  # (B, K, 2)
     e = (res.error - res.offset[:, None]).norm(dim=-1)
     w = torch.where(res.kept, target.weight * robust_weights(e, options), 0.0) / options.sigma_px**2
     rows = Rows(
-        b,
-        w.repeat_interleave(2, dim=1),
-        directions,
-        X.repeat_interleave(2, dim=1),
-        torch.arange(Kp, device=X.device).repeat_interleave(2),
+        b.reshape(B, 2 * Kp),
+        w[..., None].expand(B, Kp, 2).reshape(B, 2 * Kp),
+        J.reshape(B, 2 * Kp, 3),
+        X[:, :, None].expand(B, Kp, 2, 3).reshape(B, 2 * Kp, 3),
+        _row_points(Kp, X.device),
         model=target.model,
     )
     return rows, res
+
+
+@functools.lru_cache(maxsize=8)
+def _row_points(K: int, device: torch.device) -> Tensor:
+    """(2K,) the landmark of each row, u and v rows in turn: 0, 0, 1, 1, ... (never modified:
+    the cache shares it)."""
+    return torch.arange(K, device=device).repeat_interleave(2)
 
 
 def offset_normal_equations(kept: list[KeptRows], z: Tensor, precision: float) -> NormalEquations:
@@ -280,19 +283,21 @@ def offset_normal_equations(kept: list[KeptRows], z: Tensor, precision: float) -
     sample's kept rows still alternate u, v."""
     Hs, gs, cs = [], [], []
     for k, zi in zip(kept, z):
+        P = k.A.shape[-1]
         r = k.A @ zi - k.b
         Aw = k.A * k.weight.unsqueeze(-1)
         wr = k.weight * r
-        # H[p, q] = sum_n A[n, p] w[n] A[n, q]; g[p] = sum_n A[n, p] w[n] r[n]
-        H, g, c = Aw.mT @ k.A, wr @ k.A, 0.5 * (wr * r).sum()
-        for a in (0, 1):  # u rows, then v rows
-            s = Aw[a::2].sum(0)  # sum_n w_n A_n over the axis' rows
-            t, shrink = wr[a::2].sum(), 1.0 / (float(k.weight[a::2].sum()) + precision)
-            H = H - shrink * torch.outer(s, s)
-            g, c = g - (shrink * t) * s, c - 0.5 * shrink * t * t
+        # per axis a (u rows, v rows): s_a = sum_n w_n A_n, t_a = sum_n w_n r_n, 1 / (W_a + lambda)
+        s = Aw.view(-1, 2, P).sum(0)  # (2, P)
+        t = wr.view(-1, 2).sum(0)  # (2,)
+        shrink = 1.0 / (k.weight.view(-1, 2).sum(0) + precision)
+        st = s * shrink[:, None]
+        # H[p, q] = sum_n A[n, p] w[n] A[n, q] - sum_a s_a[p] s_a[q] / (W_a + lambda)
+        H = Aw.mT @ k.A - st.mT @ s
         Hs.append(0.5 * (H + H.mT))  # symmetric to the last bit (the solver checks)
-        gs.append(g)
-        cs.append(c)
+        # g[p] = sum_n A[n, p] w[n] r[n] - sum_a s_a[p] t_a / (W_a + lambda)
+        gs.append(wr @ k.A - (shrink * t) @ s)
+        cs.append(0.5 * ((wr * r).sum() - (shrink * t * t).sum()))
     return NormalEquations(torch.stack(Hs), torch.stack(gs), torch.stack(cs))
 
 
