@@ -44,7 +44,8 @@ class View:
         """The view of the vertices ``index`` only (None: all)."""
         if index is None:
             return self
-        return View(*(getattr(self, f.name)[:, index] for f in fields(self)))
+        # index_select: several times cheaper than advanced indexing at these sizes
+        return View(*(getattr(self, f.name).index_select(1, index) for f in fields(self)))
 
 
 def sample_of(t: Tensor, i: int) -> Tensor:

@@ -52,8 +52,9 @@ def texture_rows(
     sel = model.texture_rows
     gain = model.texture_gain
     if sel is not None:
-        gain = gain[sel]
-        texture, texture_valid, visible = texture[..., sel], texture_valid[..., sel], visible[..., sel]
+        # index_select: several times cheaper than advanced indexing at these sizes
+        gain = gain.index_select(0, sel)
+        texture, texture_valid, visible = (t.index_select(-1, sel) for t in (texture, texture_valid, visible))
     K = images.K
     fx, fy = K[:, 0, 0, None], K[:, 1, 1, None]
     H, W = images.depth.shape[-2:]
