@@ -246,6 +246,48 @@ def test_normal_equations_equal_the_dense_rows(rig, embedding, joint: bool, offs
     torch.testing.assert_close(got.cost, ref.cost, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("joint", [False, True])
+def test_rows_on_their_own_points_stack_with_the_subsamples(rig, embedding, joint: bool) -> None:
+    """``stacked_normal_equations`` of the geometry term (the subsample's rows) and a landmark
+    term without the offset (rows on the landmarks' own point model: a product of their own)
+    equal the sum of each term's normal equations built alone, and each term's statistics
+    are those of its own rows, in float64."""
+    from torchface.registration.terms.base import stacked_normal_equations
+    from torchface.registration.terms.geometry import GeometryTerm
+
+    rig64 = rig.to(torch.float64)
+    opt = ExpressionOptions(max_vertices=300, max_distance_m=0.5)
+    model = ExpressionModel.from_rig(rig64, opt).to(torch.float64)
+    pose = pose_at(dtype=torch.float64)
+    x = truth_weights(rig).double()[None] * 0.7
+    points = landmark_model(rig64, embedding, torch.float64)
+    obs = torch.from_numpy(projected(rig, embedding, truth_weights(rig), pose))[None] + 1.5
+    target = LandmarkTarget(
+        points, obs, torch.ones(obs.shape[:2], dtype=torch.float64), LandmarkOptions(offset_px=0.0)
+    )
+    view = View.of(model, pose, x, blank_images().K)
+    # a wall at the face's depth: the vertices facing the camera find it within the gate
+    depth = torch.full((K.height, K.width), float(view.X[..., 2].median()))
+    images = FrameImages.prepare(
+        depth, np.zeros((K.height, K.width, 3), np.uint8), K.K(), dtype=torch.float64
+    )
+    unknowns = Unknowns(rig.num_shapes, joint)
+    state = FitState(
+        model, images, opt, pose, x, view, unknowns, view.X.mean(1), x.new_zeros(1, 6), True, False
+    )
+    terms = (GeometryTerm(), LandmarkTerm(target))
+    got = stacked_normal_equations(terms, state)
+    alone = (GeometryTerm(), LandmarkTerm(target))
+    ref = alone[0].normal_equations(state) + alone[1].normal_equations(state)
+    for term, own in zip(terms, alone):
+        assert own.accepted is not None and float(own.accepted[0]) > 0.2
+        for a, b in zip(term.rms(x), own.rms(x)):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(got.hessian, ref.hessian, rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(got.gradient, ref.gradient, rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(got.cost, ref.cost, rtol=1e-12, atol=1e-12)
+
+
 def test_landmark_model_is_the_barycentric_point_of_the_rig(rig, embedding) -> None:
     model = landmark_model(rig.to(torch.float64), embedding, torch.float64)
     x = torch.rand(2, rig.num_shapes, generator=torch.Generator().manual_seed(5), dtype=torch.float64)

@@ -17,7 +17,10 @@ pinhole Jacobian for a landmark's pixel coordinate) and the model point it belon
 weight columns and the pose columns follow from those, so a new data term writes only its rows,
 in one file. A row's point is a vertex of the fit's subsample (``FitState.model``) or of a point
 model of the term's own (``Rows.model``: the landmarks' barycentric points on the rig, say),
-built the same way as the subsample.
+built the same way as the subsample. Each round the fit stacks the rows of all such terms and
+builds their Jacobian and normal equations in one pass, one product per sample for the rows on
+the subsample (``stacked_normal_equations``); a term that does more with its rows than their
+least squares (``RowTerm.stacks`` False) builds its own.
 """
 
 from __future__ import annotations
@@ -163,10 +166,11 @@ class RowTerm(FitTerm):
     were stacked with other terms'), for the statistics at the solution (``rms``)."""
 
     stacks: bool = True
-    """The term's rows are on the fit's subsample (``Rows.model`` None) and its normal
-    equations are its rows' own: the fit stacks them with the other such terms' rows and builds
-    all of them in one product per round (``stacked_normal_equations``). A term that does more
-    with its rows (the landmarks' offset elimination) says False and builds its own."""
+    """The term's normal equations are its rows' own: the fit stacks its rows with the other
+    such terms' rows on the fit's subsample and builds all of them in one product per round
+    (``stacked_normal_equations``; rows on a point model of their own get a product of their
+    own). A term that does more with its rows (the landmarks' offset elimination) says False
+    and builds its own."""
 
     def __init__(self) -> None:
         self.last: list[KeptRows] | None = None
@@ -231,25 +235,32 @@ def stack_rows(rows: Sequence[Rows]) -> Rows:
 
 
 def stacked_normal_equations(terms: Sequence[RowTerm], state: FitState) -> NormalEquations:
-    """The summed normal equations of row terms on the fit's subsample (``RowTerm.stacks``) in
-    one pass: their rows stacked, one Jacobian of the accepted rows and one product per sample
-    (``row_normal_equations``); each term remembers its share of the rows (``RowTerm.rms``)."""
+    """The summed normal equations of row terms (``RowTerm.stacks``) in one pass: the rows on
+    the fit's subsample stacked, one Jacobian of their accepted rows and one product per sample
+    (``row_normal_equations``); a term whose rows are on a point model of its own
+    (``Rows.model``) gets a product of its own, added. Each term remembers its share of the
+    rows (``RowTerm.rms``)."""
     rows = [t.rows(state) for t in terms]
-    if len(rows) > 1:
-        for t, r in zip(terms, rows):
-            if r.model is not None:
-                raise TorchfaceError(f"{t.name}: rows on a point model of their own cannot be stacked")
-    stack = stack_rows(rows)
-    kept = [
-        kept_rows(state.model, state.pose.rotation[i], stack, i, state.center[i], state.unknowns.pose)
-        for i in range(stack.b.shape[0])
-    ]
-    first = 0
-    for t, r in zip(terms, rows):
-        end = first + r.b.shape[-1]
-        t.remember(kept, r.weight, None if len(terms) == 1 else (first, end))
-        first = end
-    return row_normal_equations(kept, state.z)
+    shared = [(t, r) for t, r in zip(terms, rows) if r.model is None]
+    groups = [shared] if shared else []
+    groups += [[(t, r)] for t, r in zip(terms, rows) if r.model is not None]
+    total: NormalEquations | None = None
+    for group in groups:
+        stack = stack_rows([r for _, r in group])
+        kept = [
+            kept_rows(state.model, state.pose.rotation[i], stack, i, state.center[i], state.unknowns.pose)
+            for i in range(stack.b.shape[0])
+        ]
+        first = 0
+        for t, r in group:
+            end = first + r.b.shape[-1]
+            t.remember(kept, r.weight, None if len(group) == 1 else (first, end))
+            first = end
+        ne = row_normal_equations(kept, state.z)
+        total = ne if total is None else total + ne
+    if total is None:
+        raise TorchfaceError("stacked_normal_equations: no term given")
+    return total
 
 
 def kept_rows(model: ExpressionModel, R: Tensor, rows: Rows, i: int, center: Tensor, pose: bool) -> KeptRows:
