@@ -23,9 +23,10 @@ the take's timestamps (a gap in the take holds the previous frame), and the stat
 number is the result's. Frames of the source the result lacks are counted and logged.
 
 Per frame: the source frame is decoded ahead on a reader thread, the model is rendered once at
-the image's size (``torchface.render.overlay.ModelRenderer``: one OpenGL pass, buffers reused),
-everything is drawn into one canvas in place, and the frame is handed to an encoder thread through
-a bounded queue (an encoder error is raised here). Written with PyAV (H.264, yuv420p, the take's
+the image's size (``torchface.render.overlay.ModelRenderer``: one OpenGL pass, buffers reused;
+the work stays in the model's window of the image), everything is drawn in place into the buffer
+of a video frame the encoder has finished with, and the frame is handed to an encoder thread
+through a bounded queue (an encoder error is raised here). Written with PyAV (H.264, yuv420p, the take's
 frame rate, even dimensions) to a temporary file renamed onto ``--out`` at the end; the summary
 PNG (matplotlib) likewise.
 """
@@ -273,7 +274,7 @@ class FrameComposer:
         if cfg.wireframe:
             self._legend.append(("visible edges", ov.WIREFRAME_RGB, "line"))
         self._tri = rig.triangles
-        self._tri_np = rig.triangles.numpy()
+        self._wireframe = ov.Wireframe(rig.triangles.numpy()) if cfg.wireframe else None
         self._Kmat = intrinsics.K().double().numpy()
         self.renderer = ov.ModelRenderer(intrinsics)
         T = result.frames
@@ -313,39 +314,41 @@ class FrameComposer:
         posed = bool(result.has_pose[i]) and frame is not None
         # every region below is overwritten whole each frame, so a reused canvas needs no clearing
         image = canvas[:H, :Wd]  # drawn in place: no copy of the source image per frame
+        residual_area = canvas[: L.residual_height, Wd : Wd + pw]
         t2 = t3 = t1
         if frame is None:
             image[:] = 70
             ov.lost_mark(image, why, label="NO IMAGE")
-            res_panel = self._residual.draw(None, None, "no image")
+            self._residual.draw(None, None, "no image", out=residual_area)
         elif posed:
             verts, view = self.model_view(i)
             t2 = time.perf_counter()
             ov.composite(frame.color, view, cfg.alpha, out=image)
-            if cfg.wireframe:
-                ov.draw_wireframe(image, verts, self._tri_np, self._Kmat, view.depth)
+            if self._wireframe is not None:
+                self._wireframe.draw(image, verts, self._Kmat, view.box_depth, box=view.box)
             if cfg.outline:
-                ov.draw_outline(image, view.mask)
+                ov.draw_outline(image, view.box_mask, offset=view.box[:2])
             ov.draw_legend(image, self._legend)
-            r = ov.depth_residual(frame.depth, view.depth, view.box)
-            stats = ov.residual_stats(view.crop(r), view.crop(view.mask))
+            # the residual in the model's window only: outside it there is no model
+            r = ov.depth_residual(view.crop(frame.depth), view.box_depth)
+            stats = ov.residual_stats(r, view.box_mask)
             self.residual_median_mm[i], self.residual_rms_mm[i] = stats.median_abs_mm, stats.rms_mm
-            res_panel = self._residual.draw(r, view.mask)
+            self._residual.draw_view(r, view, out=residual_area)
             t3 = time.perf_counter()
         else:
             image[:] = frame.color
             ov.lost_mark(image, str(entry.get("reason") or result.status[i]))
-            res_panel = self._residual.draw(None, None, "no pose")
+            self._residual.draw(None, None, "no pose", out=residual_area)
             t2 = t3 = time.perf_counter()
-        canvas[: L.residual_height, Wd : Wd + pw] = res_panel
+        # the panels are drawn in their places in the canvas
         values = self.weights[i, self.bars] if posed else None
-        canvas[L.residual_height : L.top_height, Wd : Wd + pw] = self._bars.draw(values)
+        self._bars.draw(values, out=canvas[L.residual_height : L.top_height, Wd : Wd + pw])
         text, colour = _status_text(i, result, entry, self.residual_median_mm[i], why)
         y = L.top_height
-        canvas[y : y + L.status_height] = ov.status_line(w, text, L.status_height, colour)
+        ov.status_line(w, text, L.status_height, colour, out=canvas[y : y + L.status_height])
         y += L.status_height
         now = float(result.times[i])
-        canvas[y : y + L.curves_height] = self._curves.draw(result.times, self._curve_values, now)
+        self._curves.draw(result.times, self._curve_values, now, out=canvas[y : y + L.curves_height])
         t4 = time.perf_counter()
         return canvas, {"render": (t2 - t1) * 1e3, "composite": (t3 - t2) * 1e3, "panels": (t4 - t3) * 1e3}
 
@@ -357,6 +360,10 @@ class _Encoder:
     the queue bounds the frames held in memory. An error in the thread is raised in the caller's
     thread by the next ``put`` or by ``finish``. ``stop`` ends the thread (without flushing) and
     is safe to call after ``finish``; call it before closing the container.
+
+    The frames are drawn in place: ``frame`` hands out an RGB video frame and its pixels as an
+    array, one the thread has encoded (libx264 takes a converted copy, so its buffer is free
+    again) or, while none is, a new black one; no canvas is copied into a frame per frame.
     """
 
     DEPTH = 4  # frames queued: enough to ride out a slow frame, few enough to hold little memory
@@ -367,7 +374,9 @@ class _Encoder:
 
         self._container, self._stream = container, stream
         self._queue: queue.Queue[Any] = queue.Queue(self.DEPTH)
-        self._full = queue.Full
+        self._free: queue.SimpleQueue[tuple[Any, np.ndarray]] = queue.SimpleQueue()
+        self._full, self._empty = queue.Full, queue.Empty
+        self._pixels: dict[int, np.ndarray] = {}  # of the frames handed out, by id
         self._error: BaseException | None = None
         self._abort = False
         self.encode_ms: list[float] = []  # per frame, in the thread
@@ -384,6 +393,7 @@ class _Encoder:
                 t0, c0 = time.perf_counter(), time.thread_time()
                 for packet in self._stream.encode(vf):
                     self._container.mux(packet)
+                self._free.put((vf, self._pixels[id(vf)]))
                 self.encode_ms.append((time.perf_counter() - t0) * 1e3)
                 self.encode_cpu_ms.append((time.thread_time() - c0) * 1e3)
             if not self._abort:
@@ -395,6 +405,23 @@ class _Encoder:
     def _raise(self) -> None:
         if self._error is not None:
             raise QAError(f"encoding the QA video failed: {self._error}") from self._error
+
+    def frame(self, size: tuple[int, int]) -> tuple[Any, np.ndarray]:
+        """An rgb24 video frame of ``size`` (w, h) to draw into and its pixels (h, w, 3) uint8,
+        a view of its buffer (what was drawn into it last time, or black)."""
+        try:
+            return self._free.get_nowait()
+        except self._empty:
+            import av
+
+            w, h = size
+            vf = av.VideoFrame(w, h, "rgb24")
+            plane = vf.planes[0]
+            rows = np.frombuffer(memoryview(plane), np.uint8).reshape(h, plane.line_size)
+            pixels = rows[:, : 3 * w].reshape(h, w, 3)
+            pixels[:] = 0
+            self._pixels[id(vf)] = pixels  # vf holds its buffer: the id stays its own
+            return vf, pixels
 
     def put(self, vf: Any) -> None:
         """Queue one frame (blocks while the queue is full); raises the thread's error if any."""
@@ -453,7 +480,6 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
     """Write the QA video (and the summary picture) of ``cfg.result`` over ``cfg.source``."""
     from concurrent.futures import ThreadPoolExecutor
 
-    import av
     import torch
 
     from torchface.io.atomic import atomic_path
@@ -514,8 +540,6 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
                     return pool.submit(_read_timed, source, int(positions[j]), cfg.source, K)
 
                 pending = [read_ahead(j) for j in range(min(ahead, T))]
-                # one canvas for the whole video: VideoFrame.from_ndarray copies it out
-                canvas = np.zeros((size[1], size[0], 3), np.uint8)
                 for i in range(T):
                     t0 = time.perf_counter()
                     frame, why, read_cpu = pending.pop(0).result()
@@ -527,10 +551,12 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
                         placeholders.append((i, why))
                         log.warning("QA frame %d (source index %d): %s", i, int(result.indices[i]), why)
                     c0 = time.thread_time()
+                    # drawn straight into a video frame's buffer: compose overwrites every
+                    # region it draws, and a new frame's others stay black
+                    vf, canvas = encoder.frame(size)
                     _, ms = composer.compose(i, frame, why, out=canvas)
                     for k, v in ms.items():
                         stage[k].append(v)
-                    vf = av.VideoFrame.from_ndarray(canvas, format="rgb24")
                     # presentation time from the take's clock; never two frames on one tick
                     pts = max(last_pts + 1, int(round((result.times[i] - result.times[0]) * rate)))
                     vf.pts, last_pts = pts, pts

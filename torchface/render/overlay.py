@@ -7,7 +7,8 @@ OpenCV camera frame (x right, y down, z forward), metres, pixel centres at integ
 The model is rendered once per frame by ``ModelRenderer``: one OpenGL pass at the image's size
 (``offscreen.SurfaceRenderer``) giving per-pixel camera-frame normals and metric depth together;
 ``shade`` lights those normals here, so no lit pass is needed. Work per frame stays inside the
-model's box (``ModelView.box``): a face covers a few percent of a VGA image.
+model's box (``ModelView.box`` and its ``box_*`` arrays: a face covers a few percent of a VGA
+image); the panels draw into the caller's frame (``out=``), not into copies.
 
 OpenCV is the ``detect`` extra; ``MissingExtraError`` names it when absent.
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from types import ModuleType
 
 import numpy as np
@@ -61,19 +63,44 @@ def silhouette(depth: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ModelView:
-    """One render of the model: normals (H, W, 3) float32 unit camera-frame normals (0 where no
-    model); depth (H, W) float32 metres, 0 = no model; mask (H, W) bool = ``silhouette(depth)``;
-    box (x0, y0, x1, y1), exclusive ends: outside it there is no model (work can stay inside)."""
+    """One render of the model, kept as its window: box (x0, y0, x1, y1), exclusive ends, of an
+    image of ``size`` (W, H) pixels, outside which there is no model; box_normals (h, w, 3)
+    float32 unit camera-frame normals (0 where no model), box_depth (h, w) float32 metres (0 = no
+    model) and box_mask (h, w) bool = ``silhouette(box_depth)`` of that window. Work per frame
+    stays in the window (a face covers a few percent of a VGA image); ``normals``, ``depth`` and
+    ``mask`` are the whole image's, built on first use."""
 
-    normals: np.ndarray
-    depth: np.ndarray
-    mask: np.ndarray
     box: tuple[int, int, int, int]
+    size: tuple[int, int]
+    box_normals: np.ndarray
+    box_depth: np.ndarray
+    box_mask: np.ndarray
 
     def crop(self, a: np.ndarray) -> np.ndarray:
         """The box's part of an (H, W, ...) array, a view."""
         x0, y0, x1, y1 = self.box
         return a[y0:y1, x0:x1]
+
+    def _whole(self, part: np.ndarray) -> np.ndarray:
+        W, H = self.size
+        a = np.zeros((H, W, *part.shape[2:]), part.dtype)
+        self.crop(a)[...] = part
+        return a
+
+    @cached_property
+    def normals(self) -> np.ndarray:
+        """(H, W, 3) float32, 0 where no model."""
+        return self._whole(self.box_normals)
+
+    @cached_property
+    def depth(self) -> np.ndarray:
+        """(H, W) float32 metres, 0 = no model."""
+        return self._whole(self.box_depth)
+
+    @cached_property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool, where the model is."""
+        return self._whole(self.box_mask)
 
 
 class ModelRenderer(SurfaceRenderer):
@@ -87,18 +114,13 @@ class ModelRenderer(SurfaceRenderer):
         if v.ndim != 2 or v.shape[-1] != 3:
             raise ShapeError(f"vertices_cam: expected (V, 3), got {tuple(v.shape)}")
         out = self.render(v.numpy(), vertex_normals(v, f).numpy(), f.numpy())
-        H, W = self.intrinsics.height, self.intrinsics.width
-        x0, y0, x1, y1 = out.box
-        normals = np.zeros((H, W, 3), np.float32)
-        depth = np.zeros((H, W), np.float32)
-        normals[y0:y1, x0:x1] = out.normals
-        depth[y0:y1, x0:x1] = out.depth
-        return ModelView(normals, depth, silhouette(depth), out.box)
+        size = (self.intrinsics.width, self.intrinsics.height)
+        return ModelView(out.box, size, out.normals, out.depth, silhouette(out.depth))
 
 
 def _shading(normals: np.ndarray) -> np.ndarray:
-    """(N, 3) unit normals -> (N,) Lambert shading of ``_LIGHTS`` plus ``_AMBIENT``, at most 1."""
-    s = np.full(len(normals), _AMBIENT, np.float32)
+    """(..., 3) unit normals -> (...) Lambert shading of ``_LIGHTS`` plus ``_AMBIENT``, at most 1."""
+    s = np.full(normals.shape[:-1], _AMBIENT, np.float32)
     for direction, strength in _LIGHTS:
         d = (direction / np.linalg.norm(direction)).astype(np.float32)
         s += strength * np.maximum(normals @ d, 0.0)
@@ -109,10 +131,9 @@ def shade(
     view: ModelView, tint: tuple[int, int, int] = TINT_RGB
 ) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
     """Lambert shading of the model's pixels: ((N,) rows, (N,) cols) of the mask, (N, 3) float32 RGB."""
-    rows, cols = np.nonzero(view.crop(view.mask))
-    rows, cols = rows + view.box[1], cols + view.box[0]
-    rgb = _shading(view.normals[rows, cols])[:, None] * np.asarray(tint, np.float32)[None]
-    return (rows, cols), rgb
+    rows, cols = np.nonzero(view.box_mask)
+    rgb = _shading(view.box_normals[rows, cols])[:, None] * np.asarray(tint, np.float32)[None]
+    return (rows + view.box[1], cols + view.box[0]), rgb
 
 
 def composite(
@@ -124,31 +145,173 @@ def composite(
 ) -> np.ndarray:
     """The shaded model over ``image`` (H, W, 3) uint8 with opacity ``alpha``, into ``out`` (a
     new image if None; ``image`` itself to draw in place)."""
-    if image.shape[:2] != view.mask.shape:
-        raise ShapeError(f"image: expected {view.mask.shape} pixels like the render, got {image.shape[:2]}")
+    if image.shape[:2] != view.size[::-1]:
+        raise ShapeError(f"image: expected {view.size[::-1]} pixels like the render, got {image.shape[:2]}")
     if not 0.0 <= alpha <= 1.0:
         raise OverlayError(f"alpha: expected in [0, 1], got {alpha}")
     if out is None:
         out = image.copy()
     elif out is not image:
         out[:] = image
-    m = view.crop(view.mask)
     region = view.crop(out)
-    rgb = _shading(view.crop(view.normals)[m])[:, None] * np.asarray(tint, np.float32)[None]
-    base = region[m].astype(np.float32)
-    region[m] = np.clip((1.0 - alpha) * base + alpha * rgb + 0.5, 0, 255).astype(np.uint8)
+    # the whole window at once (a few dense passes over ~20k pixels beat gathering the mask's
+    # pixels), then written back where the model is; per pixel the same float32 arithmetic
+    rgb = _shading(view.box_normals)[..., None] * np.asarray(tint, np.float32)
+    rgb *= alpha
+    top = region.astype(np.float32)
+    top *= 1.0 - alpha
+    top += rgb
+    top += 0.5
+    np.clip(top, 0, 255, out=top)
+    np.copyto(region, top.astype(np.uint8), where=view.box_mask[..., None])
     return out
 
 
 def draw_outline(
-    image: np.ndarray, mask: np.ndarray, color: tuple[int, int, int] = OUTLINE_RGB
+    image: np.ndarray,
+    mask: np.ndarray,
+    color: tuple[int, int, int] = OUTLINE_RGB,
+    offset: tuple[int, int] = (0, 0),
 ) -> np.ndarray:
     """Draw the outline of ``mask`` (H, W) bool, the model's silhouette, on ``image`` in place:
-    the crispest check of alignment against the face's edges in the image."""
+    the crispest check of alignment against the face's edges in the image.
+
+    offset: (x, y) of ``mask``'s first pixel in ``image`` (``ModelView.box_mask`` at its box)."""
     cv2 = import_cv2()
-    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    contours, _ = cv2.findContours(
+        mask.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=tuple(int(o) for o in offset)
+    )
     cv2.drawContours(image, contours, -1, color, 1, cv2.LINE_8)
     return image
+
+
+class Wireframe:
+    """Draws the visible edges of one triangle set (``draw_wireframe``), its edge list built once.
+
+    triangles: (F, 3). Each edge is drawn once, however many visible triangles share it (OpenCV
+    draws a segment's pixels the same in either direction, so the pixels are those of drawing
+    every triangle's outline, at half the segments).
+    """
+
+    def __init__(self, triangles: np.ndarray | Tensor) -> None:
+        f = np.asarray(triangles, np.int64)
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise ShapeError(f"triangles: expected (F, 3), got {f.shape}")
+        self.triangles = f
+        self._corners = tuple(np.ascontiguousarray(f[:, k]) for k in range(3))
+        corners = np.stack((f, np.roll(f, -1, axis=1)), -1).reshape(-1, 2)  # (3F, 2): a->b, b->c, c->a
+        edges, ids = np.unique(np.sort(corners, axis=1), axis=0, return_inverse=True)
+        self.edges = edges  # (E, 2)
+        self.edge_of = ids.reshape(-1, 3)  # (F, 3): each triangle's edges
+        # the edges chained into long paths, walked once here: a frame's visible edges are then
+        # drawn as the runs of those paths, far fewer polylines than edges (OpenCV's cost per
+        # polyline is its own, on top of its segments')
+        self._path, self._path_edge = _edge_paths(edges, int(f.max(initial=-1)) + 1)
+        self._joined = self._path_edge >= 0
+
+    def draw(
+        self,
+        image: np.ndarray,
+        vertices_cam: np.ndarray,
+        K: np.ndarray,
+        depth: np.ndarray,
+        color: tuple[int, int, int] = WIREFRAME_RGB,
+        tolerance_m: float = 0.004,
+        alpha: float = 0.35,
+        box: tuple[int, int, int, int] | None = None,
+    ) -> np.ndarray:
+        """As ``draw_wireframe``; box: (x0, y0, x1, y1) of ``image`` that ``depth`` covers
+        (``ModelView.box`` with ``box_depth``: no model outside it), None = all of it."""
+        cv2 = import_cv2()
+        H, W = image.shape[:2]
+        x0, y0, x1, y1 = (0, 0, W, H) if box is None else box
+        if depth.shape != (y1 - y0, x1 - x0):
+            raise ShapeError(f"depth: expected {(y1 - y0, x1 - x0)} for the box {box}, got {depth.shape}")
+        v = np.asarray(vertices_cam, np.float64)
+        z = v[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (v @ np.asarray(K, np.float64).T)[:, :2] / z[:, None]
+        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+        px = np.rint(np.where(inside[:, None], uv, 0)).astype(np.int64)
+        # the depth at each vertex's pixel; none outside the box
+        cx, cy = px[:, 0] - x0, px[:, 1] - y0
+        inside &= (cx >= 0) & (cx < x1 - x0) & (cy >= 0) & (cy < y1 - y0)
+        d = np.where(inside, depth[np.where(inside, cy, 0), np.where(inside, cx, 0)], 0.0)
+        visible = inside & (d > 0) & (z <= d + tolerance_m)
+        f0, f1, f2 = self._corners
+        a, b, c = uv[f0], uv[f1], uv[f2]
+        # image y is down: a counter-clockwise (seen from outside) triangle facing the camera has a
+        # negative signed area in pixel coordinates
+        area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        keep = visible[f0] & visible[f1] & visible[f2] & (area < 0)
+        if not keep.any():
+            return image
+        used = np.zeros(len(self.edges), bool)
+        used[self.edge_of[keep]] = True
+        # runs of visible edges along the paths: (start, end) positions of their first and
+        # last vertices in the path
+        on = np.zeros(len(self._path_edge), np.int8)
+        on[self._joined] = used[self._path_edge[self._joined]]
+        step = np.diff(np.concatenate(([0], on, [0])))
+        starts, ends = np.flatnonzero(step == 1), np.flatnonzero(step == -1)
+        # 2 fractional bits; only visible vertices' are drawn (others may be at infinity)
+        points = np.rint(np.where(visible[:, None], uv, 0.0) * 4).astype(np.int32)[self._path]
+        # drawn in a window around the visible vertices (a whole-pixel shift draws the same
+        # pixels): their pixels have model depth, so they lie in the box
+        lo = np.array([max(x0 - 2, 0), max(y0 - 2, 0)], np.int32)
+        hi = np.array([min(x1 + 2, W), min(y1 + 2, H)], np.int32)
+        lines = np.zeros((int(hi[1] - lo[1]), int(hi[0] - lo[0])), np.uint8)
+        points -= lo << 2
+        runs = [points[a : b + 1] for a, b in zip(starts.tolist(), ends.tolist())]
+        cv2.polylines(lines, runs, False, 255, 1, cv2.LINE_8, shift=2)
+        rows, cols = np.nonzero(lines)
+        rows, cols = rows + lo[1], cols + lo[0]
+        base = image[rows, cols].astype(np.float32)
+        blend = (1.0 - alpha) * base + alpha * np.asarray(color, np.float32)
+        image[rows, cols] = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
+        return image
+
+
+def _edge_paths(edges: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Edges (E, 2) walked into paths that use each edge once: the paths' vertices end to end
+    (L,) and, between consecutive ones, the edge joining them (L - 1,), -1 where a path ends."""
+    E = len(edges)
+    ends = np.concatenate((edges[:, 0], edges[:, 1]))
+    by_vertex = np.argsort(ends, kind="stable")  # corner k is edge k % E
+    first = np.searchsorted(ends[by_vertex], np.arange(n_vertices + 1))
+    incident = (by_vertex % E).tolist()
+    nxt = first[:-1].tolist()  # per vertex, the next incident edge to look at
+    stop = first[1:].tolist()
+    a_end, b_end = edges[:, 0].tolist(), edges[:, 1].tolist()
+    used = [False] * E
+    degree = np.bincount(ends, minlength=n_vertices)
+    # start at odd vertices first: a walk from one ends at another, so paths stay few
+    starts = np.concatenate((np.flatnonzero(degree % 2), np.flatnonzero(degree % 2 == 0))).tolist()
+    path: list[int] = []
+    path_edge: list[int] = []
+    for s in starts:
+        while True:
+            v = s
+            walk_v, walk_e = [v], []
+            while True:
+                k = nxt[v]
+                while k < stop[v] and used[incident[k]]:
+                    k += 1
+                nxt[v] = k
+                if k == stop[v]:
+                    break
+                e = incident[k]
+                used[e] = True
+                v = b_end[e] if a_end[e] == v else a_end[e]
+                walk_v.append(v)
+                walk_e.append(e)
+            if not walk_e:
+                break
+            if path:
+                path_edge.append(-1)
+            path.extend(walk_v)
+            path_edge.extend(walk_e)
+    return np.asarray(path, np.intp), np.asarray(path_edge, np.intp)
 
 
 def draw_wireframe(
@@ -166,38 +329,10 @@ def draw_wireframe(
 
     vertices_cam: (V, 3) camera frame, metres; triangles: (F, 3); K: (3, 3); depth: (H, W) the
     model's rendered depth. A triangle is drawn when it faces the camera and its three vertices
-    are no deeper than the rendered surface at their pixels (+ ``tolerance_m``).
+    are no deeper than the rendered surface at their pixels (+ ``tolerance_m``). Per frame of
+    one mesh, ``Wireframe(triangles).draw`` builds the edge list once.
     """
-    cv2 = import_cv2()
-    v = np.asarray(vertices_cam, np.float64)
-    z = v[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = (v @ np.asarray(K, np.float64).T)[:, :2] / z[:, None]
-    H, W = depth.shape
-    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
-    px = np.rint(np.where(inside[:, None], uv, 0)).astype(np.int64)
-    d = depth[px[:, 1], px[:, 0]]
-    visible = inside & (d > 0) & (z <= d + tolerance_m)
-    f = np.asarray(triangles, np.int64)
-    a, b, c = uv[f[:, 0]], uv[f[:, 1]], uv[f[:, 2]]
-    # image y is down: a counter-clockwise (seen from outside) triangle facing the camera has a
-    # negative signed area in pixel coordinates
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    keep = visible[f].all(1) & (area < 0)
-    if keep.any():
-        polys = np.rint(uv[f[keep]] * 4).astype(np.int32)  # 2 fractional bits
-        # drawn in the window the edges span (a whole-pixel shift draws the same pixels)
-        lo = polys.reshape(-1, 2).min(0) >> 2
-        hi = (polys.reshape(-1, 2).max(0) >> 2) + 2
-        lines = np.zeros((int(hi[1] - lo[1]), int(hi[0] - lo[0])), np.uint8)
-        # an (N, 3, 2) array is N polygons to OpenCV: no list of N arrays to build
-        cv2.polylines(lines, polys - (lo << 2), True, 255, 1, cv2.LINE_8, shift=2)
-        rows, cols = np.nonzero(lines)
-        rows, cols = rows + lo[1], cols + lo[0]
-        base = image[rows, cols].astype(np.float32)
-        blend = (1.0 - alpha) * base + alpha * np.asarray(color, np.float32)
-        image[rows, cols] = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
-    return image
+    return Wireframe(triangles).draw(image, vertices_cam, K, depth, color, tolerance_m, alpha)
 
 
 # -- depth residual -----------------------------------------------------------------------------
@@ -263,25 +398,40 @@ def residual_stats(residual_mm: np.ndarray, model_mask: np.ndarray) -> ResidualS
 def residual_image(residual_mm: np.ndarray, model_mask: np.ndarray, range_mm: float = 10.0) -> np.ndarray:
     """Colour map (H, W, 3) uint8 of ``residual_mm``: diverging over ±``range_mm`` (clipped),
     ``GREY_INVALID`` where the model has no data, ``GREY_OUTSIDE`` where there is no model."""
+    # one gather from the map extended by the two greys: no masked writes per colour
+    return _LUT_GREYS[_residual_index(residual_mm, model_mask, range_mm)]
+
+
+def _residual_index(residual_mm: np.ndarray, model_mask: np.ndarray, range_mm: float) -> np.ndarray:
+    """``residual_image``'s rows of ``_LUT_GREYS``, (H, W) intp."""
     if not range_mm > 0:
         raise OverlayError(f"range_mm: expected > 0, got {range_mm}")
     ok = np.isfinite(residual_mm)
     n = len(_LUT)
     idx = np.clip((np.where(ok, residual_mm, 0.0) / range_mm + 1.0) * 0.5 * (n - 1) + 0.5, 0, n - 1)
-    # one gather from the map extended by the two greys: no masked writes per colour
     grey = np.where(model_mask, n, n + 1)
-    return _LUT_GREYS[np.where(ok, idx.astype(np.int64), grey).astype(np.int64)]
+    return np.where(ok, idx.astype(np.intp), grey)
 
 
-def crop_box(mask: np.ndarray, aspect: float, margin: float = 0.15) -> tuple[int, int, int, int]:
+def crop_box(
+    mask: np.ndarray,
+    aspect: float,
+    margin: float = 0.15,
+    offset: tuple[int, int] = (0, 0),
+    size: tuple[int, int] | None = None,
+) -> tuple[int, int, int, int]:
     """(x0, y0, x1, y1) around ``mask``'s pixels, ``margin`` of its size added on each side,
-    widened to ``aspect`` (w / h) and kept inside the image; the whole image if ``mask`` is empty."""
-    H, W = mask.shape
+    widened to ``aspect`` (w / h) and kept inside the image; the whole image if ``mask`` is empty.
+
+    offset, size: ``mask`` is the part at (x, y) = offset of an image of ``size`` (W, H) pixels
+    (``ModelView.box_mask``); by default the whole image."""
+    W, H = (mask.shape[1], mask.shape[0]) if size is None else size
     rows = np.flatnonzero(mask.any(1))
     cols = np.flatnonzero(mask.any(0))
     if len(rows) == 0:
         return 0, 0, W, H
-    y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    y0, y1 = rows[0] + offset[1], rows[-1] + 1 + offset[1]
+    x0, x1 = cols[0] + offset[0], cols[-1] + 1 + offset[0]
     h = (y1 - y0) * (1 + 2 * margin)
     w = (x1 - x0) * (1 + 2 * margin)
     h, w = max(h, w / aspect, 8.0), max(w, h * aspect, 8.0)
@@ -324,22 +474,58 @@ class ResidualPanel:
             put_text(self._base, text, (x, h - 4), scale)
 
     def draw(
-        self, residual_mm: np.ndarray | None, model_mask: np.ndarray | None, note: str = ""
+        self,
+        residual_mm: np.ndarray | None,
+        model_mask: np.ndarray | None,
+        note: str = "",
+        out: np.ndarray | None = None,
     ) -> np.ndarray:
         """residual_mm, model_mask: (H, W) from ``depth_residual`` and the model's silhouette;
-        None: no model this frame (``note`` says why)."""
+        None: no model this frame (``note`` says why). Drawn into ``out`` ((h, w, 3) uint8 of
+        the panel's size, e.g. a frame's part) or a new image."""
+        if residual_mm is None or model_mask is None:
+            return self._draw(None, note, out)
+        return self._draw((residual_mm, model_mask, (0, 0), model_mask.shape[::-1]), note, out)
+
+    def draw_view(
+        self, residual_mm: np.ndarray, view: ModelView, out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """As ``draw`` from the model's window: residual_mm (h, w) of ``view.box`` (the
+        ``depth_residual`` of the data's part there and ``view.box_depth``)."""
+        return self._draw((residual_mm, view.box_mask, view.box[:2], view.size), "", out)
+
+    def _draw(
+        self,
+        part: tuple[np.ndarray, np.ndarray, tuple[int, int], tuple[int, int]] | None,
+        note: str,
+        out: np.ndarray | None,
+    ) -> np.ndarray:
         cv2 = import_cv2()
-        panel = self._base.copy()
-        w = self.size[0]
-        area = panel[self.TITLE_H : self.TITLE_H + self.image_h]
-        area[:] = GREY_OUTSIDE
-        if residual_mm is not None and model_mask is not None:
-            x0, y0, x1, y1 = crop_box(model_mask, w / self.image_h)
-            colour = residual_image(residual_mm[y0:y1, x0:x1], model_mask[y0:y1, x0:x1], self.range_mm)
-            area[:] = cv2.resize(colour, (w, self.image_h), interpolation=cv2.INTER_NEAREST)
+        w, h = self.size
+        if out is None:
+            out = np.empty((h, w, 3), np.uint8)
+        elif out.shape != (h, w, 3) or out.dtype != np.uint8:
+            raise ShapeError(f"out: expected ({h}, {w}, 3) uint8, got {out.shape} {out.dtype}")
+        out[:] = self._base
+        area = out[self.TITLE_H : self.TITLE_H + self.image_h]
+        if part is None:
+            area[:] = GREY_OUTSIDE
+        else:
+            residual, mask, (ox, oy), size = part
+            x0, y0, x1, y1 = crop_box(mask, w / self.image_h, offset=(ox, oy), size=size)
+            # the crop in the part's coordinates; outside the part there is no model
+            bh, bw = mask.shape
+            ax0, ay0 = max(x0 - ox, 0), max(y0 - oy, 0)
+            ax1, ay1 = min(x1 - ox, bw), min(y1 - oy, bh)
+            # the crop's rows of the colour map, GREY_OUTSIDE's where the part does not reach
+            index = np.full((y1 - y0, x1 - x0), len(_LUT) + 1, np.intp)
+            if ax1 > ax0 and ay1 > ay0:
+                sub = _residual_index(residual[ay0:ay1, ax0:ax1], mask[ay0:ay1, ax0:ax1], self.range_mm)
+                index[ay0 + oy - y0 : ay1 + oy - y0, ax0 + ox - x0 : ax1 + ox - x0] = sub
+            cv2.resize(_LUT_GREYS[index], (w, self.image_h), dst=area, interpolation=cv2.INTER_NEAREST)
         if note:
             put_text(area, note, (8, self.image_h // 2), _font_scale(w))
-        return panel
+        return out
 
 
 # -- weights ------------------------------------------------------------------------------------
@@ -476,10 +662,11 @@ class WeightBars:
                 put_text(self._base, name, (4, yb - max(int(self._row * 0.15), 1)), self._scale)
             cv2.rectangle(self._base, (self._x0, ya), (self._x1, yb), (55, 55, 60), -1)
 
-    def draw(self, values: np.ndarray | None) -> np.ndarray:
-        """values: (n,) in the names' order, or None (no pose: empty bars)."""
+    def draw(self, values: np.ndarray | None, out: np.ndarray | None = None) -> np.ndarray:
+        """values: (n,) in the names' order, or None (no pose: empty bars); drawn into ``out``
+        (the panel's shape, e.g. a frame's part) or a new image."""
         cv2 = import_cv2()
-        panel = self._base.copy()
+        panel = _panel_out(self._base, out)
         if values is None:
             return panel
         for k, (ya, yb) in enumerate(self._rows[: len(self.names)]):
@@ -528,10 +715,13 @@ class CurvesPanel:
             put_text(self._base, name, (x, 13), scale, style.colour)
             x += cv2.getTextSize(name, _FONT, scale, 1)[0][0] + 12
 
-    def draw(self, times: np.ndarray, series: Sequence[np.ndarray], now: float) -> np.ndarray:
+    def draw(
+        self, times: np.ndarray, series: Sequence[np.ndarray], now: float, out: np.ndarray | None = None
+    ) -> np.ndarray:
         """times: (N,) seconds; series: per name (N,) values in [0, 1], NaN = no pose (the line
-        breaks); the panel shows ``[now - window_s, now]``."""
-        panel = self._base.copy()
+        breaks); the panel shows ``[now - window_s, now]``, drawn into ``out`` (the panel's
+        shape) or a new image."""
+        panel = _panel_out(self._base, out)
         left, top, right, bottom = self._box
         sel = (times >= now - self.window_s) & (times <= now + 1e-9)
         x = left + (times[sel] - (now - self.window_s)) / self.window_s * (right - left)
@@ -565,6 +755,16 @@ def _polyline(
     cv2.polylines(image, scaled, False, style.colour, 2, cv2.LINE_AA, shift=shift)
 
 
+def _panel_out(base: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    """``base`` copied into ``out`` (its shape, uint8; a frame's part) or into a new image."""
+    if out is None:
+        return base.copy()
+    if out.shape != base.shape or out.dtype != np.uint8:
+        raise ShapeError(f"out: expected {base.shape} uint8, got {out.shape} {out.dtype}")
+    out[:] = base
+    return out
+
+
 # -- text ---------------------------------------------------------------------------------------
 
 
@@ -595,10 +795,21 @@ def fit_scale(text: str, width: int, scale: float, floor: float = 0.3) -> float:
 
 
 def status_line(
-    width: int, text: str, height: int = 24, color: tuple[int, int, int] = (235, 235, 235)
+    width: int,
+    text: str,
+    height: int = 24,
+    color: tuple[int, int, int] = (235, 235, 235),
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """A strip (height, width, 3) with ``text`` on a dark background (shrunk to fit if it can)."""
-    strip = np.full((height, width, 3), 12, np.uint8)
+    """A strip (height, width, 3) with ``text`` on a dark background (shrunk to fit if it can),
+    drawn into ``out`` (that shape, uint8) or a new image."""
+    if out is None:
+        strip = np.empty((height, width, 3), np.uint8)
+    elif out.shape != (height, width, 3) or out.dtype != np.uint8:
+        raise ShapeError(f"out: expected ({height}, {width}, 3) uint8, got {out.shape} {out.dtype}")
+    else:
+        strip = out
+    strip[:] = 12
     scale = fit_scale(text, width - 12, _font_scale(width) * 0.95)
     return put_text(strip, text, (6, height - 8), scale, color)
 

@@ -283,3 +283,90 @@ def test_legend_draws_a_key_per_entry() -> None:
     outside = np.ones(img.shape[:2], bool)
     outside[y0:y1, x0:x1] = False
     assert (img[outside] == 200).all() and (img[y0:y1, x0:x1].mean() < 120)  # a dark box, nothing else
+
+
+def test_wireframe_draws_each_visible_triangles_outline(renderer) -> None:
+    # reference: every camera-facing triangle whose corners are on the rendered surface, its
+    # closed outline drawn on its own (each shared edge twice); Wireframe draws each edge once,
+    # walked into paths, from the model's window only
+    rig = make_face_rig()
+    K = small_intrinsics()
+    Kmat = K.K().double().numpy()
+    tri = rig.triangles.numpy()
+    wire = ov.Wireframe(tri)
+    for yaw, jaw in ((20.0, 0.0), (-35.0, 1.0)):
+        verts = posed_vertices(jaw, head_pose(yaw, 5.0, 0.0, (0.01, 0.0, 0.3)))  # near: edges apart
+        view = renderer.render_view(verts.astype(np.float32), rig.triangles)
+        uv = verts @ Kmat.T
+        uv = uv[:, :2] / uv[:, 2:]
+        px = np.rint(uv).astype(int)
+        d = view.depth[px[:, 1].clip(0, K.height - 1), px[:, 0].clip(0, K.width - 1)]
+        visible = (d > 0) & (verts[:, 2] <= d + 0.004)
+        a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
+        area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        keep = visible[tri].all(1) & (area < 0)
+        lines = np.zeros((K.height, K.width), np.uint8)
+        for t in tri[keep]:
+            cv2.polylines(lines, [np.rint(uv[t] * 4).astype(np.int32)], True, 255, 1, cv2.LINE_8, shift=2)
+        rng = np.random.default_rng(1)
+        img = rng.integers(0, 256, (K.height, K.width, 3), dtype=np.uint8)
+        expected = img.copy()
+        on = lines > 0
+        expected[on] = np.clip(0.65 * img[on].astype(np.float32) + 0.35 * 255.0 + 0.5, 0, 255).astype(
+            np.uint8
+        )
+        assert 0.2 * view.mask.sum() < on.sum() < 0.8 * view.mask.sum()
+        wire.draw(img, verts, Kmat, view.box_depth, box=view.box)
+        assert np.array_equal(img, expected)
+        whole = rng.integers(0, 256, img.shape, dtype=np.uint8)
+        expected_whole = whole.copy()
+        expected_whole[on] = np.clip(0.65 * whole[on].astype(np.float32) + 0.35 * 255.0 + 0.5, 0, 255)
+        ov.draw_wireframe(whole, verts, tri, Kmat, view.depth)  # the whole depth map, no box
+        assert np.array_equal(whole, expected_whole)
+
+
+def test_edge_paths_use_every_edge_once() -> None:
+    tri = make_face_rig().triangles.numpy()
+    wire = ov.Wireframe(tri)
+    path, edge = wire._path, wire._path_edge
+    joined = edge >= 0
+    assert np.array_equal(np.sort(edge[joined]), np.arange(len(wire.edges)))
+    # consecutive path vertices are the two ends of the edge between them
+    ends = np.sort(np.stack((path[:-1], path[1:]), 1)[joined], axis=1)
+    assert np.array_equal(ends, wire.edges[edge[joined]])
+    assert len(wire.edges) == len(
+        np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), 1), axis=0)
+    )
+
+
+def test_the_models_window_gives_what_the_whole_image_gives(renderer) -> None:
+    # outline, residual panel and composite from the box arrays equal the whole-image ones
+    K = small_intrinsics()
+    verts = posed_vertices(0.3, head_pose(15.0, -5.0, 0.0, (0.02, 0.01, 0.65)))
+    view = renderer.render_view(verts.astype(np.float32), make_face_rig().triangles)
+    x0, y0, x1, y1 = view.box
+    assert view.mask.shape == (K.height, K.width) and view.mask[y0:y1, x0:x1].sum() == view.mask.sum()
+    assert np.array_equal(view.box_depth, view.depth[y0:y1, x0:x1])
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 256, (K.height, K.width, 3), dtype=np.uint8)
+    a, b = img.copy(), img.copy()
+    ov.draw_outline(a, view.mask)
+    ov.draw_outline(b, view.box_mask, offset=(x0, y0))
+    assert np.array_equal(a, b) and not np.array_equal(a, img)
+    data = view.depth + rng.normal(0, 0.004, view.depth.shape).astype(np.float32)
+    data[::7] = 0.0  # holes
+    panel = ov.ResidualPanel((200, 180))
+    whole = panel.draw(ov.depth_residual(data, view.depth), view.mask)
+    boxed = panel.draw_view(ov.depth_residual(view.crop(data), view.box_depth), view)
+    assert np.array_equal(whole, boxed)
+    into = np.zeros((300, 400, 3), np.uint8)
+    panel.draw_view(ov.depth_residual(view.crop(data), view.box_depth), view, out=into[50:230, 100:300])
+    assert np.array_equal(into[50:230, 100:300], whole) and not into[:50].any()
+    # the masked composite, pixel by pixel
+    (rows, cols), rgb = ov.shade(view)
+    out = ov.composite(img, view, alpha=0.55)
+    ref = img.copy()
+    ref[rows, cols] = np.clip(0.45 * img[rows, cols].astype(np.float32) + 0.55 * rgb + 0.5, 0, 255).astype(
+        np.uint8
+    )
+    assert np.abs(out.astype(int) - ref).max() <= 1
