@@ -25,8 +25,9 @@ number is the result's. Frames of the source the result lacks are counted and lo
 Per frame: the source frame is decoded ahead on a reader thread, the model is rendered once at
 the image's size (``torchface.render.overlay.ModelRenderer``: one OpenGL pass, buffers reused;
 the work stays in the model's window of the image), everything is drawn in place into the buffer
-of a video frame the encoder has finished with, and the frame is handed to an encoder thread
-through a bounded queue (an encoder error is raised here). Written with PyAV (H.264, yuv420p, the take's
+of a video frame the encoder has finished with, and the frame is handed to the encoder
+(on a thread of its own through a bounded queue where the process has a core for it; an
+encoder error is raised here). Written with PyAV (H.264, yuv420p, the take's
 frame rate, even dimensions) to a temporary file renamed onto ``--out`` at the end; the summary
 PNG (matplotlib) likewise.
 """
@@ -68,7 +69,7 @@ class QAConfig:
     weight bars for the N shapes most active over the take (0 = all, rig order); panel_width:
     pixels of the right-hand column; alpha: opacity of the shaded mesh; residual_range_mm:
     the colour map spans ±this; window_s: the curves' time span; crf / preset: libx264
-    quality and speed; max_frames: stop early."""
+    quality and speed; max_frames: stop early; encode_thread: see below."""
 
     source: str
     result: Path
@@ -89,6 +90,13 @@ class QAConfig:
     # so superfast buys nothing over ultrafast; pass veryfast for the smallest files.
     preset: str = "ultrafast"
     max_frames: int | None = None
+    # encode on a thread of its own (True) or on the frame loop's (False); None: a thread when
+    # the process may use at least 3 CPUs (the reader, the frame loop and the encoder one each).
+    # Measured on this 2-core machine beside another agent's benchmark (load 2.3-2.7), 3 runs
+    # each interleaved: frame loop 24-38 fps with the thread, 37-39 without (and less CPU per
+    # frame, 25-27 ms instead of 27-42): with both cores taken, a third busy thread only
+    # time-slices with the other two and makes the loop wait for the GIL at each hand-over.
+    encode_thread: bool | None = None
 
     def __post_init__(self) -> None:
         if self.shapes < 0:
@@ -110,8 +118,8 @@ class QAResult:
     """video: the MP4; frames: video frames written (= result frames considered); size: (w, h);
     fps: its frame rate; placeholders: (result frame, why) for frames shown as placeholders;
     source_only: source frames the result lacks; residual_median_mm / residual_rms_mm: (T,)
-    per frame from the QA render (NaN without a pose); timings_ms: per stage, median (wall; encode
-    is timed on the encoder thread, overlapped with the next frames)."""
+    per frame from the QA render (NaN without a pose); timings_ms: per stage, median (wall; with
+    an encoder thread, encode is timed there, overlapped with the next frames)."""
 
     video: Path
     summary: Path | None
@@ -354,12 +362,14 @@ class FrameComposer:
 
 
 class _Encoder:
-    """Encodes and muxes video frames on a thread of its own, fed through a bounded queue.
+    """Encodes and muxes video frames, on a thread of its own fed through a bounded queue
+    (``threaded``) or in ``put`` itself.
 
-    libx264 and the muxer release the GIL, so encoding overlaps with rendering the next frames;
-    the queue bounds the frames held in memory. An error in the thread is raised in the caller's
-    thread by the next ``put`` or by ``finish``. ``stop`` ends the thread (without flushing) and
-    is safe to call after ``finish``; call it before closing the container.
+    libx264 and the muxer release the GIL, so a thread overlaps encoding with rendering the next
+    frames where a core is free for it; the queue bounds the frames held in memory. An error in
+    the thread is raised in the caller's thread by the next ``put`` or by ``finish``. ``stop``
+    ends the thread (without flushing) and is safe to call after ``finish``; call it before
+    closing the container.
 
     The frames are drawn in place: ``frame`` hands out an RGB video frame and its pixels as an
     array, one the thread has encoded (libx264 takes a converted copy, so its buffer is free
@@ -368,7 +378,7 @@ class _Encoder:
 
     DEPTH = 4  # frames queued: enough to ride out a slow frame, few enough to hold little memory
 
-    def __init__(self, container: Any, stream: Any) -> None:
+    def __init__(self, container: Any, stream: Any, threaded: bool = True) -> None:
         import queue
         import threading
 
@@ -381,8 +391,22 @@ class _Encoder:
         self._abort = False
         self.encode_ms: list[float] = []  # per frame, in the thread
         self.encode_cpu_ms: list[float] = []
+        self.threaded = threaded
         self._thread = threading.Thread(target=self._loop, name="qa-encode", daemon=True)
-        self._thread.start()
+        if threaded:
+            self._thread.start()
+
+    def _encode(self, vf: Any) -> None:
+        t0, c0 = time.perf_counter(), time.thread_time()
+        for packet in self._stream.encode(vf):
+            self._container.mux(packet)
+        self._free.put((vf, self._pixels[id(vf)]))
+        self.encode_ms.append((time.perf_counter() - t0) * 1e3)
+        self.encode_cpu_ms.append((time.thread_time() - c0) * 1e3)
+
+    def _flush(self) -> None:
+        for packet in self._stream.encode():  # the encoder's delayed frames
+            self._container.mux(packet)
 
     def _loop(self) -> None:
         try:
@@ -390,15 +414,9 @@ class _Encoder:
                 vf = self._queue.get()
                 if vf is None or self._abort:
                     break
-                t0, c0 = time.perf_counter(), time.thread_time()
-                for packet in self._stream.encode(vf):
-                    self._container.mux(packet)
-                self._free.put((vf, self._pixels[id(vf)]))
-                self.encode_ms.append((time.perf_counter() - t0) * 1e3)
-                self.encode_cpu_ms.append((time.thread_time() - c0) * 1e3)
+                self._encode(vf)
             if not self._abort:
-                for packet in self._stream.encode():  # flush the encoder's delayed frames
-                    self._container.mux(packet)
+                self._flush()
         except BaseException as e:  # handed to the caller's thread
             self._error = e
 
@@ -424,7 +442,19 @@ class _Encoder:
             return vf, pixels
 
     def put(self, vf: Any) -> None:
-        """Queue one frame (blocks while the queue is full); raises the thread's error if any."""
+        """Queue one frame (blocks while the queue is full; without a thread, encode it);
+        raises the encoder's error if any."""
+        if not self.threaded:
+            self._raise()
+            try:
+                if vf is None:
+                    self._flush()
+                else:
+                    self._encode(vf)
+            except Exception as e:
+                self._error = e
+                self._raise()
+            return
         while True:
             self._raise()
             if not self._thread.is_alive():
@@ -438,7 +468,8 @@ class _Encoder:
     def finish(self) -> None:
         """Encode what is queued, flush the encoder and wait for the thread; raises its error."""
         self.put(None)
-        self._thread.join()
+        if self.threaded:
+            self._thread.join()
         self._raise()
 
     def stop(self) -> None:
@@ -529,7 +560,10 @@ def run(cfg: QAConfig, progress: Callable[[int, int], None] | None = None) -> QA
         with FrameComposer(cfg, result, rig, K) as composer, atomic_path(cfg.out) as tmp:
             size = composer.layout.size
             container, stream = _open_video(tmp, size, result.fps, cfg)
-            encoder = _Encoder(container, stream)
+            threaded = cfg.encode_thread
+            if threaded is None:
+                threaded = len(os.sched_getaffinity(0)) >= 3
+            encoder = _Encoder(container, stream, threaded)
             try:
                 rate = float(stream.codec_context.rate)
                 loop_t0, loop_c0 = time.perf_counter(), time.process_time()

@@ -224,9 +224,13 @@ class _FailingStream:
         return self._stream.encode(frame)
 
 
-def test_an_encoder_error_surfaces_and_leaves_no_file(take: Path, tmp_path: Path, monkeypatch) -> None:
-    """The encoder runs on its own thread: its error is raised by run (a QAError naming it), the
-    frame loop does not hang on the full queue, and neither the video nor a temp file is left."""
+@pytest.mark.parametrize("thread", [True, False])
+def test_an_encoder_error_surfaces_and_leaves_no_file(
+    take: Path, tmp_path: Path, monkeypatch, thread
+) -> None:
+    """On its own thread or on the loop's, the encoder's error is raised by run (a QAError naming
+    it), the frame loop does not hang on the full queue, and neither the video nor a temp file is
+    left."""
     import track.qa as qa
 
     opened = qa._open_video
@@ -238,13 +242,18 @@ def test_an_encoder_error_surfaces_and_leaves_no_file(take: Path, tmp_path: Path
     monkeypatch.setattr(qa, "_open_video", failing)
     monkeypatch.setattr(qa._Encoder, "DEPTH", 1)  # the loop blocks on the queue at once
     out = tmp_path / "qa.mp4"
-    cfg = QAConfig(source=f"tum:{take / 'take'}", result=take / "gt", rig="default", out=out)
+    cfg = QAConfig(
+        source=f"tum:{take / 'take'}", result=take / "gt", rig="default", out=out, encode_thread=thread
+    )
     with pytest.raises(QAError, match="encoding the QA video failed.*No space left"):
         run(cfg)
     assert list(tmp_path.iterdir()) == []
 
 
-def test_an_error_in_the_frame_loop_stops_the_encoder(take: Path, tmp_path: Path, monkeypatch) -> None:
+@pytest.mark.parametrize("thread", [True, False])
+def test_an_error_in_the_frame_loop_stops_the_encoder(
+    take: Path, tmp_path: Path, monkeypatch, thread
+) -> None:
     import threading
 
     compose = FrameComposer.compose
@@ -255,8 +264,25 @@ def test_an_error_in_the_frame_loop_stops_the_encoder(take: Path, tmp_path: Path
         return compose(self, i, frame, why, out)
 
     monkeypatch.setattr(FrameComposer, "compose", broken)
-    cfg = QAConfig(source=f"tum:{take / 'take'}", result=take / "gt", rig="default", out=tmp_path / "qa.mp4")
+    out = tmp_path / "qa.mp4"
+    cfg = QAConfig(
+        source=f"tum:{take / 'take'}", result=take / "gt", rig="default", out=out, encode_thread=thread
+    )
     with pytest.raises(RuntimeError, match="frame 4 broke"):
         run(cfg)
     assert list(tmp_path.iterdir()) == []
     assert not [t for t in threading.enumerate() if t.name.startswith("qa-")]  # encoder and reader ended
+
+
+def test_the_encoder_thread_writes_the_same_video(take: Path, tmp_path: Path) -> None:
+    # on a thread of its own or on the frame loop's, libx264 gets the same frames: the same file
+    videos = []
+    for thread in (True, False):
+        out = tmp_path / f"qa-{thread}.mp4"
+        cfg = QAConfig(
+            source=f"tum:{take / 'take'}", result=take / "gt", rig="default", out=out, wireframe=True,
+            encode_thread=thread,
+        )  # fmt: skip
+        assert run(cfg).frames == FRAMES
+        videos.append(out.read_bytes())
+    assert len(videos[0]) > 10_000 and videos[0] == videos[1]
