@@ -6,9 +6,10 @@ the tracking result.
 
 The machine is shared: the table gives wall time and this process's CPU time per frame (all its
 threads: reader, frame loop, encoder, llvmpipe), and the JSON the load average at the start and
-end. Stages run on three threads (read ahead, render/composite/panels, encode), so the per-stage
-medians (wall) need not sum to the frame's wall time; cpu_read/loop/encode_ms are each thread's
-CPU per frame (median), whose sum is what one core spends on a frame.
+end. Reading runs ahead on a thread of its own and encoding on one too where the process has 3
+CPUs (else on the frame loop's: QAConfig.encode_thread), so the per-stage medians (wall) need not
+sum to the frame's wall time; cpu_read/loop/encode_ms are each stage's CPU per frame (median),
+whose sum is what one core spends on a frame.
 """
 
 from __future__ import annotations
