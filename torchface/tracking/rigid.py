@@ -116,17 +116,19 @@ class IcpModel:
         self._patch_neutral = rig.neutral[self._used]
         self._patch_deltas = rig.deltas[:, self._used].contiguous()
 
-    def reshaped(self, rig: Rig) -> IcpModel:
+    def reshaped(self, rig: Rig, weights: Tensor | None = None) -> IcpModel:
         """This model for ``rig``, of the same topology and regions with other geometry (an
-        adapted rig): the same points of it, posed in the same expression."""
+        adapted rig): the same points of it, posed in ``weights`` (m,) (None: the same
+        expression as this one)."""
+        w = self.weights if weights is None else torch.as_tensor(weights, dtype=torch.float32)
         new = object.__new__(IcpModel)
         new._rig = rig
         new._idx = self._idx
         new.vertex_weights = self.vertex_weights
         new._used, new._patch, new._at = self._used, self._patch, self._at
         new._set_geometry(rig)
-        new.weights = self.weights
-        new.points, new.normals = new._model_points(self.weights)
+        new.weights = w
+        new.points, new.normals = new._model_points(w)
         new._normals_at = new.points
         return new
 
@@ -145,6 +147,12 @@ class IcpModel:
             return {}
         verts = self._rig.evaluate(self.weights).detach().double().cpu().numpy()
         return {k: verts[int(v)] for k, v in lm.items()}
+
+    def pose_exactly(self, weights: Tensor) -> None:
+        """Pose the points and their normals in ``weights`` (m,) (no lag)."""
+        self.weights = torch.as_tensor(weights, dtype=torch.float32).reshape(self._rig.num_shapes)
+        self.points, self.normals = self._model_points(self.weights)
+        self._normals_at = self.points
 
     def set_expression(self, weights: Tensor) -> None:
         """Pose the points in ``weights`` (m,) (the normals lag by up to ``_NORMALS_REFRESH_M``)."""
@@ -176,14 +184,16 @@ class RigidStage:
         self.pose = None
 
     def model_for(self, rig: Rig) -> IcpModel:
-        """The ICP model of ``rig`` (an adapted one: same topology), the same points of it; it
-        reads only what no frame changes, so an adaptation update's thread may call it."""
-        return self.model.reshaped(rig)
+        """The ICP model of ``rig`` (an adapted one: same topology), the same points of it, in
+        the neutral expression (``set_model`` poses it in the current one). It reads only what no
+        frame changes, so an adaptation update's thread may call it, and what it makes does not
+        depend on when: the expression held changes every frame."""
+        return self.model.reshaped(rig, torch.zeros(rig.num_shapes))
 
     def set_model(self, model: IcpModel) -> None:
         """Register ``model`` (``model_for``) from now on, posed in the current expression; the
         pose stays."""
-        model.set_expression(self.model.weights)
+        model.pose_exactly(self.model.weights)
         self.model = model
 
     def set_rig(self, rig: Rig) -> None:
