@@ -29,6 +29,26 @@ def timeit(fn: Callable[[], object], repeat: int, warmup: int = 2) -> dict[str, 
     return {"median_ms": times[len(times) // 2], "best_ms": times[0], "repeat": repeat}
 
 
+def host_speed() -> dict[str, float]:
+    """How fast this host runs the tracker's kind of work right now, on one thread: a Gauss-Newton
+    product (4000 x 58 rows, ms) and a tiny torch operation (us). The machine is a shared VM whose
+    speed has varied up to 3x within an hour: a figure is comparable with another only beside
+    these (written into every results file's meta)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        g = torch.Generator().manual_seed(0)
+        A, w, x = torch.randn(4000, 58, generator=g), torch.rand(4000, generator=g), torch.zeros(16)
+        gemm = timeit(lambda: (A * w[:, None]).mT @ A, repeat=200)["median_ms"]
+        t0 = time.perf_counter()
+        for _ in range(5000):
+            x.add(1.0)
+        op_us = (time.perf_counter() - t0) / 5000 * 1e6
+    finally:
+        torch.set_num_threads(threads)
+    return {"gemm_ms": round(gemm, 4), "op_us": round(op_us, 3)}
+
+
 def report(
     name: str, columns: Sequence[str], rows: list[dict[str, Any]], extra: dict[str, Any] | None = None
 ) -> Path:
@@ -46,7 +66,9 @@ def report(
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "when": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "host_speed": host_speed(),
     }
+    print(f"host speed now: {meta['host_speed']} (a shared VM: compare figures only beside it)")
     # atomic: a bench interrupted while writing leaves the last complete results readable
     doc = {"benchmark": name, "meta": meta, "rows": rows, **(extra or {})}
     atomic_write_text(path, json.dumps(doc, indent=2))
