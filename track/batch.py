@@ -163,6 +163,7 @@ def run(cfg: BatchConfig, progress: Callable[[int, int], None] | None = None) ->
             skipped = [str(s) for s in getattr(src, "skipped", [])]
         finally:
             src.close()
+            tracker.adaptation_stage.close()  # a run that failed leaves no update running
     finally:
         torch.set_num_threads(threads_before)
 

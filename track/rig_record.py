@@ -131,4 +131,5 @@ def write_adapted_rig(tracker: Any, out: Path) -> dict[str, Any] | None:
         "updates": stage.updates,
         "albedo_updates": stage.albedo_updates,
         "errors": list(stage.errors),
+        "dropped_offers": stage.dropped_offers,
     }

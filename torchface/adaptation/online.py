@@ -161,7 +161,9 @@ class OnlineAdaptation:
         moved_mm = float(moved.square().sum(-1).mean().sqrt()) * 1e3
         opt = self.options
         settled = moved_mm < opt.settled_mm
-        self._interval = min(2 * self._interval, opt.max_interval) if settled else opt.interval
+        # doubling, capped, but never below ``interval`` (a max_interval set lower than it)
+        grown = max(opt.interval, min(2 * self._interval, opt.max_interval))
+        self._interval = grown if settled else opt.interval
         self.coeffs = fit.coeffs
         self.version += 1
         self._new = 0

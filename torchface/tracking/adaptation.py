@@ -45,8 +45,9 @@ log = logging.getLogger(__name__)
 P = TypeVar("P")
 
 MAX_QUEUED_FRAMES = 60
-"""Frames tracked while an update runs that are kept to be offered when it has finished (live
-mode's update may take many frames on a loaded machine; older ones are dropped, and counted)."""
+"""In live mode (``background``), frames tracked while an update runs that are kept to be offered
+when it has finished (an update may take many frames on a loaded machine; older ones are
+dropped, and counted in ``dropped_offers``). Batch keeps all of them: at most ``lag_frames``."""
 
 
 class AdaptationStage(Generic[P]):
@@ -106,7 +107,14 @@ class AdaptationStage(Generic[P]):
         """The adapted rig as of the last update (None: not adapting)."""
         if not self.active:
             return None
-        rig = self._online.rig() if self._online is not None else self.start_rig()
+        if self._online is None:
+            rig = self.start_rig()
+        else:
+            rig = self._online.rig()
+            if self._albedo is not None and rig.texture is not None:
+                # the template's texture is another person's (``albedo.replace``): never aim at
+                # it, also before the first learnt texture (as ``start_rig``)
+                rig = replace(rig, texture=None, uvs=rig.uvs)
         return rig if self._albedo is None else self._albedo.textured(rig)
 
     def observe(
@@ -126,7 +134,8 @@ class AdaptationStage(Generic[P]):
         frame = (index, depth, K, cam_from_head, weights, color, self._in_use)
         if self._worker is not None:  # the keyframes stay as the running update sees them
             self._queued.append(frame)
-            if len(self._queued) > MAX_QUEUED_FRAMES:
+            # batch: at most lag_frames wait, all kept; live: a slow update must not hoard frames
+            if self.background and len(self._queued) > MAX_QUEUED_FRAMES:
                 del self._queued[0]
                 self.dropped_offers += 1
             return

@@ -111,10 +111,10 @@ def _run_recording_rigs(
     """Track the take; per frame the adapted rig's version in use for it and the weights."""
     tracker = Tracker(template, load_config(None, overrides))
     versions, weights = [], []
-    rigs: dict[int, int] = {}  # id of a rig in use -> the number of rigs taken up before it
     for f in open_source(str(take)):
         r = tracker.process(f)
-        versions.append(rigs.setdefault(id(tracker.rig.neutral), len(rigs)))
+        # the identity update whose rig tracked the frame (0: the template)
+        versions.append(tracker.rig.meta.get("adaptation", {}).get("updates", 0))
         weights.append(r.weights)
     return versions, weights, tracker
 
@@ -204,3 +204,18 @@ def test_a_settled_identity_is_refitted_less_and_less_often(person, template, se
         assert [u["next_in"] for u in ups] == [12 * 2**i for i in range(len(ups))]
     else:
         assert all(u["next_in"] == 6 for u in ups)
+
+
+def test_an_update_whose_rig_cannot_be_prepared_leaves_the_rig_and_says_why(person, template, monkeypatch):
+    _, take = person
+
+    def broken(self, rig):
+        raise RuntimeError("no memory for the new models")
+
+    monkeypatch.setattr(Tracker, "prepare_rig", broken)
+    versions, weights, tracker = _run_recording_rigs(take, template, ["adapt.lag_frames=2"])
+    stage = tracker.adaptation_stage
+    assert stage.updates and set(versions) == {0}  # updates ran, none was taken up
+    assert stage.errors and all("(prepare): no memory for the new models" in e for e in stage.errors)
+    assert tracker.rig is template or torch.equal(tracker.rig.neutral, template.neutral)
+    assert all(w is not None and torch.isfinite(w).all() for w in weights)
