@@ -121,9 +121,11 @@ adapt:                      # online adaptation of the rig to the person (torchf
                             # in the rig's identity basis, learnt from keyframes while tracking (a rig without
                             # an identity basis is tracked as it is); the result folder gets rig.npz
   enabled: true             # --adapt / --no-adapt
-  lag_frames: 3             # [0, 1000] an update due after frame k runs in a worker thread beside the next
+  lag_frames: 1             # [0, 1000] an update due after frame k runs in a worker thread beside the next
                             # frames; its rig is taken up at frame k + lag_frames, waited for if not done
-                            # (results do not depend on timing); 0 = in the loop, between frames
+                            # (results do not depend on timing); 0 = in the loop, between frames. 1 gives
+                            # the in-the-loop results; measured on the exact rigs (bench/track.py full):
+                            # lag 2-3 raised ICT's vertex median 0.50 -> 0.56-0.68 mm
   background: false         # take an update's rig up as soon as it is done, never wait (live sets it)
   min_keyframes: 3          # [1, 1000] keyframes before the first update
   min_new: 1                # [1, 1000] new keyframes since the last update that make one due

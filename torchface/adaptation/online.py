@@ -49,7 +49,7 @@ class AdaptOptions:
     none (``torchface.adaptation.albedo``)."""
 
     enabled: bool = True
-    lag_frames: int = ranged(3, 0, 1000)
+    lag_frames: int = ranged(1, 0, 1000)
     background: bool = False
     min_keyframes: int = ranged(3, 1, 1000)
     min_new: int = ranged(1, 1, 1000)
