@@ -219,3 +219,38 @@ def test_an_update_whose_rig_cannot_be_prepared_leaves_the_rig_and_says_why(pers
     assert stage.errors and all("(prepare): no memory for the new models" in e for e in stage.errors)
     assert tracker.rig is template or torch.equal(tracker.rig.neutral, template.neutral)
     assert all(w is not None and torch.isfinite(w).all() for w in weights)
+
+
+def test_live_mode_takes_an_update_up_once_it_has_finished_and_never_waits(person, template, monkeypatch):
+    """``background``: while an update runs the frames are tracked with the rig before it (the
+    loop does not wait for it); the first frame after it has finished has its rig, and the frames
+    tracked meanwhile are offered then."""
+    import threading
+
+    from torchface.adaptation.online import OnlineAdaptation
+
+    _, take = person
+    gate = threading.Event()
+    update = OnlineAdaptation.update
+
+    def held(self, index):  # an update that cannot finish until the test says so
+        assert gate.wait(timeout=60)
+        return update(self, index)
+
+    monkeypatch.setattr(OnlineAdaptation, "update", held)
+    tracker = Tracker(template, load_config(None, ["adapt.background=true", "adapt.lag_frames=1"]))
+    stage = tracker.adaptation_stage
+    frames = list(open_source(str(take)))
+    it = iter(frames)
+    while stage._worker is None:  # track until the first update starts
+        tracker.process(next(it))
+    for _ in range(5):  # these frames do not wait for it, and keep the template
+        tracker.process(next(it))
+        assert tracker.rig.meta.get("adaptation") is None
+    queued = len(stage._queued)
+    assert queued == 5
+    gate.set()
+    stage._worker.join()
+    tracker.process(next(it))  # the first frame after it finished takes it up
+    assert tracker.rig.meta["adaptation"]["updates"] == 1
+    assert stage._queued == []  # offered at the take-up (the next update is not due yet)
