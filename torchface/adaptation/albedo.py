@@ -49,6 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from torchface.adaptation.keyframes import crop_keyframe
 from torchface.config import ranged
 from torchface.errors import TorchfaceError
 from torchface.geometry.mesh import vertex_normals
@@ -145,14 +146,8 @@ def crop_frame(
     u1, v1 = max(u0 + 1, min(W, box[2])), max(v0 + 1, min(H, box[3]))
     c = color[v0:v1, u0:u1]
     crop = torch.from_numpy(np.ascontiguousarray(c)) if isinstance(c, np.ndarray) else c.contiguous().clone()
-    d = torch.nan_to_num(depth[v0:v1, u0:u1].float(), nan=0.0).clone()
-    Kc = K.clone().float()
-    Kc[0, 2] -= u0
-    Kc[1, 2] -= v0
-    pose = Rigid(
-        cam_from_head.rotation.float().reshape(1, 3, 3), cam_from_head.translation.float().reshape(1, 3)
-    )
-    return AlbedoFrame(crop.to(torch.uint8), d, Kc, pose, weights.detach().float().clone(), index)
+    kf = crop_keyframe(depth, K, (u0, v0, u1, v1), cam_from_head, weights, index, version=0)  # the same crop
+    return AlbedoFrame(crop.to(torch.uint8), kf.depth, kf.K, kf.cam_from_head, kf.weights, index)
 
 
 def frame_samples(

@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any, Generic, TypeVar
 
 import numpy as np
@@ -48,6 +48,19 @@ MAX_QUEUED_FRAMES = 60
 """In live mode (``background``), frames tracked while an update runs that are kept to be offered
 when it has finished (an update may take many frames on a loaded machine; older ones are
 dropped, and counted in ``dropped_offers``). Batch keeps all of them: at most ``lag_frames``."""
+
+
+@dataclass(frozen=True)
+class _Tracked:
+    """A tracked frame as ``observe`` gets it, and the identity update whose rig tracked it."""
+
+    index: int
+    depth: Tensor
+    K: Tensor
+    cam_from_head: Rigid
+    weights: Tensor
+    color: np.ndarray | Tensor | None
+    version: int
 
 
 class AdaptationStage(Generic[P]):
@@ -78,7 +91,7 @@ class AdaptationStage(Generic[P]):
         self._lock = threading.Lock()
         self._worker: threading.Thread | None = None
         self._take_at = 0  # the frame that takes the running update's rig up (not background)
-        self._queued: list[tuple[Any, ...]] = []  # frames tracked while it runs, to offer after
+        self._queued: list[_Tracked] = []  # frames tracked while it runs, to offer after
         self._ready: P | None = None
         self._ready_version = 0
         self._in_use = 0  # the identity update whose rig tracks the frames (its keyframes say so)
@@ -99,22 +112,19 @@ class AdaptationStage(Generic[P]):
         """The rig to start tracking with: the rig itself, or without its texture when a texture
         is learnt to replace it (``albedo.replace``: the texture term must not aim at another
         person's texture meanwhile)."""
-        if self._albedo is not None and self._template.texture is not None:
-            return replace(self._template, texture=None, uvs=self._template.uvs)
-        return self._template
+        return self._without_replaced_texture(self._template)
+
+    def _without_replaced_texture(self, rig: Rig) -> Rig:
+        # a texture being learnt replaces the rig's (another person's): never aim at that one,
+        # also before the first learnt texture
+        return replace(rig, texture=None) if self._albedo is not None and rig.texture is not None else rig
 
     def rig(self) -> Rig | None:
         """The adapted rig as of the last update (None: not adapting)."""
         if not self.active:
             return None
-        if self._online is None:
-            rig = self.start_rig()
-        else:
-            rig = self._online.rig()
-            if self._albedo is not None and rig.texture is not None:
-                # the template's texture is another person's (``albedo.replace``): never aim at
-                # it, also before the first learnt texture (as ``start_rig``)
-                rig = replace(rig, texture=None, uvs=rig.uvs)
+        shape = self._online.rig() if self._online is not None else self._template
+        rig = self._without_replaced_texture(shape)
         return rig if self._albedo is None else self._albedo.textured(rig)
 
     def observe(
@@ -131,7 +141,7 @@ class AdaptationStage(Generic[P]):
         arrays are kept, not copied: the caller must not change them in place."""
         if self._online is None and self._albedo is None:
             return
-        frame = (index, depth, K, cam_from_head, weights, color, self._in_use)
+        frame = _Tracked(index, depth, K, cam_from_head, weights, color, self._in_use)
         if self._worker is not None:  # the keyframes stay as the running update sees them
             self._queued.append(frame)
             # batch: at most lag_frames wait, all kept; live: a slow update must not hoard frames
@@ -139,7 +149,7 @@ class AdaptationStage(Generic[P]):
                 del self._queued[0]
                 self.dropped_offers += 1
             return
-        self._offer(*frame)
+        self._offer(frame)
         online, albedo = self._online, self._albedo
         shape = online is not None and online.due(index)
         texture = albedo is not None and albedo.due()
@@ -154,20 +164,11 @@ class AdaptationStage(Generic[P]):
         )
         self._worker.start()
 
-    def _offer(
-        self,
-        index: int,
-        depth: Tensor,
-        K: Tensor,
-        cam_from_head: Rigid,
-        weights: Tensor,
-        color: np.ndarray | Tensor | None,
-        version: int,
-    ) -> None:
+    def _offer(self, f: _Tracked) -> None:
         if self._online is not None:
-            self._online.offer(index, depth, K, cam_from_head, weights, version)
-        if self._albedo is not None and color is not None:
-            self._albedo.offer(index, color, depth, K, cam_from_head, weights)
+            self._online.offer(f.index, f.depth, f.K, f.cam_from_head, f.weights, f.version)
+        if self._albedo is not None and f.color is not None:
+            self._albedo.offer(f.index, f.color, f.depth, f.K, f.cam_from_head, f.weights)
 
     def _update(self, index: int, shape: bool = True, texture: bool = False) -> None:
         online, albedo = self._online, self._albedo
@@ -217,7 +218,7 @@ class AdaptationStage(Generic[P]):
         # the frames tracked while it ran, as they were tracked (by the rig before it)
         queued, self._queued = self._queued, []
         for frame in queued:
-            self._offer(*frame)
+            self._offer(frame)
         return ready
 
     def close(self) -> None:

@@ -489,14 +489,10 @@ def test_rig_target_is_fitted_at_the_start_and_gated_by_visibility_only(rig, fra
         fit_expression(bare, images, pose, start, opt, texture="rig")
 
 
-@pytest.mark.parametrize("joint", [False, True])
-def test_row_terms_normal_equations_equal_the_dense_rows(rig, frames, joint: bool) -> None:
-    """A row term builds its Jacobian over the accepted rows only: its normal equations equal
-    those of the dense rows (every vertex, rejected ones at weight 0) with the pose columns."""
-    from torchface.registration.terms.base import FitState, Unknowns, pose_columns
-    from torchface.registration.terms.geometry import GeometryTerm
-    from torchface.registration.terms.texture import TextureTerm
-    from torchface.solvers.terms import gauss_newton_system
+def _round_state(rig, frames, joint: bool):
+    """A first round's state in float64 (the true weights x 0.7 on the posed frame): model,
+    pose, x, the pose increment's centre and the ``FitState``."""
+    from torchface.registration.terms.base import FitState, Unknowns
 
     pose, _, posed = frames
     pose64 = Rigid(pose.rotation.double(), pose.translation.double())
@@ -505,9 +501,22 @@ def test_row_terms_normal_equations_equal_the_dense_rows(rig, frames, joint: boo
     images = images_of(posed, torch.float64)
     x = true_weights(rig).double()[None] * 0.7
     view = View.of(model, pose64, x, images.K)
-    unknowns = Unknowns(rig.num_shapes, joint)
     center = view.X.mean(1)
+    unknowns = Unknowns(rig.num_shapes, joint)
     state = FitState(model, images, opt, pose64, x, view, unknowns, center, x.new_zeros(1, 6), True, False)
+    return model, pose64, x, center, state
+
+
+@pytest.mark.parametrize("joint", [False, True])
+def test_row_terms_normal_equations_equal_the_dense_rows(rig, frames, joint: bool) -> None:
+    """A row term builds its Jacobian over the accepted rows only: its normal equations equal
+    those of the dense rows (every vertex, rejected ones at weight 0) with the pose columns."""
+    from torchface.registration.terms.base import pose_columns
+    from torchface.registration.terms.geometry import GeometryTerm
+    from torchface.registration.terms.texture import TextureTerm
+    from torchface.solvers.terms import gauss_newton_system
+
+    model, pose64, x, center, state = _round_state(rig, frames, joint)
     for term in (GeometryTerm(), TextureTerm("rig")):
         got = term.normal_equations(state)
         rows = term.rows(state)
@@ -527,21 +536,12 @@ def test_stacked_row_terms_equal_the_sum_of_their_dense_rows(rig, frames, joint:
     """Geometry and texture in one product (``stacked_normal_equations``, the fit's path) give
     the sum of each term's dense normal equations, and each term's statistics are those of its
     own rows (its residual RMS and accepted share as when built alone)."""
-    from torchface.registration.terms.base import FitState, Unknowns, pose_columns, stacked_normal_equations
+    from torchface.registration.terms.base import pose_columns, stacked_normal_equations
     from torchface.registration.terms.geometry import GeometryTerm
     from torchface.registration.terms.texture import TextureTerm
     from torchface.solvers.terms import gauss_newton_system
 
-    pose, _, posed = frames
-    pose64 = Rigid(pose.rotation.double(), pose.translation.double())
-    opt = ExpressionOptions(max_vertices=900)
-    model = ExpressionModel.from_rig(rig.to(torch.float64), opt).to(torch.float64)
-    images = images_of(posed, torch.float64)
-    x = true_weights(rig).double()[None] * 0.7
-    view = View.of(model, pose64, x, images.K)
-    unknowns = Unknowns(rig.num_shapes, joint)
-    center = view.X.mean(1)
-    state = FitState(model, images, opt, pose64, x, view, unknowns, center, x.new_zeros(1, 6), True, False)
+    model, pose64, x, center, state = _round_state(rig, frames, joint)
     terms = (GeometryTerm(), TextureTerm("rig"))
     got = stacked_normal_equations(terms, state)
     ref = None

@@ -156,9 +156,9 @@ def test_frames_tracked_during_an_update_are_offered_after_it_in_order(person, t
     offered: list[int] = []
     offer = AdaptationStage._offer
 
-    def record(self, index, *rest):
-        offered.append(index)
-        return offer(self, index, *rest)
+    def record(self, frame):
+        offered.append(frame.index)
+        return offer(self, frame)
 
     monkeypatch.setattr(AdaptationStage, "_offer", record)
     tracker = Tracker(template, load_config(None, ["adapt.lag_frames=4"]))
