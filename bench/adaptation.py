@@ -19,6 +19,8 @@ Figures per person and variant:
 - ``adapt_ms``: the adaptation's share of the tracking loop per frame (mean of the ``adapt``
   stage, updates included: the batch mode runs them in the loop), and ``cpu_med``: the tracking
   thread's CPU time per frame.
+``identity``: the template with the person's true neutral and the template's expressions, not
+adapting: what an adaptation of the identity alone (no per-shape corrections) could reach at best.
 ``exact-adapted``: the person's own rig adapting too (an exact rig must track at least as well
 adapting as not). The exact rig is the person's own true rig; ``calibrated`` is the person's rig
 from ``torchface-train rig`` on a capture of the protocol (bench/calibrate.py's sampled scans, the
@@ -33,6 +35,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +48,7 @@ from bench._common import report  # noqa: E402
 from bench.track import DRIVE, KEYS, prior_for, rig_spec  # noqa: E402
 from torchface.models.rig import Rig  # noqa: E402
 
-VARIANTS = ("template", "adapted", "exact", "exact-adapted", "calibrated")
+VARIANTS = ("template", "adapted", "exact", "exact-adapted", "identity", "calibrated")
 
 
 def take(rig: Rig, out: Path, frames: int, seed: int, start_s: float, distance_m: float) -> Path:
@@ -187,6 +190,8 @@ def main() -> None:
             )
             for variant in variants:
                 rig = person if variant.startswith("exact") else template
+                if variant == "identity":  # the person's neutral, the template's expressions
+                    rig = replace(template, neutral=person.neutral)
                 if variant == "calibrated":
                     rig = calibrated(template, person, seed, args.work / f"{rig_name}_{seed}_calibrated.npz")
                 row = {"rig": rig_name, "person": seed, "dist_m": round(distance, 2), "variant": variant}

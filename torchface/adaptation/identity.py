@@ -10,7 +10,15 @@ expression fit. Model vertex v of keyframe f, at its tracked weights x_f:
 Each Gauss-Newton iteration pairs vertices with the keyframe's depth (the geometry term's
 projective association and rejections, ``terms.geometry.associate``) and minimises
 
-    sum_f sum_v (n . (X_fv - q_fv))^2 / (rho sigma^2) + |y|^2 + sum_f |(w_f, tau_f)|^2_P
+    sum_f sum_v (n_fv . (X_fv - q_fv))^2 / (rho (sigma^2 + (u d_fv)^2)) + |y|^2
+        + sum_f |(w_f, tau_f)|^2_P
+
+with n_fv the model's normal and d_fv = n_fv . R_f sum_k x_fk D_kv the keyframe's expression
+displacement there. The template's expressions are the person's only roughly (a smile of
+another face moves the cheeks by more or less), and a row at a vertex the keyframe's expression
+moves carries that error: its variance grows with the displacement (``u``,
+``expression_uncertainty``, the error as a fraction of it), so the neutral is learnt from where
+the face is at rest in each keyframe rather than from expressions it gets wrong.
 
 The same fit takes any modes whose coefficients are N(0, 1) a priori: the smooth corrections of
 ``correctives`` (scaled by their prior std) join the identity modes as further columns.
@@ -54,7 +62,9 @@ class IdentityOptions:
     re-associate once more after the last iteration, for its RMS (diagnostics; one more pass over
     the keyframes); max_expression_m: vertices that some expression of the rig moves farther than
     this give no rows either (0: no such limit; the same reason, found from the rig's own deltas
-    rather than named); skip_regions: rig regions whose vertices give no rows (where expressions
+    rather than named); expression_uncertainty: the std of the template's expression
+    displacement as an error of the person's, relative to the displacement (module docstring;
+    0: every row alike); skip_regions: rig regions whose vertices give no rows (where expressions
     move the face most and depth sees least: a mouth or a lid the tracked weights got slightly
     wrong would otherwise be learnt as the person's shape)."""
 
@@ -68,6 +78,7 @@ class IdentityOptions:
     max_vertices: int = ranged(1500, 10, 1_000_000)
     final_rms: bool = False
     max_expression_m: float = ranged(0.0, 0.0, 1.0)
+    expression_uncertainty: float = ranged(1.0, 0.0, 100.0)
     skip_regions: list[str] = field(
         default_factory=lambda: ["mouth", "eye_left", "eye_right", "brow_left", "brow_right"]
     )
@@ -149,7 +160,9 @@ def fit_identity(
             if keep.numel() == 0:
                 blocks.append(None)
                 continue
-            n = c.normals[0, keep]
+            # the model's normals, not the depth's: a 3 x 3 stencil's normal on Kinect depth turns
+            # by tens of degrees from pixel to pixel, and every row would carry that noise
+            n = view.n_cam[0, keep]
             X = view.X[0, keep]
             r = ((X - c.points[0, keep]) * n).sum(-1).double()
             sq += float((r * r).sum())
@@ -157,11 +170,13 @@ def fit_identity(
             A_y = modes.rows(n @ pose.rotation[0], keep).double()  # (R^T n) . I'_jv
             center = view.X[0].mean(0)
             A_p = pose_columns(X, center, n).double()
-            H_yy = A_y.T @ A_y * data_w
-            H_yp = A_y.T @ A_p * data_w
-            H_pp = A_p.T @ A_p * data_w + torch.diag(P)
-            g_y = A_y.T @ r * data_w
-            g_p = A_p.T @ r * data_w + P * corr_vec[f]
+            w = data_w * _expression_weight(m_y, x[0], keep, n @ pose.rotation[0], opt)
+            Aw_y, Aw_p = A_y * w[:, None], A_p * w[:, None]
+            H_yy = Aw_y.T @ A_y
+            H_yp = Aw_y.T @ A_p
+            H_pp = Aw_p.T @ A_p + torch.diag(P)
+            g_y = Aw_y.T @ r
+            g_p = Aw_p.T @ r + P * corr_vec[f]
             H += H_yy
             g += g_y
             blocks.append((H_yp, H_pp, g_p, center))
@@ -188,6 +203,19 @@ def fit_identity(
             corr_vec[f] = corr_vec[f] + dp
             corrections[f] = _increment(dp, center).compose(corrections[f])
     return IdentityFit(y, corrections, rms, rows_used)
+
+
+def _expression_weight(
+    model: ExpressionModel, x: Tensor, keep: Tensor, directions: Tensor, opt: IdentityOptions
+) -> Tensor:
+    """Each row's share of a depth row's weight (K,) float64: ``sigma^2 / (sigma^2 + (u d)^2)``,
+    ``d`` the keyframe's expression displacement at the row's vertex along its normal
+    (``directions``, model frame), ``u`` = ``expression_uncertainty``."""
+    if opt.expression_uncertainty == 0 or model.deltas.shape[0] == 0:
+        return torch.ones(keep.shape[0], dtype=torch.float64)
+    d = (model.rows(directions, keep) @ x.to(directions.dtype)).double()  # n . sum_k x_k delta_kv
+    s2 = opt.sigma_m**2
+    return s2 / (s2 + (opt.expression_uncertainty * d) ** 2)
 
 
 def _increment(dp: Tensor, center: Tensor) -> Rigid:

@@ -131,7 +131,10 @@ def _render_depth(vertices_cam, rig, intr):
     return torch.from_numpy(depth)
 
 
-def test_identity_fit_recovers_a_person_from_noise_free_depth(rig):
+def _person_keyframes(rig, seen, x):
+    """Three keyframes (yaw -20, 0, 20 degrees, 0.6 m) of the mesh ``seen`` (V, 3), tracked at
+    weights ``x`` with a slightly wrong pose (the per-keyframe correction takes it up), and the
+    true poses."""
     from torchface.render.offscreen import import_pyrender
 
     try:
@@ -140,24 +143,31 @@ def test_identity_fit_recovers_a_person_from_noise_free_depth(rig):
         pytest.skip(f"rendering needs the 'render' extra: {e}")
     intr = Intrinsics.kinect_v1()
     K = intr.K(torch.float32)
-    basis = head_frame_basis(rig)
-    true = torch.tensor([1.0, -0.8, 0.6, 0.5, -0.5, 0.4, -0.3, 0.3])[: basis.shape[0]]
-    person = rig.neutral + torch.einsum("j,jvc->vc", true, basis)
     model = ExpressionModel.from_rig(rig)
-    x = rig.zeros()
     frames, truth = [], []
     for i, yaw in enumerate((-20.0, 0.0, 20.0)):
         R = axis_angle_to_matrix(torch.tensor([[0.0, math.radians(yaw), 0.0]]))[0]
         head = look_at_head(0.6)
         pose = Rigid(head.rotation @ R, head.translation)
-        depth = _render_depth(pose.apply(person), rig, intr)
-        # tracked with a slightly wrong pose: the per-keyframe correction takes it up
+        depth = _render_depth(pose.apply(seen), rig, intr)
         off = Rigid(pose.rotation, pose.translation + torch.tensor([0.002, -0.001, 0.0]))
         box = face_box(model, Rigid(off.rotation[None], off.translation[None]), x[None], K)
         truth.append(pose)
         frames.append(
             crop_keyframe(depth, K, (box[0] - 16, box[1] - 16, box[2] + 16, box[3] + 16), off, x, i, 0)
         )
+    return frames, truth
+
+
+_TRUE_IDENTITY = torch.tensor([1.0, -0.8, 0.6, 0.5, -0.5, 0.4, -0.3, 0.3])
+
+
+def test_identity_fit_recovers_a_person_from_noise_free_depth(rig):
+    basis = head_frame_basis(rig)
+    true = _TRUE_IDENTITY[: basis.shape[0]]
+    person = rig.neutral + torch.einsum("j,jvc->vc", true, basis)
+    model = ExpressionModel.from_rig(rig)
+    frames, truth = _person_keyframes(rig, person, rig.zeros())
     ad = OnlineAdaptation(rig)
     fit = fit_identity(
         model,
@@ -178,6 +188,32 @@ def test_identity_fit_recovers_a_person_from_noise_free_depth(rig):
     # a fraction of a pixel's footprint (1.1 mm at 0.6 m): the projective pairs' own bias
     assert max(after) < 0.35e-3 and min(before) > 2e-3
     assert fit.rms_m[-1] < 0.5 * fit.rms_m[0]
+
+
+def test_an_expression_the_template_gets_wrong_is_not_learnt_as_the_persons_face(rig):
+    # the person opens the jaw further than the template's shape at the same weight: the extra
+    # displacement is not identity, and rows where the expression moves the face are trusted less
+    basis = head_frame_basis(rig)
+    true = _TRUE_IDENTITY[: basis.shape[0]]
+    person = rig.neutral + torch.einsum("j,jvc->vc", true, basis)
+    j = int(rig.deltas.norm(dim=-1).amax(-1).argmax())  # the shape that moves the face most
+    x = rig.zeros()
+    x[j] = 0.8
+    frames, _ = _person_keyframes(rig, person + 1.5 * 0.8 * rig.deltas[j], x)
+    model = ExpressionModel.from_rig(rig)
+    ad = OnlineAdaptation(rig)
+    face = rig.regions["face"]
+    err = {}
+    for u in (0.0, 1.0):
+        opts = IdentityOptions(
+            iterations=6, row_correlation=1.0, sigma_m=1e-3, expression_uncertainty=u, skip_regions=[]
+        )
+        fit = fit_identity(
+            model, identity_model(model, basis), ad.neutral_of, frames, torch.zeros(basis.shape[0]), opts
+        )
+        est = ad.neutral_of(fit.coeffs.float())[0]
+        err[u] = float((est - person)[face].norm(dim=-1).median())
+    assert err[1.0] < 0.5 * err[0.0]
 
 
 def test_online_adaptation_updates_only_with_new_keyframes_and_keeps_the_rig_layout(rig):
