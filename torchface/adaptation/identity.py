@@ -89,12 +89,16 @@ class IdentityFit:
     """coeffs (k,) float64; corrections: per keyframe, the rigid correction (1,) to compose
     before its pose (``corrected = correction.compose(pose)``); rms_m: the geometry RMS
     residual over accepted rows before each iteration, and at the end with ``final_rms``;
-    rows: accepted rows of the last iteration."""
+    rows: accepted rows of the last iteration; information: (k, k) what the depth of the last
+    iteration says of the coefficients (the normal equations with the poses eliminated, without
+    the prior): ``coeffs @ information @ coeffs`` is the evidence that the face is not the
+    template's (chi-square with k degrees of freedom where it is)."""
 
     coeffs: Tensor
     corrections: list[Rigid]
     rms_m: list[float]
     rows: int
+    information: Tensor
 
 
 def identity_model(model: ExpressionModel, basis: Tensor) -> ExpressionModel:
@@ -141,6 +145,7 @@ def fit_identity(
     corrections = [Rigid.identity(1, dtype=torch.float32) for _ in keyframes]
     rms: list[float] = []
     rows_used = 0
+    information = torch.zeros(k, k, dtype=torch.float64)
     for it in range(opt.iterations + int(opt.final_rms)):
         neutral, normals = neutral_of(y.to(model.neutral.dtype))
         m_y = with_neutral(model, neutral, normals)
@@ -193,7 +198,9 @@ def fit_identity(
             L = torch.linalg.solve(H_pp, torch.cat((H_yp.T, g_p[:, None]), 1))
             S -= H_yp @ L[:, :k]
             s -= H_yp @ L[:, k]
-        dy = -torch.linalg.solve(0.5 * (S + S.T), s)
+        S = 0.5 * (S + S.T)
+        information = S - torch.eye(k, dtype=torch.float64)
+        dy = -torch.linalg.solve(S, s)
         y = y + dy
         for f, b in enumerate(blocks):
             if b is None:
@@ -202,7 +209,7 @@ def fit_identity(
             dp = -torch.linalg.solve(H_pp, g_p + H_yp.T @ dy)
             corr_vec[f] = corr_vec[f] + dp
             corrections[f] = _increment(dp, center).compose(corrections[f])
-    return IdentityFit(y, corrections, rms, rows_used)
+    return IdentityFit(y, corrections, rms, rows_used, information)
 
 
 def _expression_weight(

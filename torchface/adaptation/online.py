@@ -44,7 +44,11 @@ class AdaptOptions:
     a background step, not every frame's); settled_mm, max_interval: an update that moves the
     fit's vertices by less than ``settled_mm`` (RMS) doubles the frames to the next, up to
     ``max_interval`` (a settled identity is not refitted three times a second for the rest of a
-    take), one that moves them more brings ``interval`` back; keyframes, identity, correctives:
+    take), one that moves them more brings ``interval`` back; significance: the rig is adapted only
+    once the keyframes' depth shows that the face is not the rig's, at this false-alarm rate
+    (the fit's evidence against the chi-square quantile for its coefficients; an exact rig is
+    then left as it is rather than refitted to the noise; 1: adapt from the first update);
+    keyframes, identity, correctives:
     the parts' settings; albedo: the person's texture, learnt (``enabled``) when the rig has
     none (``torchface.adaptation.albedo``)."""
 
@@ -56,6 +60,7 @@ class AdaptOptions:
     interval: int = ranged(10, 1, 100000)
     settled_mm: float = ranged(0.1, 0.0, 1000.0)
     max_interval: int = ranged(300, 1, 1000000)
+    significance: float = ranged(1e-3, 0.0, 1.0, lo_open=True)
     keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)
     identity: IdentityOptions = field(default_factory=IdentityOptions)
     correctives: CorrectiveOptions = field(default_factory=CorrectiveOptions)
@@ -98,6 +103,7 @@ class OnlineAdaptation:
         self._new = 0  # keyframes kept since the last update
         self._last = -(1 << 30)  # the frame index of the last update
         self._interval = opt.interval  # frames from the last update to the next (``settled_mm``)
+        self._adapting = opt.significance >= 1.0  # the evidence has shown the face is not the rig's
 
     def neutral_of(self, y: Tensor) -> tuple[Tensor, Tensor]:
         """The adapted neutral (V, 3) at coefficients y (k,) and its normals (V, 3)."""
@@ -154,9 +160,12 @@ class OnlineAdaptation:
             self.association,
             self.rows,
         )
-        step = float((fit.coeffs - self.coeffs).norm())
+        evidence = float(fit.coeffs @ fit.information @ fit.coeffs)
+        self._adapting = self._adapting or evidence >= self.evidence_needed()
+        coeffs = fit.coeffs if self._adapting else self.coeffs
+        step = float((coeffs - self.coeffs).norm())
         # how far the update moved the fit's vertices: RMS of sum_j dy_j mode_j
-        dy = (fit.coeffs - self.coeffs).to(self.modes.deltas.dtype)
+        dy = (coeffs - self.coeffs).to(self.modes.deltas.dtype)
         moved = torch.einsum("j,jnc->nc", dy, self.modes.deltas)
         moved_mm = float(moved.square().sum(-1).mean().sqrt()) * 1e3
         opt = self.options
@@ -164,17 +173,20 @@ class OnlineAdaptation:
         # doubling, capped, but never below ``interval`` (a max_interval set lower than it)
         grown = max(opt.interval, min(2 * self._interval, opt.max_interval))
         self._interval = grown if settled else opt.interval
-        self.coeffs = fit.coeffs
-        self.version += 1
+        self.version += int(self._adapting)
+        self.coeffs = coeffs
         self._new = 0
         record = {
             "frame": index,
             "version": self.version,
+            "applied": self._adapting,
             "keyframes": [f.index for f in self.keyframes.frames],
             "coeffs": [round(float(c), 5) for c in fit.coeffs[: self.identity_count]],
             "corrective_mm": round(self.corrective_rms_m() * 1e3, 4),
             "step": round(step, 5),
             "moved_mm": round(moved_mm, 4),
+            "evidence": round(evidence, 2),
+            "evidence_needed": round(self.evidence_needed(), 2),
             "next_in": self._interval,
             "rms_mm": [round(r * 1e3, 4) for r in fit.rms_m],
             "rows": fit.rows,
@@ -182,6 +194,14 @@ class OnlineAdaptation:
         }
         self.updates.append(record)
         return record
+
+    def evidence_needed(self) -> float:
+        """The evidence (``IdentityFit.information``) that an exact rig's noise exceeds with
+        probability ``significance``: the chi-square quantile for the fit's coefficients."""
+        from scipy.stats import chi2
+
+        k = int(self.coeffs.shape[0])
+        return float(chi2.ppf(1.0 - self.options.significance, k)) if k else 0.0
 
     def rig(self) -> Rig:
         """The adapted rig: the template with the person's neutral (same topology, names,

@@ -172,6 +172,7 @@ class AdaptationStage(Generic[P]):
 
     def _update(self, index: int, shape: bool = True, texture: bool = False) -> None:
         online, albedo = self._online, self._albedo
+        changed = False  # a held identity update (no evidence yet) leaves the rig as it is
         for part, due in (("identity", shape), ("albedo", texture)):
             if not due:
                 continue
@@ -188,6 +189,9 @@ class AdaptationStage(Generic[P]):
                 self.errors.append(f"frame {index} ({part}): {e}")
                 continue
             log.debug("adaptation update (%s) %d at frame %d: %s", part, record["version"], index, record)
+            changed = changed or record.get("applied", True)
+        if not changed:
+            return
         try:
             with torch.inference_mode():
                 rig = self.rig()

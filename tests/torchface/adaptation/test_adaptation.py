@@ -216,6 +216,37 @@ def test_an_expression_the_template_gets_wrong_is_not_learnt_as_the_persons_face
     assert err[1.0] < 0.5 * err[0.0]
 
 
+def test_an_exact_rig_is_left_as_it_is_and_another_face_is_adapted(rig):
+    from torchface.render.offscreen import import_pyrender
+
+    try:
+        import_pyrender()
+    except ImportError as e:
+        pytest.skip(f"rendering needs the 'render' extra: {e}")
+    intr = Intrinsics.kinect_v1()
+    K = intr.K(torch.float32)
+    basis = head_frame_basis(rig)
+    person = rig.neutral + torch.einsum("j,jvc->vc", _TRUE_IDENTITY[: basis.shape[0]], basis)
+    gen = torch.Generator().manual_seed(0)
+    for seen, other in ((rig.neutral, False), (person, True)):
+        ad = OnlineAdaptation(rig, AdaptOptions(min_keyframes=3, interval=1))
+        for i, yaw in enumerate((-25.0, 0.0, 25.0)):
+            R = axis_angle_to_matrix(torch.tensor([[0.0, math.radians(yaw), 0.0]]))[0]
+            head = look_at_head(0.6)
+            pose = Rigid(head.rotation @ R, head.translation)
+            depth = _render_depth(pose.apply(seen), rig, intr)
+            # depth noise as a Kinect's at 0.6 m: the exact rig's fit moves by it, and must not adapt
+            noisy = torch.where(depth > 0, depth + 0.0015 * torch.randn(depth.shape, generator=gen), depth)
+            assert ad.offer(i, noisy, K, pose, rig.zeros())
+        rec = ad.update(2)
+        assert rec["applied"] is other and (rec["evidence"] >= rec["evidence_needed"]) is other
+        assert (rec["coeffs"] != [0.0] * basis.shape[0]) and ad.rig().meta["adaptation"]["updates"] == int(
+            other
+        )
+        moved = float((ad.rig().neutral - rig.neutral).norm(dim=-1).max())
+        assert moved > 2e-3 if other else moved == 0.0
+
+
 def test_online_adaptation_updates_only_with_new_keyframes_and_keeps_the_rig_layout(rig):
     ad = OnlineAdaptation(rig, AdaptOptions(min_keyframes=1, interval=1))
     assert not ad.due(0)
@@ -223,11 +254,11 @@ def test_online_adaptation_updates_only_with_new_keyframes_and_keeps_the_rig_lay
     K = Intrinsics.kinect_v1().K(torch.float32)
     assert ad.offer(0, depth, K, look_at_head(0.6), rig.zeros())
     assert ad.due(0)
-    rec = ad.update(0)  # no depth: no rows, the prior keeps the template
-    assert rec["rows"] == 0 and not ad.due(1)
+    rec = ad.update(0)  # no depth: no rows, no evidence against the template, which stays
+    assert rec["rows"] == 0 and rec["evidence"] == 0 and not rec["applied"] and not ad.due(1)
     out = ad.rig()
     assert out.names == rig.names and out.triangles.shape == rig.triangles.shape
-    assert torch.allclose(out.neutral, rig.neutral) and out.meta["adaptation"]["updates"] == 1
+    assert torch.allclose(out.neutral, rig.neutral) and out.meta["adaptation"]["updates"] == 0
 
 
 def test_align_head_frame_undoes_a_rigid_offset_and_moves_the_shapes_with_it(rig):
