@@ -12,7 +12,9 @@ Figures per person and variant:
 - ``surf_2s``: the tracked face surface against the truth, in the camera frame (the rig in use,
   posed, vertex by vertex), median over the frames after the first 2 s (mm); ``surf_p95``: the
   95th percentile of the per-frame medians there; ``s1``..``s5``: the median of each second
-  (how fast it converges);
+  (how fast it converges); ``surf_n_2s``: the same along the true surface's normals only (what
+  depth sees: the rest is the face sliding along itself, which only the identity basis's shape
+  pins);
 - ``mae``: ARKit weight MAE over the whole take (the rig's weights mapped as the batch writes
   them); correlations of jawOpen, blinks, smiles and browInnerUp where the truth moves (std >=
   0.05);
@@ -105,7 +107,7 @@ def track(seq: Path, rig: Rig, truth: Rig, prior: Any, overrides: list[str]) -> 
     A_gt = read_livelink_csv(seq / "weights_gt.csv").weights
     to_arkit = mapping_for(rig.names).to_arkit.double()
     face = rig.regions.get("face", torch.ones(rig.num_vertices, dtype=torch.bool))
-    surf, arkit, times, adapt_ms, cpu = [], [], [], [], []
+    surf, surf_n, arkit, times, adapt_ms, cpu = [], [], [], [], [], []
     fps = 30.0
     src = open_source(str(seq))
     try:
@@ -116,14 +118,18 @@ def track(seq: Path, rig: Rig, truth: Rig, prior: Any, overrides: list[str]) -> 
             adapt_ms.append(r.timings_ms.get("adapt", 0.0))
             if r.cam_from_head is None or r.weights is None:
                 surf.append(np.nan)
+                surf_n.append(np.nan)
                 arkit.append(np.full(A_gt.shape[1], np.nan))
                 continue
             with torch.no_grad():
                 est = tracker.rig.evaluate(r.weights.float())[face].double()
                 est = est @ r.cam_from_head.rotation.T.double() + r.cam_from_head.translation.double()
-                gt = truth.evaluate(torch.from_numpy(W[f.index]).to(truth.neutral.dtype))[face].double()
+                gt = truth.evaluate(torch.from_numpy(W[f.index]).to(truth.neutral.dtype)).double()
                 gt = gt @ torch.from_numpy(P[f.index, :3, :3]).T + torch.from_numpy(P[f.index, :3, 3])
+                n_gt = truth.normals(gt)[face]
+                gt = gt[face]
             surf.append(float((est - gt).norm(dim=-1).median()) * 1e3)
+            surf_n.append(float(((est - gt) * n_gt).sum(-1).abs().median()) * 1e3)
             arkit.append((r.weights.double() @ to_arkit.T).clamp(0, 1).numpy())
             times.append(f.index)
     finally:
@@ -134,6 +140,7 @@ def track(seq: Path, rig: Rig, truth: Rig, prior: Any, overrides: list[str]) -> 
     row: dict[str, Any] = {
         "surf_2s": float(np.nanmedian(e[first:])),
         "surf_p95": float(np.nanpercentile(e[first:], 95)),
+        "surf_n_2s": float(np.nanmedian(np.asarray(surf_n)[first:])),
         **{f"s{k + 1}": float(np.nanmedian(e[int(k * fps) : int((k + 1) * fps)])) for k in range(5)},
         "mae": float(np.nanmean(np.abs(A - A_gt[: len(A)]))),
         "adapt_ms": float(np.mean(adapt_ms)),
@@ -216,6 +223,7 @@ def main() -> None:
             summary.append({
                 "rig": rig_name, "person": "all", "dist_m": None, "variant": variant,
                 "surf_2s": float(np.median(s)), "surf_p95": float(s.max()),
+                "surf_n_2s": float(np.median([r["surf_n_2s"] for r in sel])),
                 **{f"s{k}": float(np.median([r[f"s{k}"] for r in sel])) for k in range(1, 6)},
                 "mae": float(np.median(m)), "adapt_ms": float(np.mean([r["adapt_ms"] for r in sel])),
                 "cpu_med": float(np.median([r["cpu_med"] for r in sel])), "updates": None,
@@ -235,8 +243,8 @@ def main() -> None:
                 if x["rig"] == r["rig"] and x["person"] == r["person"] and x["variant"] == "calibrated"
             ]
             r["ratio_cal"] = r["surf_2s"] / cal[0]["surf_2s"] if cal else None
-    cols = ["rig", "person", "dist_m", "variant", "surf_2s", "surf_p95", "s1", "s2", "s3", "s4", "s5", "mae",
-            *KEYS.values(), "ratio", "ratio_cal", "adapt_ms", "cpu_med", "updates"]  # fmt: skip
+    cols = ["rig", "person", "dist_m", "variant", "surf_2s", "surf_p95", "surf_n_2s", "s1", "s2", "s3", "s4",
+            "s5", "mae", *KEYS.values(), "ratio", "ratio_cal", "adapt_ms", "cpu_med", "updates"]  # fmt: skip
     report("adaptation", cols, rows + summary, {"frames": args.frames, "start_s": args.start,
                                                  "wall_s": round(time.perf_counter() - t0, 1)})  # fmt: skip
 
