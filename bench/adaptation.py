@@ -23,6 +23,9 @@ Figures per person and variant:
   thread's CPU time per frame.
 ``identity``: the template with the person's true neutral and the template's expressions, not
 adapting: what an adaptation of the identity alone (no per-shape corrections) could reach at best.
+A ``+lmk`` suffix (``adapted+lmk``, ``exact+lmk``, ...): the same with the landmark term on, the
+frames carrying our landmarker's points on the take's colour (cached beside the take; with
+``--appearance auto`` for a rig without a texture, so that there is a face to read).
 ``exact-adapted``: the person's own rig adapting too (an exact rig must track at least as well
 adapting as not). The exact rig is the person's own true rig; ``calibrated`` is the person's rig
 from ``torchface-train rig`` on a capture of the protocol (bench/calibrate.py's sampled scans, the
@@ -53,13 +56,15 @@ from torchface.models.rig import Rig  # noqa: E402
 VARIANTS = ("template", "adapted", "exact", "exact-adapted", "identity", "calibrated")
 
 
-def take(rig: Rig, out: Path, frames: int, seed: int, start_s: float, distance_m: float) -> Path:
+def take(
+    rig: Rig, out: Path, frames: int, seed: int, start_s: float, distance_m: float, appearance: str = "rig"
+) -> Path:
     from torchface.synth.sequence import SynthConfig, synthesize
 
     if not (out / "synth.json").is_file():
         cfg = SynthConfig(
             frames=frames, weights=DRIVE, start_s=start_s, seed=seed, yaw_deg=25.0, pitch_deg=15.0,
-            distance_m=distance_m, overwrite=True,
+            distance_m=distance_m, appearance=appearance, overwrite=True,
         )  # fmt: skip
         synthesize(rig, out, cfg)
     return out
@@ -90,9 +95,12 @@ def calibrated(template: Rig, person: Rig, seed: int, path: Path) -> Rig:
     return res.rig.to(dtype=template.neutral.dtype)
 
 
-def track(seq: Path, rig: Rig, truth: Rig, prior: Any, overrides: list[str]) -> tuple[dict[str, Any], Any]:
+def track(
+    seq: Path, rig: Rig, truth: Rig, prior: Any, overrides: list[str], embedding: Any = None
+) -> tuple[dict[str, Any], Any]:
     """Track ``seq`` with ``rig`` (config ``overrides``) against the person's ``truth``: the row's
-    figures (module docstring) and the tracker, as it ended."""
+    figures (module docstring) and the tracker, as it ended. ``embedding``: the landmark term on,
+    with this embedding and the frames carrying our landmarker's points (cached beside the take)."""
     from torchface.io.livelink import read_livelink_csv
     from torchface.io.table import read_weights_table
     from torchface.models.names import mapping_for
@@ -101,7 +109,9 @@ def track(seq: Path, rig: Rig, truth: Rig, prior: Any, overrides: list[str]) -> 
     from torchface.tracking.config import load_config
     from torchface.tracking.tracker import Tracker
 
-    tracker = Tracker(rig, load_config(None, overrides), prior=prior)
+    if embedding is not None:
+        overrides = [*overrides, "expression.landmarks.enabled=true"]
+    tracker = Tracker(rig, load_config(None, overrides), prior=prior, embedding=embedding)
     _, P = read_tum_trajectory(seq / "groundtruth.txt")
     _, W, _ = read_weights_table(seq / "weights_gt_rig.csv")
     A_gt = read_livelink_csv(seq / "weights_gt.csv").weights
@@ -109,7 +119,14 @@ def track(seq: Path, rig: Rig, truth: Rig, prior: Any, overrides: list[str]) -> 
     face = rig.regions.get("face", torch.ones(rig.num_vertices, dtype=torch.bool))
     surf, surf_n, arkit, times, adapt_ms, cpu = [], [], [], [], [], []
     fps = 30.0
-    src = open_source(str(seq))
+    src: Any = open_source(str(seq))
+    if embedding is not None:
+        from bench.landmarks_track import WithLandmarks, landmarks_for, our_landmarker
+
+        opener = our_landmarker()
+        if opener is None:
+            raise SystemExit("the landmark variants need the landmark runtime ('landmarks' extra)")
+        src = WithLandmarks(src, landmarks_for(seq, opener))
     try:
         fps = float(getattr(src, "fps", fps)) or fps
         for f in src:
@@ -165,7 +182,13 @@ def main() -> None:
     ap.add_argument("--start", type=float, default=60.0, help="where in the driving take (s)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--work", type=Path, default=Path("/tmp/torchface-bench-adapt"))
+    ap.add_argument(
+        "--appearance", default="rig", choices=("rig", "auto"),
+        help="the takes' colour: the rig's own (the ICT kit has no texture), or 'auto' (a procedural "
+        "face with lips, brows and eyes where the rig has none: what the landmark variants need)",
+    )  # fmt: skip
     args = ap.parse_args()
+    from torchface.landmarks.embedding import embedding_for
     from torchface.priors.prior_file import load_prior
     from torchface.synth.user import synthetic_user
 
@@ -187,23 +210,28 @@ def main() -> None:
             seed = 1000 + i
             person, info = synthetic_user(template, seed=seed)
             distance = 0.6 + 0.3 * (i % 4) / 3  # 0.6, 0.7, 0.8, 0.9 m
+            # the takes of a textured rig look the same either way
+            look = "" if args.appearance == "rig" or template.texture is not None else f"_{args.appearance}"
             seq = take(
                 person,
-                args.work / f"{rig_name}_{seed}_{args.frames}",
+                args.work / f"{rig_name}_{seed}_{args.frames}{look}",
                 args.frames,
                 seed,
                 args.start,
                 distance,
+                args.appearance,
             )
             for variant in variants:
-                rig = person if variant.startswith("exact") else template
-                if variant == "identity":  # the person's neutral, the template's expressions
+                base, lmk = variant.removesuffix("+lmk"), variant.endswith("+lmk")
+                rig = person if base.startswith("exact") else template
+                if base == "identity":  # the person's neutral, the template's expressions
                     rig = replace(template, neutral=person.neutral)
-                if variant == "calibrated":
+                if base == "calibrated":
                     rig = calibrated(template, person, seed, args.work / f"{rig_name}_{seed}_calibrated.npz")
                 row = {"rig": rig_name, "person": seed, "dist_m": round(distance, 2), "variant": variant}
-                adapt = "true" if variant.endswith("adapted") else "false"
-                row.update(track(seq, rig, person, prior, [f"adapt.enabled={adapt}"])[0])
+                adapt = "true" if base.endswith("adapted") else "false"
+                emb = embedding_for(template) if lmk else None  # the rigs share its topology
+                row.update(track(seq, rig, person, prior, [f"adapt.enabled={adapt}"], emb)[0])
                 rows.append(row)
                 print(
                     f"{rig_name} {seed} {variant:9s} surf {row['surf_2s']:.2f} mm (s1..s5 "
@@ -229,20 +257,17 @@ def main() -> None:
                 "cpu_med": float(np.median([r["cpu_med"] for r in sel])), "updates": None,
                 "mae_max": float(m.max()),
             })  # fmt: skip
+
+    def same(r: dict[str, Any], variant: str) -> dict[str, Any] | None:
+        key = (r["rig"], r["person"], variant)
+        return next((x for x in rows if (x["rig"], x["person"], x["variant"]) == key), None)
+
     for r in rows:
-        if r["variant"] == "adapted":
-            ex = [
-                x
-                for x in rows
-                if x["rig"] == r["rig"] and x["person"] == r["person"] and x["variant"] == "exact"
-            ]
-            r["ratio"] = r["surf_2s"] / ex[0]["surf_2s"] if ex else None
-            cal = [
-                x
-                for x in rows
-                if x["rig"] == r["rig"] and x["person"] == r["person"] and x["variant"] == "calibrated"
-            ]
-            r["ratio_cal"] = r["surf_2s"] / cal[0]["surf_2s"] if cal else None
+        if r["variant"].removesuffix("+lmk") == "adapted":  # against exact / calibrated, landmarks alike
+            lmk = "+lmk" if r["variant"].endswith("+lmk") else ""
+            ex, cal = same(r, "exact" + lmk), same(r, "calibrated" + lmk)
+            r["ratio"] = r["surf_2s"] / ex["surf_2s"] if ex else None
+            r["ratio_cal"] = r["surf_2s"] / cal["surf_2s"] if cal else None
     cols = ["rig", "person", "dist_m", "variant", "surf_2s", "surf_p95", "surf_n_2s", "s1", "s2", "s3", "s4",
             "s5", "mae", *KEYS.values(), "ratio", "ratio_cal", "adapt_ms", "cpu_med", "updates"]  # fmt: skip
     report("adaptation", cols, rows + summary, {"frames": args.frames, "start_s": args.start,
