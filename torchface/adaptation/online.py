@@ -4,8 +4,10 @@ adapted rig.
 ``OnlineAdaptation(template, options)``: ``offer(...)`` keeps a tracked frame as a keyframe
 when it covers new expression or view space (``keyframes``); ``due()`` says an update would use
 new keyframes; ``update()`` refits the identity over the keyframes from the current estimate
-(``identity``) and returns the update's record; ``rig()`` is the adapted rig: the template's
-topology, shape names, regions and head frame (``basis``) with the person's neutral. The
+(``identity``) and returns the update's record, applying the fit only once its evidence shows
+that the face is not the template's (an exact rig stays as it is); ``rig()`` is the adapted
+rig: the template's topology, shape names, regions and head frame (``basis``) with the
+person's neutral. The
 template's expression deltas are kept (the identity models of the ICT kit and the default rig
 are linear: an identity moves the neutral, its expressions move alike).
 """
