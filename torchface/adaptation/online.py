@@ -49,7 +49,8 @@ class AdaptOptions:
     take), one that moves them more brings ``interval`` back; significance: the rig is adapted only
     once the keyframes' depth shows that the face is not the rig's, at this false-alarm rate
     (the fit's evidence against the chi-square quantile for its coefficients; an exact rig is
-    then left as it is rather than refitted to the noise; 1: adapt from the first update);
+    then left as it is rather than refitted to the noise; 1: adapt from the first update; a rig
+    calibrated to the person, ``meta['calibration']``, is refined from the first update);
     keyframes, identity, correctives:
     the parts' settings; albedo: the person's texture, learnt (``enabled``) when the rig has
     none (``torchface.adaptation.albedo``)."""
@@ -105,7 +106,9 @@ class OnlineAdaptation:
         self._new = 0  # keyframes kept since the last update
         self._last = -(1 << 30)  # the frame index of the last update
         self._interval = opt.interval  # frames from the last update to the next (``settled_mm``)
-        self._adapting = opt.significance >= 1.0  # the evidence has shown the face is not the rig's
+        # the evidence has shown the face is not the rig's; a calibrated rig is the person's own,
+        # measured, and refined from the first update (its row correlation keeps it close)
+        self._adapting = opt.significance >= 1.0 or "calibration" in template.meta
 
     def neutral_of(self, y: Tensor) -> tuple[Tensor, Tensor]:
         """The adapted neutral (V, 3) at coefficients y (k,) and its normals (V, 3)."""

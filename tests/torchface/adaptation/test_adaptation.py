@@ -308,3 +308,9 @@ def test_a_calibrated_rig_weighs_the_depth_as_its_own_setting_says(rig):
     assert OnlineAdaptation(rig, opts).options.identity.row_correlation == 5.0
     user = replace(rig, meta={**rig.meta, "calibration": {"scans": ["neutral"]}})
     assert OnlineAdaptation(user, opts).options.identity.row_correlation == 30.0
+    # and is refined from the first update, without waiting for evidence against it
+    K = Intrinsics.kinect_v1().K(torch.float32)
+    for r, refined in ((rig, False), (user, True)):
+        ad = OnlineAdaptation(r, replace(opts, min_keyframes=1))
+        ad.offer(0, torch.zeros(480, 640), K, look_at_head(0.6), rig.zeros())
+        assert ad.update(0)["applied"] is refined and ad.version == int(refined)
