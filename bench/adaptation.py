@@ -162,7 +162,7 @@ def track(
         "mae": float(np.nanmean(np.abs(A - A_gt[: len(A)]))),
         "adapt_ms": float(np.mean(adapt_ms)),
         "cpu_med": float(np.nanmedian(cpu)),
-        "updates": len(tracker.adaptation_stage.updates),
+        "updates": sum(bool(u.get("applied", True)) for u in tracker.adaptation_stage.updates),
     }
     from torchface.models.names import ARKIT52
 
@@ -196,6 +196,9 @@ def main() -> None:
     track_work = Path("/tmp/torchface-bench-track")
     track_work.mkdir(parents=True, exist_ok=True)
     variants = args.variants.split(",")
+    unknown = [v for v in variants if v.removesuffix("+lmk") not in VARIANTS]
+    if unknown:
+        ap.error(f"--variants: unknown {unknown}; known: {', '.join(VARIANTS)}, each also with +lmk")
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     for rig_name in args.rigs.split(","):

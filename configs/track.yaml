@@ -133,8 +133,9 @@ adapt:                      # online adaptation of the rig to the person (torchf
   settled_mm: 0.1           # [0, 1000] an update moving the fit's vertices less than this (RMS) doubles
   max_interval: 300         # [1, 1e6] the frames to the next update, up to this; a larger move resets it
   significance: 0.001       # (0, 1] the rig is adapted only once the depth shows the face is not the rig's,
-                            # at this false-alarm rate (the fit's evidence against the chi-square quantile):
-                            # an exact rig is left as it is; 1: adapt from the first update
+                            # at this false-alarm rate per update (the fit's evidence against the chi-square
+                            # quantile): an exact rig is left as it is; 1: adapt from the first update; a
+                            # calibrated rig (torchface-train rig) is refined from the first update
   keyframes:
     capacity: 12            # [1, 1000] frames kept
     min_novelty: 0.3        # [0, 100] distance to the kept frames a frame needs: |x - x_f| (weights) with
@@ -159,8 +160,8 @@ adapt:                      # online adaptation of the rig to the person (torchf
     max_vertices: 1500      # [10, 1e6] template vertices used (evenly strided)
     final_rms: false        # re-associate after the last iteration for its RMS (diagnostics)
     max_expression_m: 0.0   # [0, 1] vertices some expression moves farther than this give no rows (0: off)
-    expression_uncertainty: 1.0  # [0, 100] a row's std grows with the keyframe's expression displacement
-                            # there, by this fraction of it (the template's expressions are the person's only
+    expression_uncertainty: 1.0  # [0, 100] a row's variance is sigma^2 + (u d)^2, d the keyframe's expression
+                            # displacement there and u this (the template's expressions are the person's only
                             # roughly); 0: every row alike
     skip_regions: [mouth, eye_left, eye_right, brow_left, brow_right]  # no rows there: where expressions
                             # move the face most, a tracked weight's error would be learnt as the shape

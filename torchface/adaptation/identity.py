@@ -13,12 +13,12 @@ projective association and rejections, ``terms.geometry.associate``) and minimis
     sum_f sum_v (n_fv . (X_fv - q_fv))^2 / (rho (sigma^2 + (u d_fv)^2)) + |y|^2
         + sum_f |(w_f, tau_f)|^2_P
 
-with n_fv the model's normal and d_fv = n_fv . R_f sum_k x_fk D_kv the keyframe's expression
-displacement there. The template's expressions are the person's only roughly (a smile of
-another face moves the cheeks by more or less), and a row at a vertex the keyframe's expression
-moves carries that error: its variance grows with the displacement (``u``,
-``expression_uncertainty``, the error as a fraction of it), so the neutral is learnt from where
-the face is at rest in each keyframe rather than from expressions it gets wrong.
+with n_fv the normal of the posed neutral (the model's, not the depth's) and d_fv = n_fv . R_f
+sum_k x_fk D_kv the keyframe's expression displacement there. The template's expressions are the
+person's only roughly (a smile of another face moves the cheeks by more or less), and a row at a
+vertex the keyframe's expression moves carries that error: its variance grows with the
+displacement (``u``, ``expression_uncertainty``, the error as a fraction of it), so the neutral
+is learnt from where the face is at rest in each keyframe rather than from expressions it gets wrong.
 
 The same fit takes any modes whose coefficients are N(0, 1) a priori: the smooth corrections of
 ``correctives`` (scaled by their prior std) join the identity modes as further columns.
@@ -91,8 +91,7 @@ class IdentityFit:
     residual over accepted rows before each iteration, and at the end with ``final_rms``;
     rows: accepted rows of the last iteration; information: (k, k) what the depth of the last
     iteration says of the coefficients (the normal equations with the poses eliminated, without
-    the prior): ``coeffs @ information @ coeffs`` is the evidence that the face is not the
-    template's (chi-square with k degrees of freedom where it is)."""
+    the prior; ``evidence`` weighs the coefficients by it)."""
 
     coeffs: Tensor
     corrections: list[Rigid]
@@ -210,6 +209,37 @@ def fit_identity(
             corr_vec[f] = corr_vec[f] + dp
             corrections[f] = _increment(dp, center).compose(corrections[f])
     return IdentityFit(y, corrections, rms, rows_used, information)
+
+
+def evidence(coeffs: Tensor, information: Tensor) -> tuple[float, int]:
+    """How strongly the depth says the face is not the template's, and its degrees of freedom.
+
+    ``coeffs`` is the MAP estimate from zero under the N(0, I) prior, ``(I + F) y = F y_ml``, so
+    ``b = (I + F) y`` is ``F`` times the depth's own estimate ``y_ml`` and the statistic is
+    ``y_ml F y_ml = b F^+ b``: chi-square with rank(F) degrees of freedom where the template is
+    exact (each direction of F contributes one, however little the depth constrains it; the
+    shrunken ``y F y`` would not be, and would fall short of it most where F is weakest).
+    """
+    F = 0.5 * (information + information.T).double()
+    lam, U = torch.linalg.eigh(F)
+    keep = lam > 1e-9 * max(float(lam.max()), 1e-300)
+    if not bool(keep.any()):
+        return 0.0, 0
+    b = U.T @ (coeffs.double() + F @ coeffs.double())  # (I + F) y in F's eigenbasis
+    return float((b[keep] ** 2 / lam[keep]).sum()), int(keep.sum())
+
+
+def chi2_quantile(p: float, dof: int) -> float:
+    """The chi-square quantile at ``p`` for ``dof`` degrees of freedom (Wilson-Hilferty: at p up
+    to 0.999 within 2 % from 3 degrees of freedom on and 1 % from 8, slightly above where it
+    errs; scipy's import alone would cost an update half a second)."""
+    from statistics import NormalDist
+
+    if dof <= 0:
+        return 0.0
+    z = NormalDist().inv_cdf(p)
+    a = 2.0 / (9.0 * dof)
+    return float(dof * max(1.0 - a + z * math.sqrt(a), 0.0) ** 3)
 
 
 def _expression_weight(

@@ -24,7 +24,14 @@ from torch import Tensor
 from torchface.adaptation.albedo import AlbedoOptions
 from torchface.adaptation.basis import head_frame_basis, without_rigid_motion
 from torchface.adaptation.correctives import CorrectiveOptions, corrective_basis
-from torchface.adaptation.identity import IdentityOptions, data_rows, fit_identity, identity_model
+from torchface.adaptation.identity import (
+    IdentityOptions,
+    chi2_quantile,
+    data_rows,
+    evidence,
+    fit_identity,
+    identity_model,
+)
 from torchface.adaptation.keyframes import KeyframeOptions, KeyframeSet, crop_keyframe
 from torchface.config import ranged
 from torchface.geometry.mesh import vertex_normals
@@ -48,9 +55,9 @@ class AdaptOptions:
     ``max_interval`` (a settled identity is not refitted three times a second for the rest of a
     take), one that moves them more brings ``interval`` back; significance: the rig is adapted only
     once the keyframes' depth shows that the face is not the rig's, at this false-alarm rate
-    (the fit's evidence against the chi-square quantile for its coefficients; an exact rig is
-    then left as it is rather than refitted to the noise; 1: adapt from the first update; a rig
-    calibrated to the person, ``meta['calibration']``, is refined from the first update);
+    per update (``identity.evidence`` against the chi-square quantile; an exact rig is then left
+    as it is rather than refitted to the noise; 1: adapt from the first update; a rig calibrated
+    to the person, ``meta['calibration']``, is refined from the first update);
     keyframes, identity, correctives:
     the parts' settings; albedo: the person's texture, learnt (``enabled``) when the rig has
     none (``torchface.adaptation.albedo``)."""
@@ -109,6 +116,7 @@ class OnlineAdaptation:
         # the evidence has shown the face is not the rig's; a calibrated rig is the person's own,
         # measured, and refined from the first update (its row correlation keeps it close)
         self._adapting = opt.significance >= 1.0 or "calibration" in template.meta
+        self._fitted = self.coeffs  # the last update's fit, applied or held
 
     def neutral_of(self, y: Tensor) -> tuple[Tensor, Tensor]:
         """The adapted neutral (V, 3) at coefficients y (k,) and its normals (V, 3)."""
@@ -165,12 +173,16 @@ class OnlineAdaptation:
             self.association,
             self.rows,
         )
-        evidence = float(fit.coeffs @ fit.information @ fit.coeffs)
-        self._adapting = self._adapting or evidence >= self.evidence_needed()
+        shown, dof = evidence(fit.coeffs, fit.information)
+        needed = chi2_quantile(1.0 - self.options.significance, dof)
+        self._adapting = self._adapting or (dof > 0 and shown >= needed)  # no rows: nothing shown
         coeffs = fit.coeffs if self._adapting else self.coeffs
         step = float((coeffs - self.coeffs).norm())
-        # how far the update moved the fit's vertices: RMS of sum_j dy_j mode_j
-        dy = (coeffs - self.coeffs).to(self.modes.deltas.dtype)
+        # how far the fit moved from the last one (the fit's vertices, RMS of sum_j dy_j mode_j):
+        # a held update's too, so that a face the depth cannot yet tell apart is tested less often
+        # only once the fits agree
+        dy = (fit.coeffs - self._fitted).to(self.modes.deltas.dtype)
+        self._fitted = fit.coeffs
         moved = torch.einsum("j,jnc->nc", dy, self.modes.deltas)
         moved_mm = float(moved.square().sum(-1).mean().sqrt()) * 1e3
         opt = self.options
@@ -190,8 +202,9 @@ class OnlineAdaptation:
             "corrective_mm": round(self.corrective_rms_m() * 1e3, 4),
             "step": round(step, 5),
             "moved_mm": round(moved_mm, 4),
-            "evidence": round(evidence, 2),
-            "evidence_needed": round(self.evidence_needed(), 2),
+            "evidence": round(shown, 2),
+            "evidence_needed": round(needed, 2),
+            "evidence_dof": dof,
             "next_in": self._interval,
             "rms_mm": [round(r * 1e3, 4) for r in fit.rms_m],
             "rows": fit.rows,
@@ -199,14 +212,6 @@ class OnlineAdaptation:
         }
         self.updates.append(record)
         return record
-
-    def evidence_needed(self) -> float:
-        """The evidence (``IdentityFit.information``) that an exact rig's noise exceeds with
-        probability ``significance``: the chi-square quantile for the fit's coefficients."""
-        from scipy.stats import chi2
-
-        k = int(self.coeffs.shape[0])
-        return float(chi2.ppf(1.0 - self.options.significance, k)) if k else 0.0
 
     def rig(self) -> Rig:
         """The adapted rig: the template with the person's neutral (same topology, names,
@@ -233,6 +238,7 @@ class OnlineAdaptation:
         self.basis = torch.cat((self.basis, extra.to(self.basis.dtype)))
         self.modes = identity_model(self.model, self.basis)
         self.coeffs = torch.cat((self.coeffs, self.coeffs.new_zeros(extra.shape[0])))
+        self._fitted = torch.cat((self._fitted, self._fitted.new_zeros(extra.shape[0])))
 
     def corrective_rms_m(self) -> float:
         """The RMS over the rig's vertices of the smooth correction learnt so far (metres)."""

@@ -229,7 +229,10 @@ def test_an_exact_rig_is_left_as_it_is_and_another_face_is_adapted(rig):
     person = rig.neutral + torch.einsum("j,jvc->vc", _TRUE_IDENTITY[: basis.shape[0]], basis)
     gen = torch.Generator().manual_seed(0)
     for seen, other in ((rig.neutral, False), (person, True)):
-        ad = OnlineAdaptation(rig, AdaptOptions(min_keyframes=3, interval=1))
+        # the fit's noise model as the depth's (independent rows of 1.5 mm): the evidence of the
+        # exact rig is then chi-square distributed, a wrongly scaled statistic would cross the line
+        ident = IdentityOptions(row_correlation=1.0, sigma_m=0.0015)
+        ad = OnlineAdaptation(rig, AdaptOptions(min_keyframes=3, interval=1, identity=ident))
         for i, yaw in enumerate((-25.0, 0.0, 25.0)):
             R = axis_angle_to_matrix(torch.tensor([[0.0, math.radians(yaw), 0.0]]))[0]
             head = look_at_head(0.6)
@@ -240,11 +243,38 @@ def test_an_exact_rig_is_left_as_it_is_and_another_face_is_adapted(rig):
             assert ad.offer(i, noisy, K, pose, rig.zeros())
         rec = ad.update(2)
         assert rec["applied"] is other and (rec["evidence"] >= rec["evidence_needed"]) is other
-        assert (rec["coeffs"] != [0.0] * basis.shape[0]) and ad.rig().meta["adaptation"]["updates"] == int(
-            other
-        )
+        assert ad.rig().meta["adaptation"]["updates"] == int(other)
         moved = float((ad.rig().neutral - rig.neutral).norm(dim=-1).max())
         assert moved > 2e-3 if other else moved == 0.0
+
+
+def test_the_evidence_is_chi_square_where_the_template_is_exact_and_its_quantile_is_scipys():
+    from scipy.stats import chi2
+
+    from torchface.adaptation.identity import chi2_quantile, evidence
+
+    gen = torch.Generator().manual_seed(3)
+    k = 10
+    Q, _ = torch.linalg.qr(torch.randn(k, k, generator=gen, dtype=torch.float64))
+    lam = torch.logspace(-2, 3, k, dtype=torch.float64)  # directions the depth barely sees, and well
+    F = Q @ torch.diag(lam) @ Q.T
+    # the depth's own estimate where the truth is the template: y_ml ~ N(0, F^-1); the fit's is
+    # the MAP under the N(0, I) prior, (I + F) y = F y_ml
+    L = torch.linalg.cholesky(torch.linalg.inv(F))
+    stats = []
+    for _ in range(4000):
+        y_ml = L @ torch.randn(k, generator=gen, dtype=torch.float64)
+        y = torch.linalg.solve(torch.eye(k, dtype=torch.float64) + F, F @ y_ml)
+        shown, dof = evidence(y, F)
+        stats.append(shown)
+    s = np.array(stats)
+    assert dof == k and abs(s.mean() - k) < 0.05 * k and abs(s.var() - 2 * k) < 0.15 * 2 * k
+    # the shrunken y F y would fall short of chi-square: the statistic is not that
+    assert float((y @ F @ y) / shown) < 1.0
+    assert 0.0003 < float((s > chi2_quantile(0.999, k)).mean()) < 0.003
+    for dof in (3, 8, 10, 30, 60, 200):
+        for p in (0.95, 0.999):
+            assert chi2_quantile(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=0.02 if dof < 8 else 0.01)
 
 
 def test_online_adaptation_updates_only_with_new_keyframes_and_keeps_the_rig_layout(rig):

@@ -129,7 +129,7 @@ def test_an_update_is_taken_up_lag_frames_later_whatever_it_takes(person, templa
     _, take = person
     lag = 3
     quick_versions, quick_w, quick = _run_recording_rigs(take, template, [f"adapt.lag_frames={lag}"])
-    starts = [u["frame"] for u in quick.adaptation_stage.updates]
+    starts = [u["frame"] for u in quick.adaptation_stage.updates if u["applied"]]  # a held one swaps nothing
     assert len(starts) >= 2
     # the rig in use changes exactly at frame k + lag of each update k (and at no other frame)
     changes = [i for i in range(1, len(quick_versions)) if quick_versions[i] != quick_versions[i - 1]]
