@@ -221,6 +221,24 @@ def test_an_update_whose_rig_cannot_be_prepared_leaves_the_rig_and_says_why(pers
     assert all(w is not None and torch.isfinite(w).all() for w in weights)
 
 
+def test_the_persons_own_rig_is_left_as_it_is_and_no_update_builds_a_rig(person, monkeypatch):
+    user, take = person
+    prepared = []
+    prepare = Tracker.prepare_rig
+
+    def counting(self, rig):
+        prepared.append(rig)
+        return prepare(self, rig)
+
+    monkeypatch.setattr(Tracker, "prepare_rig", counting)
+    versions, weights, tracker = _run_recording_rigs(take, user, ["adapt.lag_frames=1"])
+    ups = tracker.adaptation_stage.updates
+    # the depth never shows the exact rig wrong: every update held, nothing prepared or swapped
+    assert len(ups) >= 2 and not any(u["applied"] for u in ups)
+    assert all(u["evidence"] < u["evidence_needed"] for u in ups) and set(versions) == {0}
+    assert prepared == [] and torch.equal(tracker.rig.neutral, user.neutral)
+
+
 def test_live_mode_takes_an_update_up_once_it_has_finished_and_never_waits(person, template, monkeypatch):
     """``background``: while an update runs the frames are tracked with the rig before it (the
     loop does not wait for it); the first frame after it has finished has its rig, and the frames
