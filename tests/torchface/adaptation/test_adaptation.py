@@ -131,16 +131,20 @@ def _render_depth(vertices_cam, rig, intr):
     return torch.from_numpy(depth)
 
 
-def _person_keyframes(rig, seen, x):
-    """Three keyframes (yaw -20, 0, 20 degrees, 0.6 m) of the mesh ``seen`` (V, 3), tracked at
-    weights ``x`` with a slightly wrong pose (the per-keyframe correction takes it up), and the
-    true poses."""
+def _need_renderer():
     from torchface.render.offscreen import import_pyrender
 
     try:
         import_pyrender()
     except ImportError as e:
         pytest.skip(f"rendering needs the 'render' extra: {e}")
+
+
+def _person_keyframes(rig, seen, x):
+    """Three keyframes (yaw -20, 0, 20 degrees, 0.6 m) of the mesh ``seen`` (V, 3), tracked at
+    weights ``x`` with a slightly wrong pose (the per-keyframe correction takes it up), and the
+    true poses."""
+    _need_renderer()
     intr = Intrinsics.kinect_v1()
     K = intr.K(torch.float32)
     model = ExpressionModel.from_rig(rig)
@@ -217,12 +221,7 @@ def test_an_expression_the_template_gets_wrong_is_not_learnt_as_the_persons_face
 
 
 def test_an_exact_rig_is_left_as_it_is_and_another_face_is_adapted(rig):
-    from torchface.render.offscreen import import_pyrender
-
-    try:
-        import_pyrender()
-    except ImportError as e:
-        pytest.skip(f"rendering needs the 'render' extra: {e}")
+    _need_renderer()
     intr = Intrinsics.kinect_v1()
     K = intr.K(torch.float32)
     basis = head_frame_basis(rig)
