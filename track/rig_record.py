@@ -114,8 +114,9 @@ def check_result_rig(meta: dict[str, Any], rig: Rig, spec: str, result: object, 
 def write_adapted_rig(tracker: Any, out: Path) -> dict[str, Any] | None:
     """Write ``tracker``'s adapted rig as ``out/rig.npz`` (atomically; the input rig's file
     format, vertex order and shape names) and return diagnostics.json's ``adaptation`` entry:
-    the file, its record, and every update (the identity's, and the learnt texture's: the rig
-    then carries that texture). None when the tracker did not adapt."""
+    the file, its record, how many identity updates were applied (the others were held: no
+    evidence yet that the face is not the rig's), and every update (the identity's, and the
+    learnt texture's: the rig then carries that texture). None when the tracker did not adapt."""
     from torchface.models.rig import save_rig
 
     stage = tracker.adaptation_stage
@@ -125,10 +126,21 @@ def write_adapted_rig(tracker: Any, out: Path) -> dict[str, Any] | None:
     rig = stage.rig()
     assert rig is not None  # an active stage has one
     path = save_rig(rig.to(dtype=torch.float32), Path(out) / ADAPTED_RIG)
+    ups = stage.updates
+    applied = sum(bool(u.get("applied", True)) for u in ups)
+    if ups and not applied:  # say why rig.npz is the input rig: users expect it to change
+        log.info(
+            "adaptation: %d updates, none applied: the depth never showed the face differs from the rig "
+            "(evidence at most %.1f, %.1f needed); rig.npz is the rig as it was",
+            len(ups), max(u["evidence"] for u in ups), ups[-1]["evidence_needed"],
+        )  # fmt: skip
+    else:
+        log.info("adaptation: %d of %d updates applied", applied, len(ups))
     return {
         "rig": path.name,
         RECORD_KEY: rig_identity(rig),
-        "updates": stage.updates,
+        "applied": applied,
+        "updates": ups,
         "albedo_updates": stage.albedo_updates,
         "errors": list(stage.errors),
         "dropped_offers": stage.dropped_offers,

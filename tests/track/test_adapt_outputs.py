@@ -64,6 +64,7 @@ def test_batch_writes_the_adapted_rig_and_export_accepts_it(take, tmp_path):
     ad = diag["adaptation"]
     assert ad["rig"] == "rig.npz" and ad["rig_identity"] == rig_identity(adapted)
     assert ad["updates"] and all(u["rows"] > 0 for u in ad["updates"])
+    assert 0 < ad["applied"] == sum(u["applied"] for u in ad["updates"])
     # the adapted rig and the input rig are both the result's; another rig is not
     check_result_rig(diag, adapted, "rig.npz", out)
     check_result_rig(diag, template, str(template_path), out)
@@ -73,6 +74,19 @@ def test_batch_writes_the_adapted_rig_and_export_accepts_it(take, tmp_path):
     code = main(["export", "--result", str(out), "--rig", str(out / "rig.npz"), "--format", "csv",
                  "--out", str(tmp_path / "take.csv")])  # fmt: skip
     assert code == 0 and (tmp_path / "take.csv").is_file()
+
+
+def test_a_take_of_the_rig_itself_leaves_it_as_it_is_and_says_so(take, tmp_path, caplog):
+    import logging
+
+    rec, template_path = take
+    own = save_rig(_person(open_rig(template_path)), tmp_path / "own.npz")  # the take's own rig
+    with caplog.at_level(logging.INFO, logger="track.rig_record"):
+        diag = _batch(rec, own, tmp_path / "out")
+    ad = diag["adaptation"]
+    assert ad["updates"] and ad["applied"] == 0 and not any(u["applied"] for u in ad["updates"])
+    assert torch.equal(open_rig(tmp_path / "out" / "rig.npz").neutral, open_rig(own).neutral)
+    assert any("none applied" in r.getMessage() for r in caplog.records)
 
 
 def test_no_adapt_writes_no_rig(take, tmp_path):
