@@ -8,6 +8,10 @@ the ground truth written beside a synthetic sequence:
   frame* (``weights_rig.csv`` vs ``weights_gt_rig.csv``), so pose and expression errors stay
   apart; over the rig's ``face`` region when it has one; with the result's adapted rig
   (``rig.npz``) when the run adapted one, since its weights are that rig's;
+- the face as the camera sees it: the same distance with each side posed by its own pose
+  (``poses.txt`` vs ``groundtruth.txt``), so pose and shape errors add up and a rig whose head
+  frame is not the truth's (an adapted rig keeps the template's) is not charged for the frame
+  itself; frames with a pose and weights on both sides;
 - ARKit weights: mean absolute error over all 52 and the correlation with the truth per shape
   (``weights.csv`` vs ``weights_gt.csv``); shapes that never move in the truth get no correlation;
 - jitter: the mean vertex acceleration (second difference, mm per frame^2) of the tracked face
@@ -81,6 +85,7 @@ class _Take:
     rot_deg: np.ndarray  # (P,)
     trans_mm: np.ndarray  # (P,)
     vert_mm: np.ndarray  # (F, Vface)
+    surface_mm: np.ndarray  # (S, Vface) camera frame
     region_masks: dict[str, np.ndarray]  # label -> (Vface,) bool
     accel_mm: tuple[np.ndarray, np.ndarray] | None  # (F-2, Vface) tracked, truth; None with gaps
     a_est: np.ndarray  # (F, 52)
@@ -118,6 +123,20 @@ def _compare(result_dir: Path, truth_dir: Path, rig: Rig, truth_rig: Rig | None 
         v_est = est_rig.evaluate(torch.from_numpy(w_est[je]).to(rig.neutral.dtype))[:, face]
         v_gt = true_rig.evaluate(torch.from_numpy(w_gt[jg]).to(true_rig.neutral.dtype))[:, face]
     vert_mm = ((v_est - v_gt).norm(dim=-1) * 1e3).numpy()
+    # camera frame: a weights row's pose is the pose row of its timestamp, on each side
+    pe, pg = match_times(t_est, tw_est[je], 1e-3), match_times(t_gt, tw_gt[jg], 1e-3)
+    posed = torch.from_numpy((pe >= 0) & (pg >= 0))
+
+    def pose(v: torch.Tensor, P: np.ndarray) -> torch.Tensor:
+        T = torch.from_numpy(P).to(v.dtype)
+        return v @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+
+    surface_mm = (
+        (pose(v_est[posed], P_est[pe[posed.numpy()]]) - pose(v_gt[posed], P_gt[pg[posed.numpy()]])).norm(
+            dim=-1
+        )
+        * 1e3
+    ).numpy()
     masks: dict[str, np.ndarray] = {}
     for label, parts in (("eyes", ("eye_left", "eye_right")), ("mouth", ("mouth",))):
         have = [rig.regions[p] for p in parts if p in rig.regions]
@@ -137,6 +156,7 @@ def _compare(result_dir: Path, truth_dir: Path, rig: Rig, truth_rig: Rig | None 
         rot_deg=rot_deg,
         trans_mm=trans_mm,
         vert_mm=vert_mm,
+        surface_mm=surface_mm,
         region_masks=masks,
         accel_mm=(accel(v_est), accel(v_gt)) if consecutive else None,
         a_est=a_est[je],
@@ -188,6 +208,7 @@ def evaluate_many(
         "rotation_deg": _stats(cat([t.rot_deg for t in takes])),
         "translation_mm": _stats(cat([t.trans_mm for t in takes])),
         "vertex_mm": _stats(vert_mm),
+        "surface_mm": _stats(cat([t.surface_mm.reshape(-1) for t in takes])),
         "region_vertex_mm": regions,
         "arkit_mae": float(np.abs(a_est - a_gt).mean()) if len(a_gt) else math.nan,
         "correlation": corr,
@@ -257,6 +278,7 @@ def format_table(ev: dict[str, Any]) -> str:
         ("rotation", stats(ev["rotation_deg"], "deg")),
         ("translation", stats(ev["translation_mm"], "mm")),
         ("face vertices", stats(ev["vertex_mm"], "mm (head frame)")),
+        ("face surface", stats(ev["surface_mm"], "mm (camera frame)")),
     ]
     rows += [(f"  {k}", stats(v, "mm")) for k, v in ev["region_vertex_mm"].items()]
     rows.append(("ARKit MAE", f"{ev['arkit_mae']:.4f}"))

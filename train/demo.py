@@ -218,15 +218,16 @@ def _report_figures(result: DemoResult, report: Callable[[str], None]) -> None:
         f"({1e3 / ms:.0f} frames/s); against the ground truth: rotation "
         f"{f['rotation_deg']['median']:.2f} deg, translation {f['translation_mm']['median']:.2f} mm, "
         "face vertices median "
-        f"{f['vertex_mm']['median']:.2f} mm (p95 {f['vertex_mm']['p95']:.2f} mm), ARKit weights MAE "
-        f"{f['arkit_mae']:.3f}"
+        f"{f['vertex_mm']['median']:.2f} mm (p95 {f['vertex_mm']['p95']:.2f} mm) in the head frame, "
+        f"{f['surface_mm']['median']:.2f} mm as the camera sees it, ARKit weights MAE {f['arkit_mae']:.3f}"
     )
     t = result.summary.get("tracking_template")
     if t:
         report(
             f"the same take tracked with the template (adapting to the person): face vertices median "
-            f"{t['vertex_mm']['median']:.2f} mm (p95 {t['vertex_mm']['p95']:.2f} mm), ARKit weights MAE "
-            f"{t['arkit_mae']:.3f}"
+            f"{t['vertex_mm']['median']:.2f} mm (p95 {t['vertex_mm']['p95']:.2f} mm) in the head frame "
+            f"(the template's: the person's skull sits elsewhere), {t['surface_mm']['median']:.2f} mm as "
+            f"the camera sees it, ARKit weights MAE {t['arkit_mae']:.3f}"
         )
     report(f"demo wall time {result.timings_s['total']:.0f} s")
 

@@ -41,6 +41,7 @@ def test_evaluate_reports_known_errors(tmp_path: Path) -> None:
     assert ev["translation_mm"]["median"] == pytest.approx(2.0, abs=1e-6)
     assert ev["rotation_deg"]["median"] == pytest.approx(0.0, abs=1e-4)
     assert ev["vertex_mm"]["median"] == pytest.approx(0.0, abs=1e-6)
+    assert ev["surface_mm"]["median"] == pytest.approx(2.0, abs=1e-6)  # the camera sees the pose's
     assert ev["arkit_mae"] == pytest.approx(0.0, abs=1e-6)
     j = ev["jitter_mm_per_frame2"]
     assert j["tracked"] == pytest.approx(j["truth"])
@@ -50,6 +51,39 @@ def test_evaluate_reports_known_errors(tmp_path: Path) -> None:
     assert ev["vertex_mm"]["mean"] > 0
     moving = [v for v in ev["correlation"].values() if v is not None]
     assert moving and min(moving) > 0.99
+
+
+def test_the_camera_frame_surface_error_is_each_side_posed_by_its_own_pose(tmp_path: Path) -> None:
+    rig = make_face_rig().to(torch.float64)
+    T = 6
+    times = np.arange(T) / 30.0
+    rng = np.random.default_rng(0)
+    w_gt = rng.uniform(0, 1, (T, rig.num_shapes))
+    w_est = np.clip(w_gt + rng.normal(0, 0.1, w_gt.shape), 0, 1)
+    P = np.tile(np.eye(4), (T, 1, 1))
+    P[:, 2, 3] = 0.75
+    P_est = P.copy()
+    for i in range(T):  # a turn about y growing with the frame, and a shift
+        a = np.radians(0.5 * i)
+        P_est[i, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        P_est[i, :3, 3] += [0.001 * i, -0.0005, 0.0]
+    _write(tmp_path / "truth", rig, times, w_gt, P, gt=True)
+    # the result lost frame 2: no pose there, and no weights either
+    keep = np.arange(T) != 2
+    _write(tmp_path / "est", rig, times[keep], w_est[keep], P_est[keep], gt=False)
+    ev = evaluate(tmp_path / "est", tmp_path / "truth", rig)
+    face = rig.regions.get("face", torch.ones(rig.num_vertices, dtype=torch.bool)).numpy()
+    dists = []  # a naive loop: frame by frame, vertex by vertex
+    for i in np.flatnonzero(keep):
+        ve = rig.evaluate(torch.from_numpy(w_est[i])).numpy()[face]
+        vg = rig.evaluate(torch.from_numpy(w_gt[i])).numpy()[face]
+        for a, b in zip(ve, vg):
+            ca = P_est[i, :3, :3] @ a + P_est[i, :3, 3]
+            cb = P[i, :3, :3] @ b + P[i, :3, 3]
+            dists.append(np.linalg.norm(ca - cb) * 1e3)
+    # the files' decimals apart
+    assert ev["surface_mm"]["mean"] == pytest.approx(np.mean(dists), rel=1e-6)
+    assert ev["surface_mm"]["median"] == pytest.approx(np.median(dists), rel=1e-6)
 
 
 def test_evaluate_many_pools_the_takes(tmp_path: Path) -> None:
