@@ -16,7 +16,8 @@ tracked with the exact rig that rendered it:
   rig without a texture, the ICT face, uses ``previous`` in ``full`` already); for a rig without
   a texture also ``painted``: tracked with a copy painted in the uniform colour it was rendered
   with, so that the texture term has the rig's own (flat) texture to aim at;
-- figures per row: face vertex error (head frame, mm) median / p95, the same around the eyes and
+- figures per row: face vertex error (head frame, mm) median / p95, the face as the camera sees it
+  (``surf_med``: each side at its own pose, mm), the vertex error around the eyes and
   the mouth, ARKit MAE, correlation with the truth of the key shapes, jitter (mean vertex
   acceleration, mm/frame^2) vs the truth's, and speed on one thread: fps from the median and
   p95 of the whole per-frame time, the tracking thread's CPU time per frame (median, p95: ms;
@@ -178,6 +179,7 @@ def track_row(
         "rig": rig_name,
         "variant": variant,
         "vert_med": ev["vertex_mm"]["median"],
+        "surf_med": ev["surface_mm"]["median"],
         "vert_p95": ev["vertex_mm"]["p95"],
         "eyes_med": ev["region_vertex_mm"].get("eyes", {}).get("median"),
         "mouth_med": ev["region_vertex_mm"].get("mouth", {}).get("median"),
@@ -333,7 +335,7 @@ def main() -> None:
             second = sequence(rig, rig_name, work, frames, "kinect", seed=4)
             tp_rows = throughput(spec, [seqs["kinect"][0], second], prior, work)
     columns = [
-        "rig", "variant", "vert_med", "vert_p95", "eyes_med", "mouth_med", "eye_mouth_p95", "mae",
+        "rig", "variant", "vert_med", "vert_p95", "surf_med", "eyes_med", "mouth_med", "eye_mouth_p95", "mae",
         *KEYS.values(), "jitter", "jit_gt", "fps_med", "fps_p95", "cpu_med", "cpu_p95",
         "ms_pre", "ms_rigid", "ms_expr", "lost",
     ]  # fmt: skip
