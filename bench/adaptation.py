@@ -162,7 +162,7 @@ def track(
         "mae": float(np.nanmean(np.abs(A - A_gt[: len(A)]))),
         "adapt_ms": float(np.mean(adapt_ms)),
         "cpu_med": float(np.nanmedian(cpu)),
-        "updates": sum(bool(u.get("applied", True)) for u in tracker.adaptation_stage.updates),
+        "updates": sum(u["applied"] for u in tracker.adaptation_stage.updates),
     }
     from torchface.models.names import ARKIT52
 

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from torchface.errors import TorchfaceError
+from torchface.geometry.transforms import Rigid
 from torchface.io.atomic import atomic_write_text
 from torchface.io.livelink import read_livelink_csv, write_livelink_csv
 from torchface.io.table import read_weights_table, write_weights_table
@@ -125,18 +126,11 @@ def _compare(result_dir: Path, truth_dir: Path, rig: Rig, truth_rig: Rig | None 
     vert_mm = ((v_est - v_gt).norm(dim=-1) * 1e3).numpy()
     # camera frame: a weights row's pose is the pose row of its timestamp, on each side
     pe, pg = match_times(t_est, tw_est[je], 1e-3), match_times(t_gt, tw_gt[jg], 1e-3)
-    posed = torch.from_numpy((pe >= 0) & (pg >= 0))
-
-    def pose(v: torch.Tensor, P: np.ndarray) -> torch.Tensor:
-        T = torch.from_numpy(P).to(v.dtype)
-        return v @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-
-    surface_mm = (
-        (pose(v_est[posed], P_est[pe[posed.numpy()]]) - pose(v_gt[posed], P_gt[pg[posed.numpy()]])).norm(
-            dim=-1
-        )
-        * 1e3
-    ).numpy()
+    ok = (pe >= 0) & (pg >= 0)
+    sel = torch.from_numpy(ok)
+    cam_est = Rigid.from_matrix(torch.from_numpy(P_est[pe[ok]]).to(v_est.dtype)).apply(v_est[sel])
+    cam_gt = Rigid.from_matrix(torch.from_numpy(P_gt[pg[ok]]).to(v_gt.dtype)).apply(v_gt[sel])
+    surface_mm = ((cam_est - cam_gt).norm(dim=-1) * 1e3).numpy()
     masks: dict[str, np.ndarray] = {}
     for label, parts in (("eyes", ("eye_left", "eye_right")), ("mouth", ("mouth",))):
         have = [rig.regions[p] for p in parts if p in rig.regions]

@@ -127,7 +127,7 @@ def write_adapted_rig(tracker: Any, out: Path) -> dict[str, Any] | None:
     assert rig is not None  # an active stage has one
     path = save_rig(rig.to(dtype=torch.float32), Path(out) / ADAPTED_RIG)
     ups = stage.updates
-    applied = sum(bool(u.get("applied", True)) for u in ups)
+    applied = sum(u["applied"] for u in ups)
     if ups and not applied:  # say why rig.npz is the input rig: users expect it to change
         log.info(
             "adaptation: %d updates, none applied: the depth never showed the face differs from the rig "
