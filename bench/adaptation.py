@@ -33,6 +33,11 @@ protocol performed imperfectly), tracked without adapting. ``ratio`` is adapted 
 ``ratio_cal`` adapted / calibrated (after 2 s): the issue's "within 1.3x of the calibrated rig".
 
     .venv/bin/python bench/adaptation.py [--people 4] [--rigs ict,default] [--frames 150] [--work DIR]
+        [--first-seed 1000] [--set KEY=VALUE ...] [--name adaptation]
+
+``--first-seed`` and ``--start`` make other people and takes (choosing a setting on them, not on
+the benchmark's); ``--set`` adds tracker config overrides to every variant (what is being chosen);
+``--name`` names the JSON (bench/results/NAME.json) so that runs side by side keep theirs.
 """
 
 from __future__ import annotations
@@ -182,6 +187,9 @@ def main() -> None:
     ap.add_argument("--start", type=float, default=60.0, help="where in the driving take (s)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--work", type=Path, default=Path("/tmp/torchface-bench-adapt"))
+    ap.add_argument("--first-seed", type=int, default=1000, help="person i is seed first-seed + i")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="tracker config override")
+    ap.add_argument("--name", default="adaptation", help="the JSON's name in bench/results")
     ap.add_argument(
         "--appearance", default="rig", choices=("rig", "auto"),
         help="the takes' colour: the rig's own (the ICT kit has no texture), or 'auto' (a procedural "
@@ -210,14 +218,15 @@ def main() -> None:
         template = template.to(dtype=torch.float32)
         prior = load_prior(prior_for(spec, rig_name, track_work)).window_prior(torch.float64)
         for i in range(args.people):
-            seed = 1000 + i
+            seed = args.first_seed + i
             person, info = synthetic_user(template, seed=seed)
             distance = 0.6 + 0.3 * (i % 4) / 3  # 0.6, 0.7, 0.8, 0.9 m
             # the takes of a textured rig look the same either way
             look = "" if args.appearance == "rig" or template.texture is not None else f"_{args.appearance}"
+            at = "" if args.start == 60.0 else f"_at{args.start:g}"  # the benchmark's takes keep their names
             seq = take(
                 person,
-                args.work / f"{rig_name}_{seed}_{args.frames}{look}",
+                args.work / f"{rig_name}_{seed}_{args.frames}{look}{at}",
                 args.frames,
                 seed,
                 args.start,
@@ -234,7 +243,7 @@ def main() -> None:
                 row = {"rig": rig_name, "person": seed, "dist_m": round(distance, 2), "variant": variant}
                 adapt = "true" if base.endswith("adapted") else "false"
                 emb = embedding_for(template) if lmk else None  # the rigs share its topology
-                row.update(track(seq, rig, person, prior, [f"adapt.enabled={adapt}"], emb)[0])
+                row.update(track(seq, rig, person, prior, [f"adapt.enabled={adapt}", *args.set], emb)[0])
                 rows.append(row)
                 print(
                     f"{rig_name} {seed} {variant:9s} surf {row['surf_2s']:.2f} mm (s1..s5 "
@@ -273,8 +282,8 @@ def main() -> None:
             r["ratio_cal"] = r["surf_2s"] / cal["surf_2s"] if cal else None
     cols = ["rig", "person", "dist_m", "variant", "surf_2s", "surf_p95", "surf_n_2s", "s1", "s2", "s3", "s4",
             "s5", "mae", *KEYS.values(), "ratio", "ratio_cal", "adapt_ms", "cpu_med", "updates"]  # fmt: skip
-    report("adaptation", cols, rows + summary, {"frames": args.frames, "start_s": args.start,
-                                                 "wall_s": round(time.perf_counter() - t0, 1)})  # fmt: skip
+    report(args.name, cols, rows + summary, {"frames": args.frames, "start_s": args.start, "set": args.set,
+                                              "wall_s": round(time.perf_counter() - t0, 1)})  # fmt: skip
 
 
 if __name__ == "__main__":
