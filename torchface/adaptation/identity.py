@@ -20,6 +20,20 @@ vertex the keyframe's expression moves carries that error: its variance grows wi
 displacement (``u``, ``expression_uncertainty``, the error as a fraction of it), so the neutral
 is learnt from where the face is at rest in each keyframe rather than from expressions it gets wrong.
 
+Depth sees the face along its normals only, and not in ``skip_regions``: some combinations of the
+identity modes (a mouth a little wider, the face sliding along itself) cost it next to nothing,
+and the prior alone sets them. With ``landmarks`` the keyframes' 2D landmarks (the expression
+fit's target, ``registration.terms.landmarks``) add reprojection rows that see those: ``sum_f
+sum_k w_k |pi(p_fk) - u_fk + delta_f|^2 / (rho_l (sigma_px^2 + (u d_fk)^2))``, p_fk the
+landmark's barycentric point on the posed model, delta_f the keyframe's colour-to-depth offset
+(two more unknowns of its block, prior std ``offset_px``), d_fk the keyframe expression's
+displacement of the point in pixels (the depth rows' reason) and ``rho_l``
+(``landmark_row_correlation``) the rows per independent measurement. That is large: where a
+landmarker places a point on a face differs from the embedding's point by a pixel or so, the
+same in every keyframe (averaging keyframes does not remove it) and alike for neighbouring
+points (it regresses the whole mesh at once); at the rigs' identity scale a pixel is a
+millimetre of shape, so the landmarks may only settle what the depth leaves open.
+
 The same fit takes any modes whose coefficients are N(0, 1) a priori: the smooth corrections of
 ``correctives`` (scaled by their prior std) join the identity modes as further columns.
 
@@ -27,7 +41,7 @@ The same fit takes any modes whose coefficients are N(0, 1) a priori: the smooth
 depth noise is correlated over several pixels and the subsample has several vertices per such
 patch, so without it thousands of rows would drown the prior and fit the noise. The poses are
 eliminated per keyframe (Schur complement on the 6 x 6 blocks), so a keyframe costs one
-association and one (K x (k + 6)) Jacobian per iteration.
+association and one (K x (k + 8)) Jacobian per iteration.
 """
 
 from __future__ import annotations
@@ -37,16 +51,20 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from torchface.adaptation.keyframes import Keyframe
 from torchface.config import ranged
 from torchface.geometry.transforms import Rigid, axis_angle_to_matrix
+from torchface.landmarks.types import LandmarkEmbedding
+from torchface.models.rig import Rig
 from torchface.registration.face_model import ExpressionModel
 from torchface.registration.images import FrameImages
-from torchface.registration.options import ExpressionOptions
+from torchface.registration.options import ExpressionOptions, LandmarkOptions
 from torchface.registration.terms.base import pose_columns
 from torchface.registration.terms.geometry import associate
+from torchface.registration.terms.landmarks import LandmarkTarget, landmark_model, landmark_rows
 from torchface.registration.view import View
 
 
@@ -66,7 +84,9 @@ class IdentityOptions:
     displacement as an error of the person's, relative to the displacement (module docstring;
     0: every row alike); skip_regions: rig regions whose vertices give no rows (where expressions
     move the face most and depth sees least: a mouth or a lid the tracked weights got slightly
-    wrong would otherwise be learnt as the person's shape)."""
+    wrong would otherwise be learnt as the person's shape); landmark_row_correlation: rows per
+    independent measurement of the keyframes' landmark rows (module docstring), which take part
+    once the rig adapts (``OnlineAdaptation``) and where the keyframes carry landmarks; 0: none."""
 
     iterations: int = ranged(3, 1, 100)
     sigma_m: float = ranged(0.002, 0.0, 1.0, lo_open=True)
@@ -82,6 +102,44 @@ class IdentityOptions:
     skip_regions: list[str] = field(
         default_factory=lambda: ["mouth", "eye_left", "eye_right", "brow_left", "brow_right"]
     )
+    landmark_row_correlation: float = ranged(300.0, 0.0, 1e9)
+
+
+@dataclass(frozen=True)
+class LandmarkPoints:
+    """The landmarks' places on the template as the identity fit uses them (``of``).
+
+    model: the K points' expression model (``landmark_model`` of the template); modes: the
+    points' identity modes (as ``identity_model``: its deltas are the modes at the points);
+    vertices, weights: (K, 3) the barycentric points (an adapted neutral's points and normals);
+    options: the landmark term's settings (noise, robust weights, gates, offset prior)."""
+
+    model: ExpressionModel
+    modes: ExpressionModel
+    vertices: Tensor
+    weights: Tensor
+    options: LandmarkOptions
+
+    @classmethod
+    def of(
+        cls, template: Rig, embedding: LandmarkEmbedding, basis: Tensor, options: LandmarkOptions
+    ) -> LandmarkPoints:
+        """``basis``: (k, V, 3) the identity modes of the template's vertices."""
+        model = landmark_model(template, embedding)
+        idx = torch.as_tensor(embedding.vertices, dtype=torch.long)
+        w = torch.as_tensor(embedding.weights, dtype=torch.float32)
+        # modes[j, k, c] = sum_i w[k, i] basis[j, idx[k, i], c]
+        modes = torch.einsum("ki,jkic->jkc", w, basis.float()[:, idx])
+        point_modes = replace(model, deltas=modes, deltas_cnk=modes.permute(2, 1, 0).contiguous())
+        return cls(model, point_modes, idx, w, options)
+
+    def at(self, neutral: Tensor, normals: Tensor) -> ExpressionModel:
+        """The points' model on the rig's neutral (V, 3) with its normals (V, 3)."""
+        w = self.weights[..., None]
+        p = (w * neutral.float()[self.vertices]).sum(1)
+        n = (w * normals.float()[self.vertices]).sum(1)
+        n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return replace(self.model, neutral=p, neutral_normals=n)
 
 
 @dataclass(frozen=True)
@@ -89,7 +147,8 @@ class IdentityFit:
     """coeffs (k,) float64; corrections: per keyframe, the rigid correction (1,) to compose
     before its pose (``corrected = correction.compose(pose)``); rms_m: the geometry RMS
     residual over accepted rows before each iteration, and at the end with ``final_rms``;
-    rows: accepted rows of the last iteration; information: (k, k) what the depth of the last
+    rows: accepted depth rows of the last iteration; landmark_rows: its landmark rows with a
+    weight; information: (k, k) what the depth of the last
     iteration says of the coefficients (the normal equations with the poses eliminated, without
     the prior; ``evidence`` weighs the coefficients by it)."""
 
@@ -98,6 +157,7 @@ class IdentityFit:
     rms_m: list[float]
     rows: int
     information: Tensor
+    landmark_rows: int = 0
 
 
 def identity_model(model: ExpressionModel, basis: Tensor) -> ExpressionModel:
@@ -124,33 +184,44 @@ def fit_identity(
     options: IdentityOptions | None = None,
     association: ExpressionOptions | None = None,
     rows: Tensor | None = None,
+    landmarks: LandmarkPoints | None = None,
 ) -> IdentityFit:
     """Gauss-Newton over the keyframes (module docstring) from ``coeffs`` (k,).
 
     model: the expression model of the template; modes: ``identity_model(model, basis)``;
     neutral_of: y (k,) -> (neutral (V, 3), normals (V, 3)) of the full rig at those coefficients
     (the neutral's normals, which the association's rejections use); rows: (N,) bool over the
-    model's subsample, the vertices that may give rows (None: all; ``data_rows``).
+    model's subsample, the vertices that may give rows (None: all; ``data_rows``); landmarks:
+    the landmarks' places on the template, for the keyframes that carry landmarks (None, or
+    ``landmark_row_correlation`` 0: depth alone).
     """
     opt = options or IdentityOptions()
     assoc = replace(association or ExpressionOptions(), max_distance_m=opt.max_distance_m)
     y = coeffs.double().clone()
     k = y.shape[0]
     data_w = 1.0 / (opt.row_correlation * opt.sigma_m**2)
+    use_landmarks = landmarks is not None and opt.landmark_row_correlation > 0
+    offset_px = landmarks.options.offset_px if landmarks is not None else 0.0
+    # a keyframe's block: (w, tau), then the landmarks' colour-to-depth offset (held at 0 without
+    # landmarks or with ``offset_px`` 0)
     P = torch.tensor(
-        [1 / math.radians(opt.pose_sigma_deg) ** 2] * 3 + [1 / opt.pose_sigma_m**2] * 3, dtype=torch.float64
+        [1 / math.radians(opt.pose_sigma_deg) ** 2] * 3
+        + [1 / opt.pose_sigma_m**2] * 3
+        + [1 / offset_px**2 if offset_px > 0 else _HELD] * 2,
+        dtype=torch.float64,
     )
-    corr_vec = [torch.zeros(6, dtype=torch.float64) for _ in keyframes]  # accumulated (w, tau)
+    corr_vec = [torch.zeros(_BLOCK, dtype=torch.float64) for _ in keyframes]  # accumulated (w, tau, delta)
     corrections = [Rigid.identity(1, dtype=torch.float32) for _ in keyframes]
     rms: list[float] = []
-    rows_used = 0
+    rows_used = landmark_rows_used = 0
     information = torch.zeros(k, k, dtype=torch.float64)
     for it in range(opt.iterations + int(opt.final_rms)):
         neutral, normals = neutral_of(y.to(model.neutral.dtype))
         m_y = with_neutral(model, neutral, normals)
+        points = landmarks.at(neutral, normals) if use_landmarks and landmarks is not None else None
         H = torch.eye(k, dtype=torch.float64)  # the prior |y|^2
         g = y.clone()
-        sq, n_rows = 0.0, 0
+        sq, n_rows, n_landmark = 0.0, 0, 0
         blocks: list[tuple[Tensor, Tensor, Tensor, Tensor] | None] = []
         for f, kf in enumerate(keyframes):
             pose = corrections[f].compose(kf.cam_from_head)
@@ -161,7 +232,10 @@ def fit_identity(
             c = associate(m_y, pose, x, images, assoc, view)
             ok = c.valid[0] if rows is None else c.valid[0] & rows
             keep = ok.nonzero().squeeze(-1)
-            if keep.numel() == 0:
+            lmk = None
+            if points is not None and landmarks is not None:
+                lmk = _landmark_rows(points, landmarks, kf, pose, x, corr_vec[f][6:], opt)
+            if keep.numel() == 0 and lmk is None:
                 blocks.append(None)
                 continue
             # the model's normals, not the depth's: a 3 x 3 stencil's normal on Kinect depth turns
@@ -173,8 +247,14 @@ def fit_identity(
             n_rows += int(keep.numel())
             A_y = modes.rows(n @ pose.rotation[0], keep).double()  # (R^T n) . I'_jv
             center = view.X[0].mean(0)
-            A_p = pose_columns(X, center, n).double()
+            A_p = F.pad(pose_columns(X, center, n).double(), (0, _BLOCK - 6))  # depth has no offset
             w = data_w * _expression_weight(m_y, x[0], keep, n @ pose.rotation[0], opt)
+            if lmk is not None:
+                r_l, w_l, A_yl, d_l, X_l, axis = lmk
+                A_pl = torch.cat((pose_columns(X_l, center, d_l).double(), F.one_hot(axis, 2).double()), -1)
+                r, w = torch.cat((r, r_l)), torch.cat((w, w_l))
+                A_y, A_p = torch.cat((A_y, A_yl)), torch.cat((A_p, A_pl))
+                n_landmark += int((w_l > 0).sum())
             Aw_y, Aw_p = A_y * w[:, None], A_p * w[:, None]
             H_yy = Aw_y.T @ A_y
             H_yp = Aw_y.T @ A_p
@@ -185,7 +265,7 @@ def fit_identity(
             g += g_y
             blocks.append((H_yp, H_pp, g_p, center))
         rms.append(math.sqrt(sq / max(n_rows, 1)))
-        rows_used = n_rows
+        rows_used, landmark_rows_used = n_rows, n_landmark
         if it == opt.iterations:
             break
         # eliminate each keyframe's pose: (H_yy - H_yp H_pp^-1 H_py) dy = -(g_y - H_yp H_pp^-1 g_p)
@@ -207,8 +287,47 @@ def fit_identity(
             H_yp, H_pp, g_p, center = b
             dp = -torch.linalg.solve(H_pp, g_p + H_yp.T @ dy)
             corr_vec[f] = corr_vec[f] + dp
-            corrections[f] = _increment(dp, center).compose(corrections[f])
-    return IdentityFit(y, corrections, rms, rows_used, information)
+            corrections[f] = _increment(dp[:6], center).compose(corrections[f])
+    return IdentityFit(y, corrections, rms, rows_used, information, landmark_rows_used)
+
+
+_BLOCK = 8
+"""A keyframe's own unknowns: its rigid correction (w, tau), then its landmarks' 2D offset."""
+
+_HELD = 1e12
+"""The prior precision of an unknown held at 0 (the offset, without landmarks)."""
+
+
+def _landmark_rows(
+    points: ExpressionModel,
+    landmarks: LandmarkPoints,
+    kf: Keyframe,
+    pose: Rigid,
+    x: Tensor,
+    offset: Tensor,
+    opt: IdentityOptions,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor] | None:
+    """A keyframe's landmark rows (module docstring), two per landmark (u, then v), or None (it
+    has no landmarks, or none is kept): residuals r (2K,) float64 with the offset ``offset`` (2,)
+    so far, weights (2K,) float64, identity Jacobian (2K, k) float64, camera-frame directions
+    (2K, 3), points (2K, 3) and each row's image axis (2K,) long. ``points``: the landmarks'
+    model on the current neutral (``LandmarkPoints.at``)."""
+    if kf.landmarks is None or kf.landmark_weight is None:
+        return None
+    target = LandmarkTarget(points, kf.landmarks[None], kf.landmark_weight[None], landmarks.options)
+    view = View.of(points, pose, x.to(points.neutral.dtype), kf.K[None])
+    rows, res = landmark_rows(target, view, kf.K[None])
+    if not bool(res.kept.any()) or rows.vertices is None:
+        return None
+    d, X = rows.directions[0], rows.points[0]
+    axis = torch.arange(d.shape[0]) % 2
+    r = res.error[0].reshape(-1).double() + offset[axis]
+    A_y = landmarks.modes.rows(d @ pose.rotation[0], rows.vertices).double()
+    # the keyframe expression's displacement of each row's point, in pixels (``_expression_weight``)
+    moved_px = (d * view.moved[0, rows.vertices]).sum(-1).double()
+    s2 = landmarks.options.sigma_px**2
+    share = s2 / (s2 + (opt.expression_uncertainty * moved_px) ** 2)
+    return r, rows.weight[0].double() * share / opt.landmark_row_correlation, A_y, d, X, axis
 
 
 def evidence(coeffs: Tensor, information: Tensor) -> tuple[float, int]:

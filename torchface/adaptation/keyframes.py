@@ -44,7 +44,10 @@ class Keyframe:
     """One kept frame: depth (h, w) metres, the face's crop (0 = missing); K (3, 3) of the crop
     (the principal point shifted by the crop's origin); cam_from_head (1,) float32 as tracked;
     weights (m,) as tracked; index: the frame's index; version: the adaptation update the
-    frame was tracked with."""
+    frame was tracked with; landmarks: (L, 2) the frame's landmarks in the crop's pixels, in the
+    order of the rig's landmark embedding (non-finite: not observed), and landmark_weight (L,)
+    their prior weights (the expression fit's target: confidence x group; 0: left out), or None
+    (the frame had none)."""
 
     depth: Tensor
     K: Tensor
@@ -52,6 +55,8 @@ class Keyframe:
     weights: Tensor
     index: int
     version: int
+    landmarks: Tensor | None = None
+    landmark_weight: Tensor | None = None
 
 
 def crop_keyframe(
@@ -62,8 +67,10 @@ def crop_keyframe(
     weights: Tensor,
     index: int,
     version: int,
+    landmarks: tuple[Tensor, Tensor] | None = None,
 ) -> Keyframe:
-    """A keyframe of the frame's depth (H, W) inside ``box`` (u0, v0, u1, v1), clipped."""
+    """A keyframe of the frame's depth (H, W) inside ``box`` (u0, v0, u1, v1), clipped;
+    ``landmarks``: the frame's (points (L, 2) full-image pixels, weights (L,)), or None."""
     H, W = depth.shape[-2:]
     u0, v0 = max(0, box[0]), max(0, box[1])
     u1, v1 = min(W, box[2]), min(H, box[3])
@@ -74,7 +81,12 @@ def crop_keyframe(
     pose = Rigid(
         cam_from_head.rotation.float().reshape(1, 3, 3), cam_from_head.translation.float().reshape(1, 3)
     )
-    return Keyframe(crop, Kc, pose, weights.detach().float().clone(), index, version)
+    points = weight = None
+    if landmarks is not None:
+        origin = torch.tensor([u0, v0], dtype=torch.float32)
+        points = landmarks[0].detach().float().reshape(-1, 2) - origin
+        weight = landmarks[1].detach().float().reshape(-1).clone()
+    return Keyframe(crop, Kc, pose, weights.detach().float().clone(), index, version, points, weight)
 
 
 def _angle_deg(Ra: Tensor, Rb: Tensor) -> float:

@@ -26,6 +26,7 @@ from torchface.adaptation.basis import head_frame_basis, without_rigid_motion
 from torchface.adaptation.correctives import CorrectiveOptions, corrective_basis
 from torchface.adaptation.identity import (
     IdentityOptions,
+    LandmarkPoints,
     chi2_quantile,
     data_rows,
     evidence,
@@ -36,9 +37,10 @@ from torchface.adaptation.keyframes import KeyframeOptions, KeyframeSet, crop_ke
 from torchface.config import ranged
 from torchface.geometry.mesh import vertex_normals
 from torchface.geometry.transforms import Rigid
+from torchface.landmarks.types import LandmarkEmbedding
 from torchface.models.rig import Rig
 from torchface.registration.face_model import ExpressionModel, face_box
-from torchface.registration.options import ExpressionOptions
+from torchface.registration.options import ExpressionOptions, LandmarkOptions
 
 
 @dataclass(frozen=True)
@@ -117,6 +119,14 @@ class OnlineAdaptation:
         # measured, and refined from the first update (its row correlation keeps it close)
         self._adapting = opt.significance >= 1.0 or "calibration" in template.meta
         self._fitted = self.coeffs  # the last update's fit, applied or held
+        self._landmarks: tuple[LandmarkEmbedding, LandmarkOptions] | None = None  # ``use_landmarks``
+
+    def use_landmarks(self, embedding: LandmarkEmbedding, options: LandmarkOptions) -> None:
+        """The keyframes' landmarks (``offer``) are in this embedding's order: once the rig adapts,
+        the identity fit adds their reprojection rows (``identity`` module docstring). They take
+        no part in the evidence: a landmarker's bias against the embedding is no sign that the
+        face is not the rig's, and an exact rig stays as it is."""
+        self._landmarks = (embedding, options)
 
     def neutral_of(self, y: Tensor) -> tuple[Tensor, Tensor]:
         """The adapted neutral (V, 3) at coefficients y (k,) and its normals (V, 3)."""
@@ -132,17 +142,20 @@ class OnlineAdaptation:
         cam_from_head: Rigid,
         weights: Tensor,
         version: int | None = None,
+        landmarks: tuple[Tensor, Tensor] | None = None,
     ) -> bool:
         """A tracked frame: depth (H, W) metres, K (3, 3), its pose (3, 3)/(3,) and weights (m,);
-        version: the update whose rig tracked it (None: the last one). True if kept as a
-        keyframe (only then is the face's box projected: most frames are not)."""
+        version: the update whose rig tracked it (None: the last one); landmarks: its landmarks
+        (points (L, 2) pixels, prior weights (L,)) in the order of ``use_landmarks``'s embedding,
+        or None. True if kept as a keyframe (only then is the face's box projected: most frames
+        are not)."""
         version = self.version if version is None else version
         R = cam_from_head.rotation.reshape(3, 3)
         if not self.keyframes.wants(weights, R, version):
             return False
         pose = Rigid(R.float()[None], cam_from_head.translation.float().reshape(1, 3))
         box = face_box(self.model, pose, weights.float()[None], K, margin_px=self.options.keyframes.margin_px)
-        kf = crop_keyframe(depth, K, box, cam_from_head, weights, index, version)
+        kf = crop_keyframe(depth, K, box, cam_from_head, weights, index, version, landmarks)
         kept = self.keyframes.offer(kf)
         self._new += int(kept)
         return kept
@@ -163,6 +176,10 @@ class OnlineAdaptation:
         t0 = time.perf_counter()
         self._last = index
         self._add_correctives()
+        points = None
+        if self._adapting and self._landmarks is not None:  # the evidence is the depth's alone
+            embedding, lopt = self._landmarks
+            points = LandmarkPoints.of(self.template, embedding, self.basis, lopt)
         fit = fit_identity(
             self.model,
             self.modes,
@@ -172,6 +189,7 @@ class OnlineAdaptation:
             self.options.identity,
             self.association,
             self.rows,
+            points,
         )
         shown, dof = evidence(fit.coeffs, fit.information)
         needed = chi2_quantile(1.0 - self.options.significance, dof)
@@ -208,6 +226,7 @@ class OnlineAdaptation:
             "next_in": self._interval,
             "rms_mm": [round(r * 1e3, 4) for r in fit.rms_m],
             "rows": fit.rows,
+            "landmark_rows": fit.landmark_rows,
             "ms": round((time.perf_counter() - t0) * 1e3, 2),
         }
         self.updates.append(record)

@@ -37,8 +37,9 @@ from torch import Tensor
 from torchface.adaptation.albedo import AlbedoLearner
 from torchface.adaptation.online import AdaptOptions, OnlineAdaptation
 from torchface.geometry.transforms import Rigid
+from torchface.landmarks.types import LandmarkEmbedding
 from torchface.models.rig import Rig
-from torchface.registration.options import ExpressionOptions
+from torchface.registration.options import ExpressionOptions, LandmarkOptions
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +62,7 @@ class _Tracked:
     weights: Tensor
     color: np.ndarray | Tensor | None
     version: int
+    landmarks: tuple[Tensor, Tensor] | None = None
 
 
 class AdaptationStage(Generic[P]):
@@ -135,13 +137,15 @@ class AdaptationStage(Generic[P]):
         cam_from_head: Rigid,
         weights: Tensor,
         color: np.ndarray | Tensor | None = None,
+        landmarks: tuple[Tensor, Tensor] | None = None,
     ) -> None:
-        """A tracked frame (``OnlineAdaptation.offer``; with its colour (H, W, 3) uint8 also
-        ``AlbedoLearner.offer``); starts an update when one is due (module docstring). The
+        """A tracked frame (``OnlineAdaptation.offer``, with its landmarks (points (L, 2),
+        weights (L,)) in ``use_landmarks``'s order if it has any; with its colour (H, W, 3) uint8
+        also ``AlbedoLearner.offer``); starts an update when one is due (module docstring). The
         arrays are kept, not copied: the caller must not change them in place."""
         if self._online is None and self._albedo is None:
             return
-        frame = _Tracked(index, depth, K, cam_from_head, weights, color, self._in_use)
+        frame = _Tracked(index, depth, K, cam_from_head, weights, color, self._in_use, landmarks)
         if self._worker is not None:  # the keyframes stay as the running update sees them
             self._queued.append(frame)
             # batch: at most lag_frames wait, all kept; live: a slow update must not hoard frames
@@ -164,9 +168,15 @@ class AdaptationStage(Generic[P]):
         )
         self._worker.start()
 
+    def use_landmarks(self, embedding: LandmarkEmbedding, options: LandmarkOptions) -> None:
+        """The frames' landmarks (``observe``) are in this embedding's order, with these settings:
+        the identity fit uses them once the rig adapts (``OnlineAdaptation.use_landmarks``)."""
+        if self._online is not None:
+            self._online.use_landmarks(embedding, options)
+
     def _offer(self, f: _Tracked) -> None:
         if self._online is not None:
-            self._online.offer(f.index, f.depth, f.K, f.cam_from_head, f.weights, f.version)
+            self._online.offer(f.index, f.depth, f.K, f.cam_from_head, f.weights, f.version, f.landmarks)
         if self._albedo is not None and f.color is not None:
             self._albedo.offer(f.index, f.color, f.depth, f.K, f.cam_from_head, f.weights)
 

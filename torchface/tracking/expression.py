@@ -63,11 +63,14 @@ class ExpressionStep:
     stats: the fit's statistics (geometry/texture RMS, inliers, landmark RMS in pixels and the
         kept share of the landmarks, NaN without the landmark term, iterations, cost); {} without
         a fit
+    landmarks: the landmark term's target the fit aimed at (the frame's landmarks in the order
+        of ``ExpressionStage.embedding``), or None (no landmark term in this frame)
     """
 
     weights: Tensor
     cam_from_head: Rigid | None = None
     stats: dict[str, float] = field(default_factory=dict)
+    landmarks: LandmarkTarget | None = None
 
 
 @dataclass(frozen=True)
@@ -120,6 +123,13 @@ class ExpressionStage:
     def model(self) -> ExpressionModel | None:
         """The rig's part the fit uses (None with ``fit: false``)."""
         return self._model
+
+    @property
+    def embedding(self) -> LandmarkEmbedding | None:
+        """The rig's landmark embedding once a frame with landmarks has got it (None before, or
+        without a landmark term)."""
+        e = self._embedding
+        return None if e is None or callable(e) else e
 
     def parts_for(self, rig: Rig) -> StageParts:
         """What the stage fits ``rig`` with (an adapted rig: same topology and shapes), made
@@ -218,6 +228,7 @@ class ExpressionStage:
         roi = bounding_box(view.u, view.v, margin_px=FACE_BOX_MARGIN_PX)
         images = FrameImages.prepare(depth, color, K, roi=roi)
         prior, history = None, None
+        target = self.landmark_target(landmarks)
         if self._priors and opt.use_prior:
             # a track's first frames have fewer than n previous solutions: the prior's exact
             # marginal over the frames there are (the first frame: the prior of x alone)
@@ -235,7 +246,7 @@ class ExpressionStage:
             history=history,
             initial=self._fresh,
             joint=self._config.joint,
-            landmarks=self.landmark_target(landmarks),
+            landmarks=target,
             view=view,
         )
         refined = None
@@ -250,7 +261,7 @@ class ExpressionStage:
             self._texture = capture_texture(self._model, pose, res.weights, images, opt, res.on_surface)
         self._history.append(x.detach().clone())
         del self._history[: max(0, len(self._history) - self._keep)]
-        return ExpressionStep(x, refined, _stats(res))
+        return ExpressionStep(x, refined, _stats(res), target)
 
 
 def _stats(res: ExpressionResult) -> dict[str, float]:

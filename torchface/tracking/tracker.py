@@ -254,7 +254,18 @@ class Tracker:
         # a fitted expression (not a fixed one) of a frame tracked on from the last
         fitted = self.expression_stage.model is not None and update.status == "tracking"
         if fitted and step is not None and filtered is not None:
-            self.adaptation_stage.observe(frame.index, depth, K, filtered, step.weights, frame.color)
+            lm, embedding = step.landmarks, self.expression_stage.embedding
+            if lm is not None and embedding is not None:  # the identity fit reads them too
+                self.adaptation_stage.use_landmarks(embedding, lm.options)
+            self.adaptation_stage.observe(
+                frame.index,
+                depth,
+                K,
+                filtered,
+                step.weights,
+                frame.color,
+                None if lm is None else (lm.points[0], lm.weight[0]),
+            )
             lap("adapt")
         # the last ICP run on this frame: from the detection if one ran, else from the last pose
         icp = acquired.icp if acquired is not None else None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -343,3 +344,136 @@ def test_a_calibrated_rig_weighs_the_depth_as_its_own_setting_says(rig):
         ad = OnlineAdaptation(r, replace(opts, min_keyframes=1))
         ad.offer(0, torch.zeros(480, 640), K, look_at_head(0.6), rig.zeros())
         assert ad.update(0)["applied"] is refined and ad.version == int(refined)
+
+
+def _with_landmarks(frames, truth, seen, rig, embedding, offset_px=(0.0, 0.0)):
+    """The keyframes carrying the landmarks of the mesh ``seen`` (V, 3) at the true poses: its
+    embedding points projected (full-image pixels, then into each crop), shifted by ``offset_px``
+    (a colour image registered to the depth only approximately)."""
+    from dataclasses import replace as dc_replace
+
+    K = Intrinsics.kinect_v1().K(torch.float64)
+    pts = torch.from_numpy(embedding.points(seen.double().numpy()))
+    out = []
+    for kf, pose in zip(frames, truth):
+        X = pts @ pose.rotation.double().T + pose.translation.double()
+        uv = (X @ K.T)[:, :2] / X[:, 2:] + torch.tensor(offset_px, dtype=torch.float64)
+        # the crop's origin: the principal point's shift (``crop_keyframe``)
+        origin = torch.stack((K[0, 2] - kf.K[0, 2].double(), K[1, 2] - kf.K[1, 2].double()))
+        weight = torch.ones(uv.shape[0])
+        out.append(dc_replace(kf, landmarks=(uv - origin).float(), landmark_weight=weight))
+    return out
+
+
+def test_landmark_rows_of_the_identity_fit_are_the_derivatives_of_their_residuals(rig):
+    from torchface.adaptation.identity import LandmarkPoints, _landmark_rows
+    from torchface.landmarks.embedding import embedding_for
+    from torchface.registration.options import LandmarkOptions
+
+    emb = embedding_for(rig, make=False)
+    basis = head_frame_basis(rig)
+    ad = OnlineAdaptation(rig)
+    lopt = LandmarkOptions(robust="none", outlier_px=1e6)
+    pts = LandmarkPoints.of(rig, emb, basis, lopt)
+    x = rig.zeros()
+    x[int(rig.deltas.norm(dim=-1).amax(-1).argmax())] = 0.5  # an expression moves the points too
+    pose = look_at_head(0.6)
+    kf = crop_keyframe(
+        torch.zeros(480, 640), Intrinsics.kinect_v1().K(torch.float32), (100, 50, 500, 400), pose, x, 0, 0
+    )
+    seen = rig.neutral + torch.einsum("j,jvc->vc", _TRUE_IDENTITY[: basis.shape[0]], basis)
+    (kf,) = _with_landmarks([kf], [pose], seen, rig, emb)
+    opt = IdentityOptions(landmark_row_correlation=1.0, expression_uncertainty=0.0)
+    zero = torch.zeros(2, dtype=torch.float64)
+
+    def rows(y, p=kf.cam_from_head):
+        N, n = ad.neutral_of(y.float())
+        got = _landmark_rows(pts.at(N, n), pts, kf, p, x[None], zero, opt)
+        assert got is not None
+        return got
+
+    y = torch.zeros(basis.shape[0], dtype=torch.float64)
+    r, w, A_y, d, X, axis = rows(y)
+    assert bool((w > 0).all()) and bool((axis[0::2] == 0).all()) and bool((axis[1::2] == 1).all())
+    # the identity columns against central differences of the residuals (steps of half a unit:
+    # the points are float32 pixels, and only the projection makes the residuals non-linear)
+    for j in range(basis.shape[0]):
+        e = torch.zeros_like(y)
+        e[j] = 0.5
+        fd = (rows(y + e)[0] - rows(y - e)[0]) / 1.0
+        assert torch.allclose(A_y[:, j], fd, rtol=1e-2, atol=5e-3 * float(fd.abs().max()))
+    # the pose columns: a small rotation about the face's centre and a translation, applied to the pose
+    from torchface.adaptation.identity import _increment
+    from torchface.registration.terms.base import pose_columns
+
+    center = X.mean(0)
+    A_p = pose_columns(X, center, d).double()
+    for c in range(6):
+        dp = torch.zeros(6, dtype=torch.float64)
+        dp[c] = 1e-4
+        plus = rows(y, _increment(dp, center).compose(kf.cam_from_head))[0]
+        minus = rows(y, _increment(-dp, center).compose(kf.cam_from_head))[0]
+        fd = (plus - minus) / 2e-4
+        assert torch.allclose(A_p[:, c], fd, rtol=1e-2, atol=1e-2 * float(fd.abs().max()))
+
+
+def test_landmarks_settle_the_identity_the_depth_leaves_open(rig):
+    # depth of the nose alone leaves most of the face to the prior; the landmarks (lids, lips,
+    # brows, ...) see it, through a colour image registered 3 px off (the offset is eliminated)
+    from torchface.adaptation.identity import LandmarkPoints
+    from torchface.landmarks.embedding import embedding_for
+    from torchface.registration.options import LandmarkOptions
+
+    emb = embedding_for(rig, make=False)
+    basis = head_frame_basis(rig)
+    true = _TRUE_IDENTITY[: basis.shape[0]]
+    person = rig.neutral + torch.einsum("j,jvc->vc", true, basis)
+    model = ExpressionModel.from_rig(rig)
+    frames, truth = _person_keyframes(rig, person, rig.zeros())
+    frames = _with_landmarks(frames, truth, person, rig, emb, offset_px=(3.0, -2.0))
+    nose = rig.regions["nose"][model.index]
+    ad = OnlineAdaptation(rig)
+    pts = LandmarkPoints.of(rig, emb, basis, LandmarkOptions())
+    face = rig.regions["face"]
+    err = {}
+    for rho in (0.0, 1.0):
+        opts = IdentityOptions(iterations=6, row_correlation=1.0, sigma_m=1e-3, landmark_row_correlation=rho)
+        fit = fit_identity(
+            model, identity_model(model, basis), ad.neutral_of, frames, torch.zeros(basis.shape[0]),
+            opts, rows=nose, landmarks=pts,
+        )  # fmt: skip
+        assert (fit.landmark_rows > 0) is (rho > 0)
+        est = ad.neutral_of(fit.coeffs.float())[0]
+        err[rho] = float((est - person)[face].norm(dim=-1).median())
+    assert err[1.0] < 0.3 * err[0.0] and err[1.0] < 0.3e-3
+
+
+def test_landmarks_take_no_part_in_the_evidence_and_join_once_the_rig_adapts(rig):
+    # landmarks 4 px off on the mouth only (a landmarker's bias): an exact rig stays exact, and
+    # the identity fit reads the landmarks only once the depth has shown another face
+    from torchface.landmarks.embedding import embedding_for
+    from torchface.registration.options import LandmarkOptions
+
+    _need_renderer()
+    emb = embedding_for(rig, make=False)
+    basis = head_frame_basis(rig)
+    person = rig.neutral + torch.einsum("j,jvc->vc", _TRUE_IDENTITY[: basis.shape[0]], basis)
+    ident = IdentityOptions(row_correlation=1.0, sigma_m=0.0015)
+    for seen, other in ((rig.neutral, False), (person, True)):
+        frames, truth = _person_keyframes(rig, seen, rig.zeros())
+        frames = _with_landmarks(frames, truth, seen, rig, emb)
+        ad = OnlineAdaptation(rig, AdaptOptions(min_keyframes=3, interval=1, identity=ident))
+        ad.use_landmarks(emb, LandmarkOptions())
+        mouth = torch.as_tensor(np.concatenate([emb.groups[g] for g in ("lips_outer", "lips_inner")]))
+        for f in frames:
+            bias = torch.zeros_like(f.landmarks)
+            bias[mouth, 1] = 4.0
+            ad.keyframes.frames.append(replace(f, landmarks=f.landmarks + bias))
+        ad._new = 3
+        first = ad.update(2)
+        assert first["landmark_rows"] == 0 and first["applied"] is other
+        ad._new = 1
+        second = ad.update(3)
+        assert (second["landmark_rows"] > 0) is other and second["applied"] is other
+        if not other:
+            assert torch.equal(ad.rig().neutral, rig.neutral)

@@ -602,6 +602,31 @@ def test_the_tracker_uses_the_frames_landmarks(rig, embedding, wink_take) -> Non
     assert max(abs(float(r.weights[left] - t[left])) for r, t in zip(used, truths)) < 0.15
 
 
+def test_the_adaptation_keeps_each_keyframes_landmarks(rig, embedding, wink_take) -> None:
+    """The frames' landmarks reach the adaptation's keyframes, in the embedding's order and in
+    the keyframe crop's pixels (the identity fit's landmark rows read them)."""
+    from torchface.tracking.config import load_config
+    from torchface.tracking.tracker import Tracker
+
+    frames, _ = wink_take
+    quick = ["expression.solver.use_texture=false", "expression.solver.init_starts=0"]
+    cfg = load_config(None, [*quick, "expression.solver.init_outer_iterations=4", "adapt.min_keyframes=10"])
+    tracker = Tracker(rig, cfg, embedding=embedding)
+    for f in frames:
+        tracker.process(f)
+    online = tracker.adaptation_stage._online
+    assert online is not None and online._landmarks is not None and online._landmarks[0] is embedding
+    kept = online.keyframes.frames
+    assert kept
+    for kf in kept:
+        full = frames[kf.index].intrinsics.K(torch.float32)
+        origin = (full[:2, 2] - kf.K[:2, 2]).numpy()
+        assert kf.landmarks is not None and kf.landmark_weight is not None
+        want = frames[kf.index].landmarks.points[embedding.ids]
+        assert np.allclose(kf.landmarks.numpy() + origin, want, atol=1e-3)
+        assert kf.landmark_weight.shape == (len(embedding.ids),) and bool((kf.landmark_weight > 0).any())
+
+
 def test_the_embedding_is_got_once_at_the_first_frame_with_landmarks(rig, embedding, caplog) -> None:
     """A callable embedding is asked for at the first frame with landmarks, once; one that
     cannot be had turns the term off for the run, with a warning, and is not asked again."""
