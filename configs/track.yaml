@@ -167,12 +167,14 @@ adapt:                      # online adaptation of the rig to the person (torchf
                             # move the face most, a tracked weight's error would be learnt as the shape
                             # (measured on the exact default rig: surface error after 2 s 1.03 mm with all
                             # regions, 0.54 with these left out; 0.50 not adapting)
-    landmark_row_correlation: 300.0  # [0, 1e9] with landmarks (expression.landmarks), the keyframes' landmark
-                            # rows join the identity fit once the rig adapts, each weighed 1/this: a landmarker's
-                            # bias against the rig's embedding is the same in every keyframe and about the size
-                            # of the identity's own signal, so they may only settle what depth leaves open
-                            # (validation, 8 people per rig, seeds 2000-2007 at 20 s, surface after 2 s, ICT /
-                            # default: off 0.66 / 0.74 mm, 300 0.68 / 0.64, 1000 0.68 / 0.70, 10 0.77 / 2.94); 0: off
+    landmark_row_correlation: 0.0  # [0, 1e9] with landmarks (expression.landmarks), > 0 adds the keyframes'
+                            # landmark rows to the identity fit once the rig adapts, each weighed 1/this. Off: a
+                            # landmarker's bias against the rig's embedding is the same in every keyframe and
+                            # about the size of the identity's own signal, and it helped some people and hurt
+                            # others (surface after 2 s, ICT / default, median (worst) of 8: validation seeds
+                            # 2000-2007 at 20 s, off 0.66 (0.89) / 0.74 (1.29) mm, 300 0.68 (0.90) / 0.64 (1.06),
+                            # 1000 0.68 / 0.70, 10 0.77 / 2.94; bench/adaptation.py people, off 0.61 (0.81) /
+                            # 0.62 (0.68), 300 0.61 (0.81) / 0.68 (0.91))
   correctives:              # smooth per-vertex corrections of the neutral beyond the identity basis
                             # (torchface/adaptation/correctives.py), fitted with it
     count: 0                # [0, 2000] face harmonics (x3 axes); 0: off (on synthetic validation people

@@ -32,7 +32,8 @@ displacement of the point in pixels (the depth rows' reason) and ``rho_l``
 landmarker places a point on a face differs from the embedding's point by a pixel or so, the
 same in every keyframe (averaging keyframes does not remove it) and alike for neighbouring
 points (it regresses the whole mesh at once); at the rigs' identity scale a pixel is a
-millimetre of shape, so the landmarks may only settle what the depth leaves open.
+millimetre of shape, so the landmarks may only settle what the depth leaves open. Measured on
+synthetic people they helped some and hurt others as much (configs/track.yaml): off by default.
 
 The same fit takes any modes whose coefficients are N(0, 1) a priori: the smooth corrections of
 ``correctives`` (scaled by their prior std) join the identity modes as further columns.
@@ -102,7 +103,7 @@ class IdentityOptions:
     skip_regions: list[str] = field(
         default_factory=lambda: ["mouth", "eye_left", "eye_right", "brow_left", "brow_right"]
     )
-    landmark_row_correlation: float = ranged(300.0, 0.0, 1e9)
+    landmark_row_correlation: float = ranged(0.0, 0.0, 1e9)
 
 
 @dataclass(frozen=True)

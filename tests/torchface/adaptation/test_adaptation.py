@@ -458,7 +458,7 @@ def test_landmarks_take_no_part_in_the_evidence_and_join_once_the_rig_adapts(rig
     emb = embedding_for(rig, make=False)
     basis = head_frame_basis(rig)
     person = rig.neutral + torch.einsum("j,jvc->vc", _TRUE_IDENTITY[: basis.shape[0]], basis)
-    ident = IdentityOptions(row_correlation=1.0, sigma_m=0.0015)
+    ident = IdentityOptions(row_correlation=1.0, sigma_m=0.0015, landmark_row_correlation=300.0)
     for seen, other in ((rig.neutral, False), (person, True)):
         frames, truth = _person_keyframes(rig, seen, rig.zeros())
         frames = _with_landmarks(frames, truth, seen, rig, emb)
