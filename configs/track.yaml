@@ -81,6 +81,8 @@ expression:                 # the non-rigid stage: blendshape weights by a MAP f
     inner_iterations: 4     # [1, 100] box-constrained Gauss-Newton iterations per round
     max_distance_m: 0.01    # (0, 1] correspondence gate
     max_normal_angle_deg: 60.0  # (0, 90]
+    geometry_normals: data  # the point-to-plane direction: data (the depth's 3 x 3 stencil normal) or model
+                            # (the model's at the round's weights: its neutral's plus each shape's change, blended)
     edge_rel: 0.02          # (0, 10] depth discontinuity: a neighbour differs by more than this x depth
     texture_huber: 0.02     # (0, 10] Huber threshold of the photometric residuals
     texture_regions: [mouth, eye_left, eye_right, brow_left, brow_right]  # rig regions; missing ones skipped

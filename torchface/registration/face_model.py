@@ -41,6 +41,9 @@ class ExpressionModel:
     albedo: (L, N) grey albedo of the subsample from the rig's texture, low-passed at each of
         ``albedo_sigma`` (L,) texels (std); None when the rig has no texture. ``texels_per_m``
         (N,): the texture's resolution around each vertex (texels per metre of surface)
+    normal_deltas: (m, N, 3) each shape's change of the vertex normals at full weight (the
+        normals of ``neutral + delta_k`` less the neutral's), made by ``from_rig`` for
+        ``geometry_normals: model`` (``blended_normals``), else None
     """
 
     index: Tensor
@@ -53,6 +56,7 @@ class ExpressionModel:
     albedo: Tensor | None = None
     albedo_sigma: Tensor | None = None
     texels_per_m: Tensor | None = None
+    normal_deltas: Tensor | None = None
 
     def __post_init__(self) -> None:
         # every round flattens the deltas to (m, 3N) for the blend (``View.of``): on a layout
@@ -95,13 +99,16 @@ class ExpressionModel:
             texture_gain=gain,
             texture_rows=rows,
             **_albedo_fields(rig, idx),
+            normal_deltas=_normal_deltas(rig, idx) if opt.geometry_normals == "model" else None,
         )
 
     def reshaped(self, rig: Rig) -> ExpressionModel:
         """This model for ``rig``, a rig of the same topology, regions and texture with other
         geometry (one adapted to a person): the subsample, texture weights and albedo are kept
         (they depend on the regions and the texture, and rebuilding the albedo costs ~0.1 s),
-        the neutral, its normals and the deltas are ``rig``'s."""
+        the neutral, its normals and the deltas are ``rig``'s (the shapes' normal changes are
+        kept too: an identity moves them little, and remaking them costs a normal computation
+        per shape)."""
         i = self.index
         deltas = rig.deltas[:, i].to(self.deltas.dtype)
         return replace(
@@ -151,6 +158,16 @@ class ExpressionModel:
             x.shape[0], *self.neutral.shape
         )
 
+    def blended_normals(self, x: Tensor) -> Tensor:
+        """(B, N, 3) unit model-frame normals at weights x (B, m): the neutral's plus the
+        shapes' changes, blended (``normal_deltas``; the neutral's without them)."""
+        if self.normal_deltas is None:
+            return self.neutral_normals.expand(x.shape[0], -1, -1)
+        # n[b, v, c] = n0[v, c] + sum_k x[b, k] dn[k, v, c]
+        dn = (x @ self.normal_deltas.reshape(self.normal_deltas.shape[0], -1)).view(x.shape[0], -1, 3)
+        n = self.neutral_normals + dn
+        return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
     def rows(self, directions: Tensor, vertices: Tensor | None = None) -> Tensor:
         """Jacobian rows ``A[n, k] = directions[n] . deltas[k, vertices[n]]``: (K, 3) -> (K, m);
         ``vertices`` (K,): the rows' positions in the subsample (None: row n is vertex n)."""
@@ -164,6 +181,14 @@ class ExpressionModel:
 # texel stds of the albedo's low-pass levels: camera pixels from 0.3 mm (a close-up of a
 # detailed texture) to several mm on the face are covered by interpolating between them
 _ALBEDO_SIGMAS = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
+
+
+def _normal_deltas(rig: Rig, index: Tensor) -> Tensor:
+    """(m, N, 3) float32: the vertex normals of ``neutral + delta_k`` less the neutral's, at the
+    subsample ``index``."""
+    n0 = rig.normals(rig.neutral)
+    out = [rig.normals(rig.neutral + d)[index] - n0[index] for d in rig.deltas]
+    return torch.stack(out).float() if out else n0.new_zeros(0, index.shape[0], 3).float()
 
 
 def _albedo_fields(rig: Rig, index: Tensor) -> dict[str, Any]:

@@ -24,6 +24,10 @@ IrisUse = Literal["auto", "on", "off"]
 """Whether the iris landmarks take part (``LandmarkOptions.irises``)."""
 IRIS_USES: tuple[IrisUse, ...] = get_args(IrisUse)
 
+GeometryNormals = Literal["data", "model"]
+"""The geometry term's point-to-plane direction (``ExpressionOptions.geometry_normals``)."""
+GEOMETRY_NORMALS: tuple[GeometryNormals, ...] = get_args(GeometryNormals)
+
 
 def _default_groups() -> dict[str, float]:
     # measured on renders of the default and ICT rigs (our landmarker against the embedding's
@@ -110,6 +114,10 @@ class ExpressionOptions:
     inner_iterations: int = ranged(4, 1, 100)  # solver iterations per round
     max_distance_m: float = ranged(0.01, 0, 1, lo_open=True)  # correspondence gate
     max_normal_angle_deg: float = ranged(60.0, 0, 90, lo_open=True)  # model vs data normal
+    # the point-to-plane direction (``terms.geometry``): ``data`` the depth's normal (a 3 x 3
+    # stencil: noisy on Kinect depth), ``model`` the model's at the round's weights (its neutral
+    # normals plus each shape's change of them, blended, ``ExpressionModel.normal_deltas``)
+    geometry_normals: GeometryNormals = "data"
     # depth discontinuity: neighbour differs by more than this x depth
     edge_rel: float = ranged(0.02, 0, 10, lo_open=True)
     # intensity residual beyond which texture weights fall off (Huber)
@@ -168,6 +176,10 @@ class ExpressionOptions:
             raise ExpressionError(f"init_starts: expected >= 0, got {self.init_starts}")
         if not self.init_distance_m > 0:
             raise ExpressionError(f"init_distance_m: expected > 0, got {self.init_distance_m}")
+        if self.geometry_normals not in GEOMETRY_NORMALS:
+            raise ExpressionError(
+                f"geometry_normals: expected one of {list(GEOMETRY_NORMALS)}, got {self.geometry_normals!r}"
+            )
         if self.texture_regions_only and not self.texture_region_gain > 1:
             raise ExpressionError(
                 f"texture_region_gain: expected > 1 with texture_regions_only (the rows are the "

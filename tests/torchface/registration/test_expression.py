@@ -576,3 +576,68 @@ def test_min3x3_is_the_neighbourhood_minimum() -> None:
             for j in range(7):
                 ref = img[b, max(i - 1, 0) : i + 2, max(j - 1, 0) : j + 2].min()
                 assert float(got[b, i, j]) == float(ref)
+
+
+def test_blended_normals_are_each_shapes_normals_and_near_the_blended_meshs(rig) -> None:
+    opt = ExpressionOptions(max_vertices=800, geometry_normals="model")
+    model = ExpressionModel.from_rig(rig, opt)
+    assert model.normal_deltas is not None and model.normal_deltas.shape == model.deltas.shape
+    assert ExpressionModel.from_rig(rig, ExpressionOptions(max_vertices=800)).normal_deltas is None
+    idx = model.index
+    k = rig.index("jawOpen")
+    x = torch.zeros(1, rig.num_shapes)
+    x[0, k] = 1.0
+    # one shape at full weight: that shape's own normals (the rig's normal computation, a reference)
+    want = rig.normals(rig.neutral + rig.deltas[k])[idx]
+    torch.testing.assert_close(model.blended_normals(x)[0], want.float(), rtol=0, atol=1e-5)
+    # a mix: within a few degrees of the blended mesh's normals where the face moves
+    w = true_weights(rig)[None]
+    mesh = rig.normals(rig.evaluate(w[0]))[idx].float()
+    cos = (model.blended_normals(w)[0] * mesh).sum(-1).clamp(-1, 1)
+    moved = (rig.evaluate(w[0]) - rig.neutral)[idx].norm(dim=-1) > 1e-3
+    assert float(torch.rad2deg(torch.acos(cos[moved])).median()) < 2.0
+    neutral_cos = (model.neutral_normals * mesh).sum(-1).clamp(-1, 1)
+    assert float(cos[moved].mean()) > float(neutral_cos[moved].mean())
+    # a rig of other geometry keeps them (``reshaped``)
+    assert model.reshaped(rig).normal_deltas is model.normal_deltas
+
+
+def test_model_normal_rows_point_along_the_posed_blended_normals(rig, frames) -> None:
+    pose, _, posed = frames
+    opt = ExpressionOptions(max_vertices=800, geometry_normals="model")
+    model = ExpressionModel.from_rig(rig, opt)
+    images = images_of(posed)
+    x0 = true_weights(rig)[None] * 0.8
+    view = View.of(model, pose, x0, images.K)
+    corr = associate(model, pose, x0, images, opt, view)
+    from torchface.registration.terms.base import FitState, Unknowns
+    from torchface.registration.terms.geometry import GeometryTerm
+
+    state = FitState(
+        model, images, opt, pose, x0, view, Unknowns(rig.num_shapes, False), x0.new_zeros(1, 3),
+        x0.new_zeros(1, 6), True, False,
+    )  # fmt: skip
+    rows = GeometryTerm().rows(state)
+    n = model.blended_normals(x0) @ pose.rotation.mT
+    torch.testing.assert_close(rows.directions, n)
+    # the residual at x0 is the distance along that normal, as the data-normal rows' is along theirs
+    ok = corr.valid[0]
+    r = ((view.X - corr.points) * n).sum(-1)[0]
+    A = jacobian(model, pose, rows)[0]
+    torch.testing.assert_close((A @ x0[0] - rows.b[0])[ok], r[ok], rtol=1e-4, atol=1e-6)
+
+
+def test_model_normals_fit_the_rendered_expression(rig, frames) -> None:
+    """As ``test_warm_started_fit_recovers_the_rendered_expression`` (depth only), with the
+    model's normals as the rows' directions: the same answer from the same start."""
+    pose, _, posed = frames
+    truth = true_weights(rig)[None]
+    start = (truth + 0.1 * torch.rand(1, rig.num_shapes, generator=torch.Generator().manual_seed(1))).clamp(
+        0, 1
+    )
+    for normals in ("data", "model"):
+        opt = ExpressionOptions(use_texture=False, outer_iterations=3, geometry_normals=normals)
+        res = fit_expression(ExpressionModel.from_rig(rig, opt), images_of(posed), pose, start, opt)
+        err = (rig.evaluate(res.weights[0]) - rig.evaluate(truth[0])).norm(dim=-1)
+        assert float(err.median()) < 2e-4, normals
+        assert float(res.geometry_rms_m[0]) < 1e-3

@@ -4,7 +4,10 @@
 ``v(x) = R (neutral_v + sum_k x_k delta_kv) + t``, each paired with the depth pixel it projects
 to (``q_v``, back-projected, with the data normal ``n_v``: ``torchface.geometry.projective``).
 For fixed pairs the residual is linear in x: ``r = A x - b`` with ``A[v, k] = (R^T n_v) .
-delta_kv`` and ``b_v = -n_v . (R neutral_v + t - q_v)``. A pair is rejected on a hole or a depth
+delta_kv`` and ``b_v = -n_v . (R neutral_v + t - q_v)``. With ``geometry_normals: model`` n_v is
+the model's normal at the round's weights instead (``ExpressionModel.blended_normals``), held
+for the round: the data normal of a 3 x 3 stencil on Kinect depth turns by tens of degrees from
+pixel to pixel, and each row carries that noise. A pair is rejected on a hole or a depth
 edge in the stencil, a distance over the round's gate, data and model normals more than
 ``max_normal_angle_deg`` apart, or a model normal facing away from the camera.
 """
@@ -61,13 +64,16 @@ def associate(
     return Correspondences(q, nd, ok)
 
 
-def geometry_rows(corr: Correspondences, view: View, options: ExpressionOptions) -> Rows:
+def geometry_rows(
+    corr: Correspondences, view: View, options: ExpressionOptions, normals: Tensor | None = None
+) -> Rows:
     """Point-to-plane rows for fixed correspondences at the view's x: ``r(x') = n . (X(x') - q)
     = A x' - b`` exactly (linear in x'), ``b = -n . (X - moved - q)`` (``X - moved``: the posed
-    neutral)."""
-    nd, q, ok = corr.normals, corr.points, corr.valid
-    b = torch.where(ok, -((view.X - view.moved - q) * nd).sum(-1), 0.0)
-    return Rows(b, ok.to(b.dtype) / options.sigma_geo_m**2, nd, view.X)
+    neutral). ``n``: the data normals, or ``normals`` (B, N, 3) camera frame (the model's:
+    ``geometry_normals: model``), held for the round."""
+    n, q, ok = (corr.normals if normals is None else normals), corr.points, corr.valid
+    b = torch.where(ok, -((view.X - view.moved - q) * n).sum(-1), 0.0)
+    return Rows(b, ok.to(b.dtype) / options.sigma_geo_m**2, n, view.X)
 
 
 class GeometryTerm(RowTerm):
@@ -77,4 +83,7 @@ class GeometryTerm(RowTerm):
 
     def rows(self, state: FitState) -> Rows:
         corr = associate(state.model, state.pose, state.x, state.images, state.options, state.view)
-        return geometry_rows(corr, state.view, state.options)
+        normals = None
+        if state.options.geometry_normals == "model":
+            normals = state.model.blended_normals(state.x) @ state.pose.rotation.mT
+        return geometry_rows(corr, state.view, state.options, normals)
