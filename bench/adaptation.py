@@ -3,10 +3,11 @@ template as it is, with the template adapting while it tracks, and with their ow
 
 People: ``synthetic_user`` of the ICT face kit (identities from its 10 modes) and of the default
 rig (its 8 modes), each with its own expressions (every delta scaled, given a smooth gain field,
-some smoothed, some mixed with a neighbour shape); seeds 1000 + i, none of which chose a setting
-(the settings were chosen on seed 101 driven by ``alex_rom_4`` at 20 s). Each person performs a
-held-out real ARKit take (``alex_rom_3``, from ``--start`` s; the prior is fitted on the other two
-takes, as ``bench/track.py``) with head motion, at 0.6-0.9 m, with Kinect v1 noise.
+some smoothed, some mixed with a neighbour shape); seeds 1000 + i (``--first-seed``), none of
+which chose a setting (the settings were chosen on seed 101 driven by ``alex_rom_4`` at 20 s, and
+on seeds 2000-2007 at 20 s). Each person performs a held-out real ARKit take (``alex_rom_3``,
+from ``--start`` s; the prior is fitted on the other two takes, as ``bench/track.py``) with head
+motion, at 0.6-0.9 m, with Kinect v1 noise.
 
 Figures per person and variant:
 - ``surf_2s``: the tracked face surface against the truth, in the camera frame (the rig in use,
@@ -203,6 +204,8 @@ def main() -> None:
     args.work.mkdir(parents=True, exist_ok=True)
     track_work = Path("/tmp/torchface-bench-track")
     track_work.mkdir(parents=True, exist_ok=True)
+    if any(o.split("=", 1)[0].strip() == "adapt.enabled" for o in args.set):
+        ap.error("--set adapt.enabled: the variants say whether they adapt")
     variants = args.variants.split(",")
     unknown = [v for v in variants if v.removesuffix("+lmk") not in VARIANTS]
     if unknown:
@@ -223,7 +226,8 @@ def main() -> None:
             distance = 0.6 + 0.3 * (i % 4) / 3  # 0.6, 0.7, 0.8, 0.9 m
             # the takes of a textured rig look the same either way
             look = "" if args.appearance == "rig" or template.texture is not None else f"_{args.appearance}"
-            at = "" if args.start == 60.0 else f"_at{args.start:g}"  # the benchmark's takes keep their names
+            # the benchmark's takes keep their names
+            at = "" if args.start == ap.get_default("start") else f"_at{args.start:g}"
             seq = take(
                 person,
                 args.work / f"{rig_name}_{seed}_{args.frames}{look}{at}",
@@ -283,6 +287,7 @@ def main() -> None:
     cols = ["rig", "person", "dist_m", "variant", "surf_2s", "surf_p95", "surf_n_2s", "s1", "s2", "s3", "s4",
             "s5", "mae", *KEYS.values(), "ratio", "ratio_cal", "adapt_ms", "cpu_med", "updates"]  # fmt: skip
     report(args.name, cols, rows + summary, {"frames": args.frames, "start_s": args.start, "set": args.set,
+                                              "first_seed": args.first_seed,
                                               "wall_s": round(time.perf_counter() - t0, 1)})  # fmt: skip
 
 

@@ -11,7 +11,7 @@ Each Gauss-Newton iteration pairs vertices with the keyframe's depth (the geomet
 projective association and rejections, ``terms.geometry.associate``) and minimises
 
     sum_f sum_v (n_fv . (X_fv - q_fv))^2 / (rho (sigma^2 + (u d_fv)^2)) + |y|^2
-        + sum_f |(w_f, tau_f)|^2_P
+        + sum_f |(w_f, tau_f)|^2_P  (+ the landmarks' rows and their offsets' prior, below)
 
 with n_fv the normal of the posed neutral (the model's, not the depth's) and d_fv = n_fv . R_f
 sum_k x_fk D_kv the keyframe's expression displacement there. The template's expressions are the
@@ -41,7 +41,8 @@ The same fit takes any modes whose coefficients are N(0, 1) a priori: the smooth
 ``rho`` (``row_correlation``) counts how many rows make one independent measurement: Kinect
 depth noise is correlated over several pixels and the subsample has several vertices per such
 patch, so without it thousands of rows would drown the prior and fit the noise. The poses are
-eliminated per keyframe (Schur complement on the 6 x 6 blocks), so a keyframe costs one
+eliminated per keyframe (Schur complement on the 8 x 8 blocks: the rigid correction and the
+landmarks' offset), so a keyframe costs one
 association and one (K x (k + 8)) Jacobian per iteration.
 """
 
@@ -130,7 +131,7 @@ class LandmarkPoints:
         idx = torch.as_tensor(embedding.vertices, dtype=torch.long)
         w = torch.as_tensor(embedding.weights, dtype=torch.float32)
         # modes[j, k, c] = sum_i w[k, i] basis[j, idx[k, i], c]
-        modes = torch.einsum("ki,jkic->jkc", w, basis.float()[:, idx])
+        modes = torch.einsum("ki,jkic->jkc", w, basis[:, idx].float())
         point_modes = replace(model, deltas=modes, deltas_cnk=modes.permute(2, 1, 0).contiguous())
         return cls(model, point_modes, idx, w, options)
 
@@ -165,7 +166,7 @@ def identity_model(model: ExpressionModel, basis: Tensor) -> ExpressionModel:
     """``model`` with the identity modes (k, V, 3) of its vertices as its shapes: its ``rows``
     then give the identity's Jacobian rows."""
     modes = basis[:, model.index].to(model.neutral.dtype)
-    return replace(model, deltas=modes, deltas_cnk=modes.permute(2, 1, 0).contiguous())
+    return replace(model, deltas=modes, deltas_cnk=modes.permute(2, 1, 0).contiguous(), normal_deltas=None)
 
 
 def with_neutral(model: ExpressionModel, neutral: Tensor, normals: Tensor) -> ExpressionModel:

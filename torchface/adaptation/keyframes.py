@@ -45,8 +45,9 @@ class Keyframe:
     (the principal point shifted by the crop's origin); cam_from_head (1,) float32 as tracked;
     weights (m,) as tracked; index: the frame's index; version: the adaptation update the
     frame was tracked with; landmarks: (L, 2) the frame's landmarks in the crop's pixels, in the
-    order of the rig's landmark embedding (non-finite: not observed), and landmark_weight (L,)
-    their prior weights (the expression fit's target: confidence x group; 0: left out), or None
+    order of the rig's landmark embedding, and landmark_weight (L,)
+    their prior weights (the expression fit's target: confidence x group; 0: left out or not
+    observed), or None
     (the frame had none)."""
 
     depth: Tensor

@@ -102,7 +102,10 @@ class OnlineAdaptation:
         )
         self.identity_count = self.basis.shape[0]
         # the identity's own subsample: far fewer rows than the expression fit needs
-        sub = replace(self.association, max_vertices=self.options.identity.max_vertices)
+        # (the identity fit's rows run along the model's normals of its own: no shapes' normals)
+        sub = replace(
+            self.association, max_vertices=self.options.identity.max_vertices, geometry_normals="data"
+        )
         self.model = ExpressionModel.from_rig(template, sub)
         self.modes = identity_model(self.model, self.basis)
         ident = self.options.identity
@@ -123,9 +126,11 @@ class OnlineAdaptation:
 
     def use_landmarks(self, embedding: LandmarkEmbedding, options: LandmarkOptions) -> None:
         """The keyframes' landmarks (``offer``) are in this embedding's order: once the rig adapts,
-        the identity fit adds their reprojection rows (``identity`` module docstring). They take
-        no part in the evidence: a landmarker's bias against the embedding is no sign that the
-        face is not the rig's, and an exact rig stays as it is."""
+        the identity fit adds their reprojection rows (``identity`` module docstring; with
+        ``landmark_row_correlation`` > 0). They take no part in the decision to adapt: a
+        landmarker's bias against the embedding is no sign that the face is not the rig's, and
+        an exact rig stays as it is (once adapting, an update's recorded ``evidence`` includes
+        them)."""
         self._landmarks = (embedding, options)
 
     def neutral_of(self, y: Tensor) -> tuple[Tensor, Tensor]:
@@ -177,9 +182,10 @@ class OnlineAdaptation:
         self._last = index
         self._add_correctives()
         points = None
-        if self._adapting and self._landmarks is not None:  # the evidence is the depth's alone
-            embedding, lopt = self._landmarks
-            points = LandmarkPoints.of(self.template, embedding, self.basis, lopt)
+        landmarks = self._landmarks
+        # not while held: whether to adapt is the depth's decision alone
+        if self._adapting and landmarks is not None and self.options.identity.landmark_row_correlation > 0:
+            points = LandmarkPoints.of(self.template, landmarks[0], self.basis, landmarks[1])
         fit = fit_identity(
             self.model,
             self.modes,

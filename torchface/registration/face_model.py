@@ -43,7 +43,7 @@ class ExpressionModel:
         (N,): the texture's resolution around each vertex (texels per metre of surface)
     normal_deltas: (m, N, 3) each shape's change of the vertex normals at full weight (the
         normals of ``neutral + delta_k`` less the neutral's), made by ``from_rig`` for
-        ``geometry_normals: model`` (``blended_normals``), else None
+        ``geometry_normals`` other than ``data`` (``blended_normals``), else None
     """
 
     index: Tensor
@@ -99,7 +99,7 @@ class ExpressionModel:
             texture_gain=gain,
             texture_rows=rows,
             **_albedo_fields(rig, idx),
-            normal_deltas=_normal_deltas(rig, idx) if opt.geometry_normals == "model" else None,
+            normal_deltas=_normal_deltas(rig, idx) if opt.geometry_normals != "data" else None,
         )
 
     def reshaped(self, rig: Rig) -> ExpressionModel:

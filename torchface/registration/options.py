@@ -24,7 +24,7 @@ IrisUse = Literal["auto", "on", "off"]
 """Whether the iris landmarks take part (``LandmarkOptions.irises``)."""
 IRIS_USES: tuple[IrisUse, ...] = get_args(IrisUse)
 
-GeometryNormals = Literal["data", "model"]
+GeometryNormals = Literal["data", "model", "auto"]
 """The geometry term's point-to-plane direction (``ExpressionOptions.geometry_normals``)."""
 GEOMETRY_NORMALS: tuple[GeometryNormals, ...] = get_args(GeometryNormals)
 
@@ -116,7 +116,11 @@ class ExpressionOptions:
     max_normal_angle_deg: float = ranged(60.0, 0, 90, lo_open=True)  # model vs data normal
     # the point-to-plane direction (``terms.geometry``): ``data`` the depth's normal (a 3 x 3
     # stencil: noisy on Kinect depth), ``model`` the model's at the round's weights (its neutral
-    # normals plus each shape's change of them, blended, ``ExpressionModel.normal_deltas``)
+    # normals plus each shape's change of them, blended, ``ExpressionModel.normal_deltas``);
+    # ``auto`` is ``model`` here, and the tracker's ``data`` for a track's first fit and while it
+    # fits a rig to another face (``torchface.tracking.expression``): the model's normals are a
+    # good direction only where the model is the person's surface, near the answer (from a start
+    # far from it the model's normals are another expression's: the depth's converge faster)
     geometry_normals: GeometryNormals = "data"
     # depth discontinuity: neighbour differs by more than this x depth
     edge_rel: float = ranged(0.02, 0, 10, lo_open=True)

@@ -116,7 +116,10 @@ class ExpressionConfig:
     weights: dict[str, float] = ranged_items(dict, 0, 1)
     texture_reference: TextureReference = "rig"
     joint: bool = True
-    solver: ExpressionOptions = field(default_factory=ExpressionOptions)
+    # the tracker's fit directs its depth rows along the model's normals where the rig is the
+    # person's (``geometry_normals: auto``: ``tracking.expression``); the bare fit's default
+    # keeps the depth's, whose start may be far from the answer
+    solver: ExpressionOptions = field(default_factory=lambda: ExpressionOptions(geometry_normals="auto"))
     landmarks: LandmarkOptions = field(default_factory=LandmarkOptions)
 
     def __post_init__(self) -> None:

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -77,12 +77,14 @@ class ExpressionStep:
 class StageParts:
     """What ``ExpressionStage`` fits one rig with: the rig, its ``ExpressionModel`` (None with
     ``fit: false``), the landmarks' points on it (None: made at the next frame with landmarks)
-    and whether its texture differs from the rig's before it."""
+    and whether its texture differs from the rig's before it; own_surface: whether the rig is
+    taken for the person's own surface (``_is_own_surface``)."""
 
     rig: Rig
     model: ExpressionModel | None
     landmarks: LandmarkRig | None
     retextured: bool
+    own_surface: bool = True
 
 
 class ExpressionStage:
@@ -105,6 +107,7 @@ class ExpressionStage:
         self._rig = rig
         self._embedding = embedding
         self._landmarks: LandmarkRig | None = None  # made at the first frame with landmarks
+        self._own_surface = _is_own_surface(rig)  # geometry_normals: auto
         # the prior for a history of k = 0..n previous solutions (index k)
         self._priors = [] if prior is None else [prior.shorter(k) for k in range(prior.n + 1)]
         self._keep = 0 if prior is None else prior.n  # previous solutions the prior looks at
@@ -146,7 +149,7 @@ class ExpressionStage:
         landmarks = None
         if self._landmarks is not None and embedding is not None and not callable(embedding):
             landmarks = LandmarkRig.of(rig, embedding, self._config.landmarks)
-        return StageParts(rig, model, landmarks, retexture)
+        return StageParts(rig, model, landmarks, retexture, _is_own_surface(rig))
 
     def set_parts(self, parts: StageParts) -> None:
         """Fit with ``parts`` (``parts_for``) from the next frame on; the history and the
@@ -157,6 +160,7 @@ class ExpressionStage:
         self._rig = parts.rig
         self._model = parts.model
         self._landmarks = parts.landmarks  # None: made at the next frame with landmarks
+        self._own_surface = parts.own_surface
         if parts.retextured:
             self._aim_at_rig()
 
@@ -220,6 +224,11 @@ class ExpressionStage:
         if self._model is None:
             return ExpressionStep(expression.clone())  # each result its own tensor
         opt = self._config.solver
+        if opt.geometry_normals == "auto":
+            # a track's first fit starts far from the answer, where the model's normals are
+            # another expression's: the depth's there, and for a rig fitted to another face
+            own = self._own_surface and not self._fresh
+            opt = replace(opt, geometry_normals="model" if own else "data")
         pose = Rigid(cam_from_head.rotation.float()[None], cam_from_head.translation.float()[None])
         # the box of the current expression (an open jaw reaches well below the neutral's chin),
         # from the model posed as the fit's first round poses it: the fit takes that view over
@@ -262,6 +271,19 @@ class ExpressionStage:
         self._history.append(x.detach().clone())
         del self._history[: max(0, len(self._history) - self._keep)]
         return ExpressionStep(x, refined, _stats(res), target)
+
+
+def _is_own_surface(rig: Rig) -> bool:
+    """Whether ``rig`` is taken for the person's own surface, whose normals may direct the
+    geometry term (``geometry_normals: auto``): any rig except one the adaptation has fitted to
+    another face (``meta['adaptation']`` with updates applied), unless it was calibrated to the
+    person (``meta['calibration']``) and only refined. Measured on bench/adaptation.py's people:
+    the model's normals bring the exact rigs' ARKit MAE down (ICT 0.031 to 0.027, default 0.036
+    to 0.034) and raise the adapted template's on ICT (0.060 to 0.067)."""
+    if "calibration" in rig.meta:
+        return True
+    adaptation = rig.meta.get("adaptation")
+    return not (isinstance(adaptation, dict) and adaptation.get("updates", 0))
 
 
 def _stats(res: ExpressionResult) -> dict[str, float]:

@@ -448,9 +448,9 @@ def test_landmarks_settle_the_identity_the_depth_leaves_open(rig):
     assert err[1.0] < 0.3 * err[0.0] and err[1.0] < 0.3e-3
 
 
-def test_landmarks_take_no_part_in_the_evidence_and_join_once_the_rig_adapts(rig):
-    # landmarks 4 px off on the mouth only (a landmarker's bias): an exact rig stays exact, and
-    # the identity fit reads the landmarks only once the depth has shown another face
+def test_landmarks_join_the_identity_fit_only_once_the_depth_has_shown_another_face(rig):
+    # landmarks 4 px off on the lips (a landmarker's bias) do not make an exact rig adapt: the
+    # decision is the depth's, and the landmarks join the fit only after it
     from torchface.landmarks.embedding import embedding_for
     from torchface.registration.options import LandmarkOptions
 

@@ -602,7 +602,7 @@ def test_blended_normals_are_each_shapes_normals_and_near_the_blended_meshs(rig)
     assert model.reshaped(rig).normal_deltas is model.normal_deltas
 
 
-def test_model_normal_rows_point_along_the_posed_blended_normals(rig, frames) -> None:
+def test_model_normal_rows_point_along_the_posed_expressions_normals(rig, frames) -> None:
     pose, _, posed = frames
     opt = ExpressionOptions(max_vertices=800, geometry_normals="model")
     model = ExpressionModel.from_rig(rig, opt)
@@ -613,31 +613,42 @@ def test_model_normal_rows_point_along_the_posed_blended_normals(rig, frames) ->
     from torchface.registration.terms.base import FitState, Unknowns
     from torchface.registration.terms.geometry import GeometryTerm
 
-    state = FitState(
-        model, images, opt, pose, x0, view, Unknowns(rig.num_shapes, False), x0.new_zeros(1, 3),
-        x0.new_zeros(1, 6), True, False,
-    )  # fmt: skip
-    rows = GeometryTerm().rows(state)
-    n = model.blended_normals(x0) @ pose.rotation.mT
-    torch.testing.assert_close(rows.directions, n)
-    # the residual at x0 is the distance along that normal, as the data-normal rows' is along theirs
+    def rows_of(model, opt, first=False):
+        state = FitState(
+            model, images, opt, pose, x0, view, Unknowns(rig.num_shapes, False), x0.new_zeros(1, 3),
+            x0.new_zeros(1, 6), first, False,
+        )  # fmt: skip
+        return GeometryTerm().rows(state)
+
+    # a frame's first round (the previous frame's weights) takes the depth's normals
+    torch.testing.assert_close(rows_of(model, opt, first=True).directions, corr.normals)
+    rows = rows_of(model, opt)
+    # the posed mesh's own normals at x0 (the rig's normal computation), camera frame
+    mesh = rig.normals(rig.evaluate(x0[0]))[model.index].float() @ pose.rotation[0].T
     ok = corr.valid[0]
-    r = ((view.X - corr.points) * n).sum(-1)[0]
+    cos = (rows.directions[0] * mesh).sum(-1).clamp(-1, 1)
+    assert float(torch.rad2deg(torch.acos(cos[ok])).median()) < 2.0
+    assert not torch.allclose(rows.directions[0, ok], corr.normals[0, ok], atol=1e-2)  # not the data's
+    # the residual at x0 is the distance along that normal
+    r = ((view.X - corr.points) * rows.directions).sum(-1)[0]
     A = jacobian(model, pose, rows)[0]
     torch.testing.assert_close((A @ x0[0] - rows.b[0])[ok], r[ok], rtol=1e-4, atol=1e-6)
+    # a model made without the shapes' normal changes cannot give them: an error, not the neutral's
+    bare = ExpressionModel.from_rig(rig, ExpressionOptions(max_vertices=800))
+    with pytest.raises(ExpressionError, match="normal_deltas"):
+        rows_of(bare, opt)
 
 
-def test_model_normals_fit_the_rendered_expression(rig, frames) -> None:
-    """As ``test_warm_started_fit_recovers_the_rendered_expression`` (depth only), with the
-    model's normals as the rows' directions: the same answer from the same start."""
+@pytest.mark.parametrize("normals", ["data", "model"])
+def test_model_normals_fit_the_rendered_expression(rig, frames, normals: str) -> None:
+    """As ``test_warm_started_fit_recovers_the_rendered_expression`` (depth only), with either
+    normal as the rows' direction: the same answer from the same start."""
     pose, _, posed = frames
     truth = true_weights(rig)[None]
-    start = (truth + 0.1 * torch.rand(1, rig.num_shapes, generator=torch.Generator().manual_seed(1))).clamp(
-        0, 1
-    )
-    for normals in ("data", "model"):
-        opt = ExpressionOptions(use_texture=False, outer_iterations=3, geometry_normals=normals)
-        res = fit_expression(ExpressionModel.from_rig(rig, opt), images_of(posed), pose, start, opt)
-        err = (rig.evaluate(res.weights[0]) - rig.evaluate(truth[0])).norm(dim=-1)
-        assert float(err.median()) < 2e-4, normals
-        assert float(res.geometry_rms_m[0]) < 1e-3
+    gen = torch.Generator().manual_seed(1)
+    start = (truth + 0.1 * torch.rand(1, rig.num_shapes, generator=gen)).clamp(0, 1)
+    opt = ExpressionOptions(use_texture=False, outer_iterations=3, geometry_normals=normals)  # type: ignore[arg-type]
+    res = fit_expression(ExpressionModel.from_rig(rig, opt), images_of(posed), pose, start, opt)
+    err = (rig.evaluate(res.weights[0]) - rig.evaluate(truth[0])).norm(dim=-1)
+    assert float(err.median()) < 2e-4
+    assert float(res.geometry_rms_m[0]) < 1e-3

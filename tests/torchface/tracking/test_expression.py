@@ -58,3 +58,47 @@ def test_a_fit_reports_its_statistics_and_refines_the_pose_only_when_joint(joint
         assert after < 0.5 * before, (before, after)
     else:
         assert step.cam_from_head is None
+
+
+def test_auto_normals_follow_the_model_only_where_the_rig_is_the_persons_and_the_track_runs(
+    monkeypatch,
+) -> None:
+    """``geometry_normals: auto``: the depth's normals for a track's first fit and for a rig the
+    adaptation fitted to another face; the model's for any other rig once the track runs (a
+    calibrated rig's too, refined or not)."""
+    import torchface.tracking.expression as stage_module
+
+    try:
+        import_pyrender()
+    except ImportError as e:
+        pytest.skip(f"rendering needs the 'render' extra: {e}")
+    seen: list[str] = []
+    real = stage_module.fit_expression
+
+    def spy(*args, **kwargs):
+        seen.append(args[4].geometry_normals)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(stage_module, "fit_expression", spy)
+    rig = make_face_rig().to(dtype=torch.float32)
+    pose = head_pose(3.0, 0.0, 0.0)
+    frame = render_frames(rig, [pose], noise_seed=None, wall_m=1.6)[0]
+    depth = torch.from_numpy(np.nan_to_num(frame.depth.astype(np.float32)))
+    K = frame.intrinsics.K(torch.float32)
+    config = ExpressionConfig()
+    assert config.solver.geometry_normals == "auto"
+    adapted = dataclasses.replace(rig, meta={**rig.meta, "adaptation": {"updates": 2}})
+    calibrated = dataclasses.replace(adapted, meta={**adapted.meta, "calibration": {}})
+    held = dataclasses.replace(rig, meta={**rig.meta, "adaptation": {"updates": 0}})
+    want = {"template": "model", "held": "model", "adapted": "data", "calibrated": "model"}
+    for name, other in (("template", rig), ("held", held), ("adapted", adapted), ("calibrated", calibrated)):
+        stage = ExpressionStage(rig, config)
+        seen.clear()
+        stage.fit(frame.color, depth, K, pose, rig.zeros())  # the track's first fit
+        stage.set_rig(other)  # an adaptation update's rig, taken up between frames
+        stage.fit(frame.color, depth, K, pose, rig.zeros())
+        assert seen == ["data", want[name]], name
+    # without the shapes' normal changes the model's cannot be had: built with every normals option but data
+    assert ExpressionStage(rig, config).model.normal_deltas is not None
+    data = dataclasses.replace(config, solver=dataclasses.replace(config.solver, geometry_normals="data"))
+    assert ExpressionStage(rig, data).model.normal_deltas is None

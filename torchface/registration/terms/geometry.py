@@ -4,7 +4,7 @@
 ``v(x) = R (neutral_v + sum_k x_k delta_kv) + t``, each paired with the depth pixel it projects
 to (``q_v``, back-projected, with the data normal ``n_v``: ``torchface.geometry.projective``).
 For fixed pairs the residual is linear in x: ``r = A x - b`` with ``A[v, k] = (R^T n_v) .
-delta_kv`` and ``b_v = -n_v . (R neutral_v + t - q_v)``. With ``geometry_normals: model`` n_v is
+delta_kv`` and ``b_v = -n_v . (R neutral_v + t - q_v)``. With ``geometry_normals: model`` (or ``auto``) n_v is
 the model's normal at the round's weights instead (``ExpressionModel.blended_normals``), held
 for the round: the data normal of a 3 x 3 stencil on Kinect depth turns by tens of degrees from
 pixel to pixel, and each row carries that noise. A pair is rejected on a hole or a depth
@@ -24,7 +24,7 @@ from torchface.geometry.projective import lookup
 from torchface.geometry.transforms import Rigid
 from torchface.registration.face_model import ExpressionModel
 from torchface.registration.images import FrameImages
-from torchface.registration.options import ExpressionOptions
+from torchface.registration.options import ExpressionError, ExpressionOptions
 from torchface.registration.terms.base import FitState, Rows, RowTerm
 from torchface.registration.view import View
 
@@ -84,6 +84,13 @@ class GeometryTerm(RowTerm):
     def rows(self, state: FitState) -> Rows:
         corr = associate(state.model, state.pose, state.x, state.images, state.options, state.view)
         normals = None
-        if state.options.geometry_normals == "model":
+        # model (or auto: the tracker decides), from the frame's second round on: the first
+        # round's weights are the previous frame's, whose normals are another expression's
+        if state.options.geometry_normals != "data" and not state.first:
+            if state.model.normal_deltas is None and state.model.deltas.shape[0]:
+                raise ExpressionError(
+                    "geometry_normals: model needs the model's normal_deltas "
+                    "(ExpressionModel.from_rig with the same options)"
+                )
             normals = state.model.blended_normals(state.x) @ state.pose.rotation.mT
         return geometry_rows(corr, state.view, state.options, normals)
