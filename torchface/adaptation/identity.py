@@ -270,27 +270,45 @@ def fit_identity(
         rows_used, landmark_rows_used = n_rows, n_landmark
         if it == opt.iterations:
             break
-        # eliminate each keyframe's pose: (H_yy - H_yp H_pp^-1 H_py) dy = -(g_y - H_yp H_pp^-1 g_p)
-        S, s = H.clone(), g.clone()
-        for b in blocks:
-            if b is None:
-                continue
-            H_yp, H_pp, g_p, _ = b
-            L = torch.linalg.solve(H_pp, torch.cat((H_yp.T, g_p[:, None]), 1))
-            S -= H_yp @ L[:, :k]
-            s -= H_yp @ L[:, k]
-        S = 0.5 * (S + S.T)
+        dy, steps, S = eliminated_step(H, g, [None if b is None else b[:3] for b in blocks])
         information = S - torch.eye(k, dtype=torch.float64)
-        dy = -torch.linalg.solve(S, s)
         y = y + dy
-        for f, b in enumerate(blocks):
-            if b is None:
+        for f, (b, dp) in enumerate(zip(blocks, steps)):
+            if b is None or dp is None:
                 continue
-            H_yp, H_pp, g_p, center = b
-            dp = -torch.linalg.solve(H_pp, g_p + H_yp.T @ dy)
             corr_vec[f] = corr_vec[f] + dp
-            corrections[f] = _increment(dp[:6], center).compose(corrections[f])
+            corrections[f] = _increment(dp[:6], b[3]).compose(corrections[f])
     return IdentityFit(y, corrections, rms, rows_used, information, landmark_rows_used)
+
+
+def eliminated_step(
+    H: Tensor, g: Tensor, blocks: Sequence[tuple[Tensor, Tensor, Tensor] | None]
+) -> tuple[Tensor, list[Tensor | None], Tensor]:
+    """The Gauss-Newton step of the joint normal equations over the coefficients (k) and each
+    keyframe's own block (P), with the blocks eliminated (the coefficients couple the keyframes;
+    no keyframe couples another):
+
+        [H      H_y1 ... ] [dy ]     [g  ]
+        [H_1y   H_11     ] [dp1] = - [g_1]
+        [ ...        ... ] [...]     [...]
+
+    H (k, k), g (k,): the coefficients' block (prior included); blocks: per keyframe (H_yp (k, P),
+    H_pp (P, P), g_p (P,)) or None (no rows). Returns dy (k,), each keyframe's dp (P,) (None
+    where its block is), and the Schur complement S = H - sum H_yp H_pp^-1 H_py (k, k)."""
+    k = H.shape[0]
+    # (H - sum H_yp H_pp^-1 H_py) dy = -(g - sum H_yp H_pp^-1 g_p)
+    S, s = H.clone(), g.clone()
+    for b in blocks:
+        if b is None:
+            continue
+        H_yp, H_pp, g_p = b
+        L = torch.linalg.solve(H_pp, torch.cat((H_yp.T, g_p[:, None]), 1))
+        S -= H_yp @ L[:, :k]
+        s -= H_yp @ L[:, k]
+    S = 0.5 * (S + S.T)
+    dy = -torch.linalg.solve(S, s)
+    steps = [None if b is None else -torch.linalg.solve(b[1], b[2] + b[0].T @ dy) for b in blocks]
+    return dy, steps, S
 
 
 _BLOCK = 8

@@ -477,3 +477,44 @@ def test_landmarks_join_the_identity_fit_only_once_the_depth_has_shown_another_f
         assert (second["landmark_rows"] > 0) is other and second["applied"] is other
         if not other:
             assert torch.equal(ad.rig().neutral, rig.neutral)
+
+
+def test_the_eliminated_step_is_the_joint_solve_of_the_dense_normal_equations():
+    # the coefficients couple the keyframes, no keyframe couples another: eliminating each
+    # keyframe's block (Schur complement) must give the dense joint system's solution
+    from torchface.adaptation.identity import eliminated_step
+
+    gen = torch.Generator().manual_seed(5)
+    k, P = 5, 8
+    present = [True, False, True, True]  # a keyframe without rows has no block
+    n = k + P * sum(present)
+    # the joint normal equations' structure: keyframe f's rows touch y and its own columns only
+    A = torch.zeros(n, n, dtype=torch.float64)
+    starts = [k + P * i for i in range(sum(present))]
+    for s in starts:
+        Jf = torch.randn(4 * P, k + P, generator=gen, dtype=torch.float64)
+        idx = torch.cat((torch.arange(k), torch.arange(s, s + P)))
+        A[idx[:, None], idx[None, :]] += Jf.T @ Jf
+    A[:k, :k] += torch.eye(k, dtype=torch.float64)  # the coefficients' prior
+    A += torch.diag(torch.cat((torch.zeros(k), torch.full((n - k,), 1e3))).double())  # the blocks' priors
+    b = torch.randn(n, generator=gen, dtype=torch.float64)
+    dense = -torch.linalg.solve(A, b)
+    blocks, it = [], iter(starts)
+    for p in present:
+        if not p:
+            blocks.append(None)
+            continue
+        s = next(it)
+        blocks.append((A[:k, s : s + P], A[s : s + P, s : s + P], b[s : s + P]))
+    dy, steps, S = eliminated_step(A[:k, :k], b[:k], blocks)
+    torch.testing.assert_close(dy, dense[:k], rtol=1e-10, atol=1e-12)
+    it = iter(starts)
+    for p, dp in zip(present, steps):
+        if not p:
+            assert dp is None
+            continue
+        s = next(it)
+        assert dp is not None
+        torch.testing.assert_close(dp, dense[s : s + P], rtol=1e-10, atol=1e-12)
+    # the Schur complement is the inverse of the dense inverse's coefficient block
+    torch.testing.assert_close(S, torch.linalg.inv(torch.linalg.inv(A)[:k, :k]), rtol=1e-8, atol=1e-8)
