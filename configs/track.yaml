@@ -83,9 +83,11 @@ expression:                 # the non-rigid stage: blendshape weights by a MAP f
     max_normal_angle_deg: 60.0  # (0, 90]
     geometry_normals: auto  # the point-to-plane direction: data (the depth's 3 x 3 stencil normal), model
                             # (the model's at the round's weights: its neutral's plus each shape's change, blended)
-                            # or auto: model, but data while the adaptation fits the rig to another face (ARKit
-                            # MAE, 8 people per rig, ICT / default: exact rigs data 0.031 / 0.036, model 0.027 /
-                            # 0.034; the template adapting data 0.060 / 0.060, model 0.067 / 0.059)
+                            # or auto: model from a frame's second round on, but data for a track's first fit and
+                            # while the adaptation fits the rig to another face (bench/adaptation.py ARKit MAE,
+                            # 8 people per rig, ICT / default: exact rigs data 0.031 / 0.036, auto 0.029 / 0.034,
+                            # model 0.027 / 0.034; the template adapting data 0.060 / 0.060, auto 0.061 / 0.061,
+                            # model 0.067 / 0.059)
     edge_rel: 0.02          # (0, 10] depth discontinuity: a neighbour differs by more than this x depth
     texture_huber: 0.02     # (0, 10] Huber threshold of the photometric residuals
     texture_regions: [mouth, eye_left, eye_right, brow_left, brow_right]  # rig regions; missing ones skipped

@@ -20,7 +20,7 @@ from torchface.geometry.projective import bounding_box, project
 from torchface.geometry.transforms import Rigid
 from torchface.models.rig import Rig
 from torchface.registration.images import LUMA, sample_bilinear
-from torchface.registration.options import ExpressionOptions
+from torchface.registration.options import ExpressionError, ExpressionOptions
 
 FACE_BOX_MARGIN_PX = 12
 """Margin around the face's projected box where the texture term's images are prepared: the
@@ -160,9 +160,12 @@ class ExpressionModel:
 
     def blended_normals(self, x: Tensor) -> Tensor:
         """(B, N, 3) unit model-frame normals at weights x (B, m): the neutral's plus the
-        shapes' changes, blended (``normal_deltas``; the neutral's without them)."""
+        shapes' changes, blended (``normal_deltas``, which the model must have)."""
         if self.normal_deltas is None:
-            return self.neutral_normals.expand(x.shape[0], -1, -1)
+            raise ExpressionError(
+                "blended normals need the model's normal_deltas (ExpressionModel.from_rig with "
+                "geometry_normals other than data)"
+            )
         # n[b, v, c] = n0[v, c] + sum_k x[b, k] dn[k, v, c]
         dn = (x @ self.normal_deltas.reshape(self.normal_deltas.shape[0], -1)).view(x.shape[0], -1, 3)
         n = self.neutral_normals + dn

@@ -77,14 +77,12 @@ class ExpressionStep:
 class StageParts:
     """What ``ExpressionStage`` fits one rig with: the rig, its ``ExpressionModel`` (None with
     ``fit: false``), the landmarks' points on it (None: made at the next frame with landmarks)
-    and whether its texture differs from the rig's before it; own_surface: whether the rig is
-    taken for the person's own surface (``_is_own_surface``)."""
+    and whether its texture differs from the rig's before it."""
 
     rig: Rig
     model: ExpressionModel | None
     landmarks: LandmarkRig | None
     retextured: bool
-    own_surface: bool = True
 
 
 class ExpressionStage:
@@ -149,7 +147,7 @@ class ExpressionStage:
         landmarks = None
         if self._landmarks is not None and embedding is not None and not callable(embedding):
             landmarks = LandmarkRig.of(rig, embedding, self._config.landmarks)
-        return StageParts(rig, model, landmarks, retexture, _is_own_surface(rig))
+        return StageParts(rig, model, landmarks, retexture)
 
     def set_parts(self, parts: StageParts) -> None:
         """Fit with ``parts`` (``parts_for``) from the next frame on; the history and the
@@ -160,7 +158,7 @@ class ExpressionStage:
         self._rig = parts.rig
         self._model = parts.model
         self._landmarks = parts.landmarks  # None: made at the next frame with landmarks
-        self._own_surface = parts.own_surface
+        self._own_surface = _is_own_surface(parts.rig)
         if parts.retextured:
             self._aim_at_rig()
 
@@ -277,9 +275,7 @@ def _is_own_surface(rig: Rig) -> bool:
     """Whether ``rig`` is taken for the person's own surface, whose normals may direct the
     geometry term (``geometry_normals: auto``): any rig except one the adaptation has fitted to
     another face (``meta['adaptation']`` with updates applied), unless it was calibrated to the
-    person (``meta['calibration']``) and only refined. Measured on bench/adaptation.py's people:
-    the model's normals bring the exact rigs' ARKit MAE down (ICT 0.031 to 0.027, default 0.036
-    to 0.034) and raise the adapted template's on ICT (0.060 to 0.067)."""
+    person (``meta['calibration']``) and only refined (configs/track.yaml has the figures)."""
     if "calibration" in rig.meta:
         return True
     adaptation = rig.meta.get("adaptation")

@@ -24,7 +24,7 @@ from torchface.geometry.projective import lookup
 from torchface.geometry.transforms import Rigid
 from torchface.registration.face_model import ExpressionModel
 from torchface.registration.images import FrameImages
-from torchface.registration.options import ExpressionError, ExpressionOptions
+from torchface.registration.options import ExpressionOptions
 from torchface.registration.terms.base import FitState, Rows, RowTerm
 from torchface.registration.view import View
 
@@ -87,10 +87,5 @@ class GeometryTerm(RowTerm):
         # model (or auto: the tracker decides), from the frame's second round on: the first
         # round's weights are the previous frame's, whose normals are another expression's
         if state.options.geometry_normals != "data" and not state.first:
-            if state.model.normal_deltas is None and state.model.deltas.shape[0]:
-                raise ExpressionError(
-                    "geometry_normals: model needs the model's normal_deltas "
-                    "(ExpressionModel.from_rig with the same options)"
-                )
             normals = state.model.blended_normals(state.x) @ state.pose.rotation.mT
         return geometry_rows(corr, state.view, state.options, normals)
